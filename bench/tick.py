@@ -1,0 +1,69 @@
+"""Times the per-tick balance core (estimate + pendulum + gain lookup + LQR + leg IK + feed-forward).
+
+Runs BalanceCore.tick over a synthetic 10 s trajectory at 1 kHz (a squat between 0.40 m and
+0.56 m, the body rocking +-3 deg, the pose command changing every tick so the IK works each tick)
+and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, ...}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import numpy as np
+
+from whleaper.core import BalanceCore
+from whleaper.ik import PoseCommand
+from whleaper.model import load_whleaper
+
+
+def synthetic_inputs(robot, n: int, dt: float):
+    """Sensor readings of a robot squatting and rocking (not physically integrated: timing only)."""
+    for k in range(n):
+        t = k * dt
+        height = 0.48 + 0.08 * math.sin(2 * math.pi * 0.5 * t)
+        # Symmetric leg with the wheel under the hip: knee from the height, hip pitch = -knee/2.
+        c = max(-1.0, min(1.0, (height - robot.wheel_radius_m) / 0.5))
+        knee = 2.0 * math.acos(c)
+        qj = np.zeros(robot.num_joints)
+        qj[[2, 7]] = -0.5 * knee
+        qj[[3, 8]] = knee
+        qj[[4, 9]] = 3.0 * t
+        dqj = np.zeros(robot.num_joints)
+        dqj[[4, 9]] = 3.0
+        pitch = math.radians(3.0) * math.sin(2 * math.pi * 1.3 * t)
+        quat = np.array([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+        gyro = np.array([0.0, math.radians(3.0) * 2 * math.pi * 1.3 * math.cos(2 * math.pi * 1.3 * t), 0.0])
+        pose = PoseCommand(base_height_m=height + 0.002 * math.sin(40 * t), leg_split_m=0.02 * math.sin(t))
+        yield t, quat, gyro, qj, dqj, pose
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=10_000)
+    parser.add_argument("--warmup", type=int, default=500)
+    args = parser.parse_args(argv)
+    robot = load_whleaper()
+    core = BalanceCore(robot)
+    inputs = list(synthetic_inputs(robot, args.ticks + args.warmup, 1e-3))
+    samples = np.zeros(args.ticks)
+    for k, (t, quat, gyro, qj, dqj, pose) in enumerate(inputs):
+        t0 = time.perf_counter_ns()
+        core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+        t1 = time.perf_counter_ns()
+        if k >= args.warmup:
+            samples[k - args.warmup] = (t1 - t0) * 1e-3
+        if k % 2000 == 0:
+            print(f"tick {k}/{len(inputs)}", file=sys.stderr)
+    p50, p99 = np.percentile(samples, [50, 99])
+    print(json.dumps({"tick_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1),
+                                  "max": round(float(samples.max()), 1)}, "ticks": args.ticks,
+                      "target_p99_us": 150}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

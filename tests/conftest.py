@@ -1,0 +1,28 @@
+"""Shared fixtures: the robot model is loaded once per test session."""
+
+import math
+
+import numpy as np
+import pytest
+
+from whleaper.model import load_whleaper
+
+
+@pytest.fixture(scope="session")
+def robot():
+    return load_whleaper()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20261212)
+
+
+def leg_pose(robot, hip_pitch_deg, knee_deg, hip_roll_deg=0.0, hip_yaw_deg=0.0, right=None):
+    """Joint vector with the same leg angles on both legs (or ``right`` = (roll, yaw, pitch, knee))."""
+    values = {}
+    right = right or (hip_roll_deg, hip_yaw_deg, hip_pitch_deg, knee_deg)
+    for side, angles in (("left", (hip_roll_deg, hip_yaw_deg, hip_pitch_deg, knee_deg)), ("right", right)):
+        for kind, deg in zip(("hip_roll", "hip_yaw", "hip_pitch", "knee"), angles):
+            values[f"{side}_{kind}"] = math.radians(deg)
+    return robot.joint_vector(values)

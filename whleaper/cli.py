@@ -1,0 +1,100 @@
+"""The ``whleaper`` command.
+
+``whleaper pendulum`` (the default) loads the model and prints, at a few poses, the equivalent
+pendulum and the LQR gains the controller would use there; ``whleaper urdf`` regenerates the URDF
+from the parameter file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+
+from . import description
+from .lqr import GainSchedule, LqrWeights, forward_gain, yaw_gain
+from .model import load_whleaper
+from .pendulum import equivalent_pendulum
+from .wip import WipParameters
+
+#: Named poses: (hip roll, hip yaw, hip pitch, knee) in degrees, same on both legs unless a pair.
+POSES_DEG = {
+    "extended": (0.0, 0.0, 0.0, 0.0),
+    "nominal": (0.0, 0.0, -30.0, 60.0),
+    "deepest squat": (0.0, 0.0, -60.0, 120.0),
+    "legs split": (-15.0, 0.0, -30.0, 60.0),
+    "hip yaw 5 deg": (0.0, 5.0, -30.0, 60.0),
+    "one leg shorter": ((0.0, 0.0, -30.0, 60.0), (0.0, 0.0, -45.0, 90.0)),
+}
+
+
+def _pose_vector(robot, spec) -> np.ndarray:
+    left, right = (spec, spec) if not isinstance(spec[0], tuple) else spec
+    values = {}
+    for side, angles in (("left", left), ("right", right)):
+        for joint, deg in zip(robot.legs[side].pose_joints, angles):
+            values[joint] = math.radians(deg)
+    return robot.joint_vector(values)
+
+
+def cmd_pendulum(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    robot = load_whleaper()
+    print(f"Whleaper model: {robot.num_joints} joints, {robot.total_mass_kg:.2f} kg, "
+          f"wheel radius {robot.wheel_radius_m:.3f} m ({robot.config.urdf_path.name})")
+    weights = LqrWeights()
+    print(f"LQR weights: Q = diag{weights.q_forward}, R = {weights.r_forward}; "
+          f"yaw Q = diag{weights.q_yaw}, R = {weights.r_yaw}; dt = {args.dt * 1e3:g} ms")
+    header = (f"{'pose':<17} {'height':>7} {'m_p':>6} {'l_p':>7} {'I_p':>8} {'tilt0':>7} {'track':>6}"
+              f"  {'K [x, xd, th, thd]':<34} {'K_yaw':<14}")
+    print(header)
+    print("-" * len(header))
+    for name, spec in POSES_DEG.items():
+        qj = _pose_vector(robot, spec)
+        ep = equivalent_pendulum(robot, qj)
+        p = WipParameters.from_pendulum(ep)
+        k = forward_gain(p, weights, args.dt)
+        ky = yaw_gain(p.yaw_input_gain, weights, args.dt)
+        height = float(ep.axle_midpoint @ -ep.normal_axis) + ep.wheel_radius
+        print(f"{name:<17} {height:6.3f}m {ep.m_p:5.2f}kg {ep.l_p:6.3f}m {ep.I_p:7.4f} "
+              f"{math.degrees(ep.tilt_offset_rad):6.2f}° {ep.wheel_track:5.3f}m"
+              f"  [{', '.join(f'{v:7.2f}' for v in k)}]  [{', '.join(f'{v:5.2f}' for v in ky)}]")
+    print("units: height of the hip centres above the ground, I_p in kg m², K in N m per state unit")
+    print("building the gain schedule over the whole joint range ...", flush=True)
+    schedule = GainSchedule.for_robot(robot, weights, args.dt)
+    rng = np.random.default_rng(0)
+    errors = [schedule.relative_error(WipParameters.from_pendulum(equivalent_pendulum(robot, robot.random_positions(rng))))
+              for _ in range(args.check)]
+    print(f"gain schedule: l_p {schedule.l_grid[0]:.3f}..{schedule.l_grid[-1]:.3f} m x "
+          f"I_p {schedule.i_grid[0]:.3f}..{schedule.i_grid[-1]:.3f} kg m² ({len(schedule.l_grid)}x{len(schedule.i_grid)}); "
+          f"largest gain error against exact Riccati solves at {args.check} random poses: {100 * max(errors):.3f} %")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_urdf(args: argparse.Namespace) -> int:
+    return description.main(["--params", str(args.params), "--out", str(args.out)])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="whleaper", description="Whleaper control stack")
+    sub = parser.add_subparsers(dest="command")
+    p = sub.add_parser("pendulum", help="print the equivalent pendulum and LQR gains at a few poses")
+    p.add_argument("--dt", type=float, default=1e-3, help="control period [s]")
+    p.add_argument("--check", type=int, default=200, help="random poses to check the gain schedule at")
+    p.set_defaults(func=cmd_pendulum)
+    u = sub.add_parser("urdf", help="regenerate robots/urdf/whleaper.urdf from robots/whleaper.toml")
+    u.add_argument("--params", default=description.DEFAULT_PARAMETER_FILE)
+    u.add_argument("--out", default=description.DEFAULT_URDF_FILE)
+    u.set_defaults(func=cmd_urdf)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        args = parser.parse_args(["pendulum", *(argv or [])])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,87 @@
+"""The per-tick balance core: estimate → pendulum → scheduled gain → LQR → leg IK → feed-forward.
+
+:class:`BalanceCore` is what the controller service calls once per 1 ms state message in SLIDE
+mode. It is pure computation: no I/O, no clock (time comes in with the sensors), so tests and the
+benchmark run it in-process exactly as the service does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .estimation import EstimatedState, StateEstimator
+from .feedforward import GravityFeedforward
+from .ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
+from .lqr import GainSchedule, LqrWeights, ScheduledGain
+from .model import RobotModel, check_scalar, nominal_joint_positions
+from .wip import yaw_input_gain
+
+
+@dataclass(slots=True)
+class CoreOutput:
+    q_des: np.ndarray  # [rad] (num_joints,) leg targets (wheels: measured angle, unused)
+    tau_ff: np.ndarray  # [N m] (num_joints,) gravity feed-forward on the legs, LQR torque on the wheels
+    wheel_torque_nm: tuple[float, float]  # left, right, positive forward, after the effort clamp
+    state: EstimatedState
+    gain: ScheduledGain
+    reference: np.ndarray  # [x, ẋ, θ, θ̇] reference of the forward LQR
+    ik_targets: dict[str, LegTargets]
+
+
+class BalanceCore:
+    """One SLIDE tick. Holds the estimator, the gain schedule, one persistent IK QP per leg and
+    the LQR references (position and heading integrate the commanded speeds)."""
+
+    def __init__(self, robot: RobotModel, schedule: GainSchedule | None = None, dt: float = 1e-3,
+                 weights: LqrWeights = LqrWeights(), ik_iterations_per_tick: int = 1):
+        self.robot, self.dt = robot, dt
+        self.schedule = schedule if schedule is not None else GainSchedule.for_robot(robot, weights, dt)
+        self.estimator = StateEstimator(robot)
+        nominal = nominal_joint_positions(robot) if robot.num_joints == 10 else np.zeros(robot.num_joints)
+        self.ik = LegIK(robot, tuple(robot.legs), posture=np.concatenate([nominal[leg.pose_idx] for leg in robot.legs.values()]))
+        self._leg_idx = np.concatenate([leg.pose_idx for leg in robot.legs.values()])
+        self.feedforward = GravityFeedforward(robot)
+        self.ik_iterations = ik_iterations_per_tick
+        self._neg_effort = -robot.effort_nm
+        self._pose: PoseCommand | None = None
+        self._targets: dict[str, LegTargets] = {}
+        self.reset()
+
+    def reset(self, x_m: float = 0.0, psi_rad: float = 0.0) -> None:
+        self.estimator.reset(x_m, psi_rad)
+        self.x_ref, self.psi_ref = x_m, psi_rad
+
+    def tick(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities,
+             pose: PoseCommand, speed_m_s: float = 0.0, yaw_rate_rad_s: float = 0.0) -> CoreOutput:
+        robot = self.robot
+        speed = check_scalar("speed_m_s", speed_m_s)
+        yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
+        est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities)
+        ep = est.pendulum
+        gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
+        self.x_ref += speed * self.dt
+        self.psi_ref += yaw_rate * self.dt
+        ref = np.array([self.x_ref, speed, gain.theta_eq_rad, 0.0])
+        u_fwd = gain.torque_eq_nm - float(gain.k_forward @ (est.forward_state - ref))
+        u_yaw = -float(gain.k_yaw @ (est.yaw_state - np.array([self.psi_ref, yaw_rate])))
+        if pose is not self._pose:  # targets change only when a new pose command arrives
+            self._targets = leg_targets_for_pose(robot, pose)
+            self._pose = pose
+        q_meas = robot.check_joints("joint_positions", joint_positions)
+        q_des = q_meas.copy()
+        for _ in range(self.ik_iterations):
+            self.ik.step(self._targets)
+        q_des[self._leg_idx] = self.ik.q
+        tau, _ = self.feedforward.torques(q_meas, ep)  # gravity at the measured pose
+        # Wheel torques: M_right − M_left = u_yaw, M_right + M_left = u_fwd.
+        left, right = robot.legs["left"], robot.legs["right"]
+        m_l = 0.5 * (u_fwd - u_yaw)
+        m_r = 0.5 * (u_fwd + u_yaw)
+        lim_l, lim_r = robot.effort_nm[left.wheel_idx], robot.effort_nm[right.wheel_idx]
+        m_l, m_r = min(max(m_l, -lim_l), lim_l), min(max(m_r, -lim_r), lim_r)
+        tau[left.wheel_idx] = left.wheel_forward_sign * m_l
+        tau[right.wheel_idx] = right.wheel_forward_sign * m_r
+        tau = np.minimum(np.maximum(tau, self._neg_effort), robot.effort_nm)
+        return CoreOutput(q_des, tau, (m_l, m_r), est, gain, ref, self._targets)

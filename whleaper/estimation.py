@@ -1,0 +1,159 @@
+"""State estimation from the IMU (orientation quaternion, gyro) and the joint encoders.
+
+Per tick, with the base placed at the origin (so Pinocchio's world axes are the base axes at this
+instant) and the free-flyer velocity set to the gyro's angular rate with zero linear velocity:
+
+- **attitude**: ``R_base = R_imu · (base_R_imu)ᵀ``; the world's up axis seen from the base is
+  ``R_baseᵀ z``, which is the ground normal handed to the equivalent pendulum (flat ground).
+- **pendulum tilt** ``θ``: the equivalent pendulum's tilt about the axle from that up axis, so it is
+  the base pitch plus the pose-dependent offset, exactly, for any pose. ``θ̇`` from the velocity of
+  the pendulum CoM relative to the axle midpoint (Pinocchio subtree CoM and frame velocities, which
+  include the base rotation), projected on the axle frame.
+- **forward velocity** ``ẋ``: each wheel rolls without slipping, so its centre moves at
+  ``ω_wheel × (c − p_contact)``, with ``ω_wheel`` the wheel's absolute angular velocity (encoder
+  rate + leg joint rates + base rate, which is the correction for pitch motion: pitching the body
+  turns the encoder without moving the robot). ``ẋ`` is the mean of the two centres' velocities along
+  the axle frame's x; ``x`` is its integral (trapezoidal).
+- **yaw** ``ψ``: heading of the axle frame's x axis in the world (unwrapped), so turning the base on
+  its hip-yaw joints (twist) does not move it; ``ψ̇`` from the rotation rate of the line between the
+  wheel centres (rigid kinematics, no slip assumption).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InvalidInputError
+from .model import RobotModel, check_scalar, check_vector
+from .pendulum import EquivalentPendulum, _pendulum_from_data
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass(frozen=True)
+class EstimatedState:
+    base_rotation: np.ndarray  # world_R_base (3x3)
+    roll_rad: float  # base attitude, ZYX Euler angles
+    pitch_rad: float
+    yaw_rad: float
+    base_angular_velocity: np.ndarray  # [rad/s] base frame
+    theta_rad: float  # pendulum tilt from the vertical, positive forward
+    theta_dot_rad_s: float
+    x_m: float  # axle travel along the ground since reset
+    x_dot_m_s: float
+    psi_rad: float  # heading of the axle frame (unwrapped)
+    psi_dot_rad_s: float
+    pendulum: EquivalentPendulum  # evaluated with the measured ground normal
+
+    @property
+    def forward_state(self) -> np.ndarray:
+        return np.array([self.x_m, self.x_dot_m_s, self.theta_rad, self.theta_dot_rad_s])
+
+    @property
+    def yaw_state(self) -> np.ndarray:
+        return np.array([self.psi_rad, self.psi_dot_rad_s])
+
+
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion ``(w, x, y, z)`` (normalised here)."""
+    w, x, y, z = q.tolist()
+    k = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w * k, x * k, y * k, z * k
+    return np.array((
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    ))
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _skew_mul(a, b) -> tuple[float, float, float]:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+class StateEstimator:
+    """Estimates the LQR state ``[x, ẋ, θ, θ̇]`` and ``[ψ, ψ̇]`` from IMU and encoders."""
+
+    def __init__(self, robot: RobotModel):
+        self.robot = robot
+        placement = robot.imu_placement()
+        self._base_r_imu = placement.rotation.copy()
+        self._imu_aligned = bool(np.allclose(self._base_r_imu, np.eye(3), atol=1e-12))
+        self._left, self._right = robot.legs["left"], robot.legs["right"]
+        self.reset()
+
+    def reset(self, x_m: float = 0.0, psi_rad: float | None = None) -> None:
+        self.x_m = check_scalar("x_m", x_m)
+        self._psi = psi_rad
+        self._x_dot_prev: float | None = None
+        self._t_prev: float | None = None
+
+    def update(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities) -> EstimatedState:
+        """One estimation step at time ``t_s`` [s]; every array is checked (typed errors)."""
+        t_s = check_scalar("t_s", t_s)
+        quat = check_vector("imu_quat_wxyz", imu_quat_wxyz, 4)
+        n2 = float(quat @ quat)
+        if not 0.5 < n2 < 2.0:
+            raise InvalidInputError(f"imu_quat_wxyz: not a unit quaternion (norm² {n2:.3g})")
+        gyro = check_vector("gyro_rad_s", gyro_rad_s, 3)
+        robot = self.robot
+        qj = robot.check_joints("joint_positions", joint_positions)
+        dqj = robot.check_joints("joint_velocities", joint_velocities)
+        model, data = robot.model, robot.data
+        r_imu = quat_wxyz_to_matrix(quat)
+        if self._imu_aligned:
+            r_base, omega = r_imu, gyro
+        else:
+            r_base, omega = r_imu @ self._base_r_imu.T, self._base_r_imu @ gyro
+        up = r_base[2]  # world z seen from the base: third row of world_R_base
+        q = robot.configuration(qj, checked=True)
+        v = robot.velocity(dqj, omega, checked=True)
+        pin.crba(model, data, q, pin.Convention.WORLD)
+        lf, rf = self._left.wheel_center_frame_id, self._right.wheel_center_frame_id
+        c_l = pin.updateFramePlacement(model, data, lf).translation
+        c_r = pin.updateFramePlacement(model, data, rf).translation
+        ep = _pendulum_from_data(robot, c_l, c_r, up)
+        pin.centerOfMass(model, data, q, v, True)  # also forward kinematics with velocities
+        # Velocities (base axes) of the pendulum CoM and of the wheel centres.
+        wl, wr = self._left.wheel_joint_id, self._right.wheel_joint_id
+        m_tot, m_l, m_r = data.mass[0], data.mass[wl], data.mass[wr]
+        m_p = m_tot - m_l - m_r
+        v0, vl, vr = data.vcom[0].tolist(), data.vcom[wl].tolist(), data.vcom[wr].tolist()
+        vc_l = pin.getFrameVelocity(model, data, lf, _LWA).linear.tolist()
+        vc_r = pin.getFrameVelocity(model, data, rf, _LWA).linear.tolist()
+        rdot = [(m_tot * v0[i] - m_l * vl[i] - m_r * vr[i]) / m_p - 0.5 * (vc_l[i] + vc_r[i]) for i in range(3)]
+        x_ax, y_ax, z_ax = ep.forward_axis.tolist(), ep.axle_axis.tolist(), ep.normal_axis.tolist()
+        r = (ep.com - ep.axle_midpoint).tolist()
+        rx, rz = _dot(r, x_ax), _dot(r, z_ax)
+        rdx, rdz = _dot(rdot, x_ax), _dot(rdot, z_ax)
+        theta_dot = (rdx * rz - rdz * rx) / (rx * rx + rz * rz)
+        # Rolling: centre velocity = ω_wheel × (c − p_contact), ω_wheel absolute, in base axes.
+        speed = 0.0
+        for c, p, jid in ((c_l, ep.contact_points[0], wl), (c_r, ep.contact_points[1], wr)):
+            w_abs = pin.getVelocity(model, data, jid, _LWA).angular.tolist()
+            speed += 0.5 * _dot(_skew_mul(w_abs, (c - p).tolist()), x_ax)
+        # Axle heading in the world and its rate: rotation of the centre line about the up axis.
+        lat = (c_l - c_r).tolist()
+        inv = 1.0 / math.sqrt(_dot(lat, lat))
+        ydot = [(vc_l[i] - vc_r[i]) * inv for i in range(3)]
+        psi_dot = _dot(_skew_mul(y_ax, ydot), z_ax)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r_base.tolist()
+        psi_raw = math.atan2(r10 * x_ax[0] + r11 * x_ax[1] + r12 * x_ax[2],
+                             r00 * x_ax[0] + r01 * x_ax[1] + r02 * x_ax[2])
+        self._psi = psi_raw if self._psi is None else self._psi + (
+            (psi_raw - self._psi + math.pi) % (2.0 * math.pi) - math.pi)
+        if self._t_prev is not None:
+            self.x_m += 0.5 * (speed + self._x_dot_prev) * (t_s - self._t_prev)
+        self._t_prev, self._x_dot_prev = t_s, speed
+        roll = math.atan2(r21, r22)
+        pitch = -math.asin(max(-1.0, min(1.0, r20)))
+        yaw = math.atan2(r10, r00)
+        return EstimatedState(r_base, roll, pitch, yaw, omega, ep.tilt_offset_rad, theta_dot,
+                              self.x_m, speed, self._psi, psi_dot, ep)
