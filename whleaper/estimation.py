@@ -125,7 +125,10 @@ class StateEstimator:
         wl, wr = self._left.wheel_joint_id, self._right.wheel_joint_id
         m_tot, m_l, m_r = data.mass[0], data.mass[wl], data.mass[wr]
         m_p = m_tot - m_l - m_r
-        v0, vl, vr = data.vcom[0].tolist(), data.vcom[wl].tolist(), data.vcom[wr].tolist()
+        # Subtree CoM velocities of joints > 0 are in their joint's frame: rotate them to base axes.
+        v0 = data.vcom[0].tolist()
+        vl = (data.oMi[wl].rotation @ data.vcom[wl]).tolist()
+        vr = (data.oMi[wr].rotation @ data.vcom[wr]).tolist()
         vc_l = pin.getFrameVelocity(model, data, lf, _LWA).linear.tolist()
         vc_r = pin.getFrameVelocity(model, data, rf, _LWA).linear.tolist()
         rdot = [(m_tot * v0[i] - m_l * vl[i] - m_r * vr[i]) / m_p - 0.5 * (vc_l[i] + vc_r[i]) for i in range(3)]

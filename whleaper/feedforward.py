@@ -10,7 +10,9 @@ material points at the contacts. The base rows (6, unactuated) and the wheel row
 the wheels are torque-controlled by the LQR, which carries no static load on flat ground) fix ``f``
 (least squares; the minimum-norm solution adds no internal squeeze between the wheels); the leg
 rows then give ``τ = g_leg − J_c,legᵀ f``. The attitude used is the balanced one: the axle level and
-the pendulum upright above it, which is where the LQR holds the robot.
+the pendulum upright above it, which is where the LQR holds the robot. A yawed and cambered wheel
+touches the ground up to a millimetre off the point below its centre, so in such poses a small
+pitch moment remains for the wheels (the LQR) to carry; the leg torques are unaffected by it.
 """
 
 from __future__ import annotations

@@ -1,0 +1,139 @@
+"""State estimation on a synthetic trajectory with known truth (squatting, rocking, driving, turning)."""
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
+from whleaper.estimation import StateEstimator
+
+DT = 1e-3
+R_WHEEL, TRACK = 0.09, 0.24
+
+
+def _truth(t):
+    """x, ẋ, θ, θ̇, ψ, ψ̇ and the leg angles (knee, knee rate) at time t."""
+    w = 2 * math.pi
+    x, xd = 0.5 * t + 0.2 * math.sin(w * 0.7 * t), 0.5 + 0.2 * w * 0.7 * math.cos(w * 0.7 * t)
+    th, thd = 0.1 * math.sin(w * 1.1 * t), 0.1 * w * 1.1 * math.cos(w * 1.1 * t)
+    psi, psid = 0.3 * math.sin(w * 0.3 * t), 0.3 * w * 0.3 * math.cos(w * 0.3 * t)
+    knee, kneed = math.radians(60 + 30 * math.sin(w * 0.5 * t)), math.radians(30 * w * 0.5 * math.cos(w * 0.5 * t))
+    return x, xd, th, thd, psi, psid, knee, kneed
+
+
+def _offset_of_pendulum(robot, knee):
+    """Tilt of the pendulum CoM from the base z axis (independent: a wheel-less model's CoM)."""
+    model = pin.Model(robot.model)
+    for leg in robot.legs.values():
+        model.inertias[leg.wheel_joint_id] = pin.Inertia.Zero()
+    qj = robot.joint_vector({"left_hip_pitch": -knee / 2, "right_hip_pitch": -knee / 2, "left_knee": knee, "right_knee": knee})
+    q = robot.configuration(qj)
+    data = model.createData()
+    com = pin.centerOfMass(model, data, q)
+    pin.framesForwardKinematics(model, data, q)
+    mid = 0.5 * (data.oMf[robot.legs["left"].wheel_center_frame_id].translation
+                 + data.oMf[robot.legs["right"].wheel_center_frame_id].translation)
+    r = com - mid
+    return math.atan2(r[0], r[2])
+
+
+def _sensors(robot, t, rng, noise=True):
+    x, xd, th, thd, psi, psid, knee, kneed = _truth(t)
+    h = 1e-6
+    offset = _offset_of_pendulum(robot, knee)
+    offset_rate = (_offset_of_pendulum(robot, knee + h * kneed) - _offset_of_pendulum(robot, knee - h * kneed)) / (2 * h)
+    beta, betad = th - offset, thd - offset_rate  # base pitch gives the remaining tilt
+    rot = pin.rpy.rpyToMatrix(0.0, 0.0, psi) @ pin.rpy.rpyToMatrix(0.0, beta, 0.0)
+    omega_world = np.array([0.0, 0.0, psid]) + betad * (pin.rpy.rpyToMatrix(0.0, 0.0, psi) @ np.array([0.0, 1.0, 0.0]))
+    gyro = rot.T @ omega_world
+    if noise:
+        gyro = gyro + rng.normal(0.0, 0.005, 3)
+        rot = rot @ pin.exp3(rng.normal(0.0, math.radians(0.05), 3))
+    quat = pin.Quaternion(rot)
+    hp, hpd = -knee / 2, -kneed / 2
+    qj = np.zeros(robot.num_joints)
+    dqj = np.zeros(robot.num_joints)
+    # Wheel encoders: the wheel's spin in the world is base pitch + hip pitch + knee + encoder.
+    for side, sign in (("left", -1.0), ("right", 1.0)):
+        s, sd = x + sign * TRACK / 2 * psi, xd + sign * TRACK / 2 * psid
+        idx = {k: robot.joint_index(f"{side}_{k}") for k in ("hip_pitch", "knee", "wheel")}
+        qj[idx["hip_pitch"]], qj[idx["knee"]] = hp, knee
+        dqj[idx["hip_pitch"]], dqj[idx["knee"]] = hpd, kneed
+        qj[idx["wheel"]] = s / R_WHEEL - (beta + hp + knee)
+        dqj[idx["wheel"]] = sd / R_WHEEL - (betad + hpd + kneed)
+    if noise:
+        qj = np.round(qj / (2 * math.pi / 16384)) * (2 * math.pi / 16384)  # 14-bit encoders
+        dqj = dqj + rng.normal(0.0, 0.002, dqj.size)
+    return np.array([quat.w, quat.x, quat.y, quat.z]), gyro, qj, dqj
+
+
+def test_tilt_and_velocity_estimates_track_the_truth(robot, rng):
+    est = StateEstimator(robot)
+    errors = {"theta": [], "theta_dot": [], "x_dot": [], "x": [], "psi": [], "psi_dot": []}
+    for k in range(3000):
+        t = k * DT
+        quat, gyro, qj, dqj = _sensors(robot, t, rng)
+        s = est.update(t, quat, gyro, qj, dqj)
+        x, xd, th, thd, psi, psid, *_ = _truth(t)
+        if k == 0:
+            est.reset(x_m=x, psi_rad=s.psi_rad)
+            continue
+        errors["theta"].append(s.theta_rad - th)
+        errors["theta_dot"].append(s.theta_dot_rad_s - thd)
+        errors["x_dot"].append(s.x_dot_m_s - xd)
+        errors["x"].append(s.x_m - x)
+        errors["psi"].append(s.psi_rad - psi)
+        errors["psi_dot"].append(s.psi_dot_rad_s - psid)
+    worst = {k: float(np.max(np.abs(v))) for k, v in errors.items()}
+    assert worst["theta"] < math.radians(0.5), worst
+    assert worst["x_dot"] < 0.02, worst
+    assert worst["theta_dot"] < 0.05, worst
+    assert worst["x"] < 0.01, worst  # 1.5 m driven
+    assert worst["psi"] < math.radians(0.5), worst
+    assert worst["psi_dot"] < 0.05, worst
+
+
+def test_without_noise_the_estimate_is_exact(robot, rng):
+    est = StateEstimator(robot)
+    for t in (0.0, 0.37, 1.91):
+        s = est.update(t, *_sensors(robot, t, rng, noise=False))
+        x, xd, th, thd, psi, psid, *_ = _truth(t)
+        assert s.theta_rad == pytest.approx(th, abs=1e-9)
+        assert s.theta_dot_rad_s == pytest.approx(thd, abs=1e-6)
+        assert s.x_dot_m_s == pytest.approx(xd, abs=1e-6)
+        assert s.psi_dot_rad_s == pytest.approx(psid, abs=1e-6)
+
+
+def test_pitching_the_body_in_place_is_not_read_as_motion(robot, rng):
+    """Odometry corrected for pitch: the encoders turn as the body rocks, the robot does not move."""
+    est = StateEstimator(robot)
+    qj = robot.joint_vector({"left_hip_pitch": -0.5, "right_hip_pitch": -0.5, "left_knee": 1.0, "right_knee": 1.0})
+    for k in range(1000):
+        t = k * DT
+        beta, betad = 0.2 * math.sin(2 * math.pi * 2 * t), 0.2 * 2 * math.pi * 2 * math.cos(2 * math.pi * 2 * t)
+        quat = np.array([math.cos(beta / 2), 0.0, math.sin(beta / 2), 0.0])
+        q = qj.copy()
+        dq = np.zeros(robot.num_joints)
+        q[[4, 9]], dq[[4, 9]] = -beta, -betad  # wheels held still on the ground: encoders see -pitch
+        s = est.update(t, quat, [0.0, betad, 0.0], q, dq)
+        assert abs(s.x_dot_m_s) < 1e-9
+    assert abs(s.x_m) < 1e-9
+
+
+@pytest.mark.parametrize("field, bad, error", [
+    ("quat", [1.0, 0.0, math.nan, 0.0], NonFiniteInputError),
+    ("quat", [1.0, 0.0, 0.0], ShapeMismatchError),
+    ("quat", [0.0, 0.0, 0.0, 0.0], InvalidInputError),
+    ("gyro", [0.0, math.inf, 0.0], NonFiniteInputError),
+    ("q", np.zeros(9), ShapeMismatchError),
+    ("dq", np.full(10, math.nan), NonFiniteInputError),
+])
+def test_bad_sensor_data_raises_typed_errors_and_leaves_the_estimator_usable(robot, field, bad, error):
+    est = StateEstimator(robot)
+    good = {"quat": [1.0, 0.0, 0.0, 0.0], "gyro": [0.0, 0.0, 0.0], "q": np.zeros(10), "dq": np.zeros(10)}
+    with pytest.raises(error):
+        est.update(0.0, *({**good, field: bad}).values())
+    s = est.update(0.001, *good.values())
+    assert math.isfinite(s.theta_rad)
