@@ -2,7 +2,8 @@
 
 Runs BalanceCore.tick over a synthetic 10 s trajectory at 1 kHz (a squat between 0.40 m and
 0.56 m, the body rocking +-3 deg, the pose command changing every tick so the IK works each tick)
-and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, ...}.
+and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, "stages_p50_us": ...}.
+A second pass times each stage on its own over the same inputs (where the time goes).
 """
 
 from __future__ import annotations
@@ -41,6 +42,30 @@ def synthetic_inputs(robot, n: int, dt: float):
         yield t, quat, gyro, qj, dqj, pose
 
 
+def stage_times(robot, core, inputs) -> dict[str, float]:
+    """Median time of each stage of the tick, each timed on its own over the same inputs."""
+    from whleaper.ik import leg_targets_for_pose
+    from whleaper.wip import yaw_input_gain
+    clock = time.perf_counter_ns
+    stages = {k: [] for k in ("estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward")}
+    for t, quat, gyro, qj, dqj, pose in inputs:
+        t0 = clock()
+        est = core.estimator.update(t, quat, gyro, qj, dqj)
+        t1 = clock()
+        ep = est.pendulum
+        core.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
+        t2 = clock()
+        targets = leg_targets_for_pose(robot, pose)
+        t3 = clock()
+        core.ik.step(targets)
+        t4 = clock()
+        core.feedforward.torques(qj, ep)
+        t5 = clock()
+        for key, a, b in zip(stages, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
+            stages[key].append((b - a) * 1e-3)
+    return {k: round(float(np.median(v)), 1) for k, v in stages.items()}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=10_000)
@@ -61,7 +86,7 @@ def main(argv=None) -> int:
     p50, p99 = np.percentile(samples, [50, 99])
     print(json.dumps({"tick_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1),
                                   "max": round(float(samples.max()), 1)}, "ticks": args.ticks,
-                      "target_p99_us": 150}))
+                      "target_p99_us": 150, "stages_p50_us": stage_times(robot, core, inputs[:3000])}))
     return 0
 
 

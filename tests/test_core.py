@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pinocchio as pin
 import pytest
 
 from whleaper import wip
@@ -92,3 +91,19 @@ def test_core_rejects_bad_sensor_data_with_typed_errors(robot, core):
         core.tick(0.0, quat, gyro, qj, dqj, PoseCommand(), speed_m_s=math.nan)
     out = core.tick(0.001, quat, gyro, qj, dqj, PoseCommand())  # still works afterwards
     assert np.all(np.isfinite(out.tau_ff))
+
+
+def test_core_runs_on_another_wheeled_biped(robot):
+    """Upkie (2-DOF legs): the same tick, given only its URDF and wheel joint names."""
+    from pathlib import Path
+
+    import upkie_description
+
+    from whleaper.model import RobotConfig, RobotModel
+    upkie = RobotModel(RobotConfig(Path(upkie_description.URDF_PATH), ("left_wheel", "right_wheel")))
+    core = BalanceCore(upkie)
+    qj = upkie.joint_vector({"left_hip": -0.4, "right_hip": 0.4, "left_knee": 0.8, "right_knee": -0.8})
+    out = core.tick(0.0, [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0], qj, np.zeros(upkie.num_joints),
+                    PoseCommand(base_height_m=0.45))
+    assert np.all(np.isfinite(out.tau_ff)) and np.all(np.abs(out.tau_ff) <= upkie.effort_nm)
+    assert 0.0 < out.state.pendulum.l_p < 0.5

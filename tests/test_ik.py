@@ -90,7 +90,7 @@ def test_pose_command_is_realised_with_both_wheels_on_the_ground(robot, ik):
     base_rot = pin.rpy.rpyToMatrix(0.0, 0.0, cmd.base_twist_rad) @ pin.rpy.rpyToMatrix(cmd.base_roll_rad, 0.0, 0.0)
     base_pos = np.array([0.0, 0.0, cmd.base_height_m])
     centres = {s: base_rot @ p + base_pos for s, (p, a) in ik.forward(q).items()}
-    for side, (p, a) in ik.forward(q).items():
+    for side, (_, a) in ik.forward(q).items():
         assert centres[side][2] == pytest.approx(robot.wheel_radius_m, abs=1 * MM)  # on the ground
         assert centres[side][0] == pytest.approx(0.0, abs=1 * MM)
         heading, _ = wheel_angles(base_rot @ a)

@@ -1,7 +1,6 @@
 """The model wrapper: joint order, conversions, foreign robots and typed errors for bad input."""
 
 import math
-import shutil
 
 import numpy as np
 import pytest

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import UnknownJointError
 from .estimation import EstimatedState, StateEstimator
 from .feedforward import GravityFeedforward
 from .ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
@@ -35,12 +36,21 @@ class BalanceCore:
     the LQR references (position and heading integrate the commanded speeds)."""
 
     def __init__(self, robot: RobotModel, schedule: GainSchedule | None = None, dt: float = 1e-3,
-                 weights: LqrWeights = LqrWeights(), ik_iterations_per_tick: int = 1):
+                 weights: LqrWeights | None = None, ik_iterations_per_tick: int = 1, posture=None):
+        """``posture``: joint angles the legs return to when a task leaves them free (default:
+        Whleaper's nominal pose, or the middle of each joint range on another robot)."""
         self.robot, self.dt = robot, dt
+        weights = weights or LqrWeights()
         self.schedule = schedule if schedule is not None else GainSchedule.for_robot(robot, weights, dt)
         self.estimator = StateEstimator(robot)
-        nominal = nominal_joint_positions(robot) if robot.num_joints == 10 else np.zeros(robot.num_joints)
-        self.ik = LegIK(robot, tuple(robot.legs), posture=np.concatenate([nominal[leg.pose_idx] for leg in robot.legs.values()]))
+        if posture is None:
+            try:
+                posture = nominal_joint_positions(robot)
+            except UnknownJointError:
+                finite = np.isfinite(robot.lower_rad) & np.isfinite(robot.upper_rad)
+                posture = np.where(finite, 0.5 * (np.nan_to_num(robot.lower_rad) + np.nan_to_num(robot.upper_rad)), 0.0)
+        posture = robot.check_joints("posture", posture)
+        self.ik = LegIK(robot, tuple(robot.legs), posture=np.concatenate([posture[leg.pose_idx] for leg in robot.legs.values()]))
         self._leg_idx = np.concatenate([leg.pose_idx for leg in robot.legs.values()])
         self.feedforward = GravityFeedforward(robot)
         self.ik_iterations = ik_iterations_per_tick

@@ -26,7 +26,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from .joints import SIDES
 from .params import DEFAULT_PARAMETER_FILE, DEFAULT_URDF_FILE, LinkInertia, RobotParameters, Solid, load_parameters
@@ -120,9 +119,6 @@ def generate_urdf(params: RobotParameters, source_name: str = "robots/whleaper.t
         mirrored = side == "right"
         sy = -1.0 if mirrored else 1.0
 
-        def solids(kind: str) -> list[Solid]:
-            return [s.mirrored() for s in params.links[kind]] if mirrored else params.links[kind]
-
         chain = [
             # (joint kind, parent link, joint origin, axis, material)
             ("hip_roll", "base", (0.0, sy * params.hip_half_spacing, 0.0), (-sy, 0.0, 0.0), "motor"),
@@ -135,7 +131,8 @@ def generate_urdf(params: RobotParameters, source_name: str = "robots/whleaper.t
             child = f"{side}_{_LINK_NAMES[kind]}"
             jtype = "continuous" if kind == "wheel" else "revolute"
             solid_kind = _LINK_SOLIDS[kind]
-            out.append(_link(child, solids(solid_kind), params.link_inertia(solid_kind, mirrored), material))
+            solids = [s.mirrored() for s in params.links[solid_kind]] if mirrored else params.links[solid_kind]
+            out.append(_link(child, solids, params.link_inertia(solid_kind, mirrored), material))
             out.append(_joint(f"{side}_{kind}", jtype, parent, child, xyz, axis, _limit(params, kind)))
         out.append(_link(centre_frame, None, None, "frame"))
         out.append(_joint(f"{centre_frame}_fixed", "fixed", f"{side}_calf", centre_frame,

@@ -73,6 +73,7 @@ class GravityFeedforward:
         self.data = self.model.createData()
         self._leg_v = np.concatenate([leg.pose_idx_v for leg in robot.legs.values()])
         self._leg_idx = np.concatenate([leg.pose_idx for leg in robot.legs.values()])
+        self._contact_wrench = pin.Force.Zero()
         self._fext = pin.StdVec_Force()
         for _ in range(self.model.njoints):
             self._fext.append(pin.Force.Zero())
@@ -115,8 +116,10 @@ class GravityFeedforward:
         for jid, p, fz in ((self._wheels[0], p_l, f_l), (self._wheels[1], p_r, f_r)):
             # Force on the wheel at p, as a wrench about the base origin, moved into the joint frame.
             px, py, pz = p.tolist()
-            moment = np.array((py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux))
-            fext[jid] = data.oMi[jid].actInv(pin.Force(fz * up, fz * moment))
+            wrench = self._contact_wrench
+            wrench.linear = fz * up
+            wrench.angular = np.array((fz * (py * uz - pz * uy), fz * (pz * ux - px * uz), fz * (px * uy - py * ux)))
+            fext[jid] = data.oMi[jid].actInv(wrench)
         tau_all = pin.computeStaticTorque(model, data, q, fext)
         tau = np.zeros(robot.num_joints)
         tau[self._leg_idx] = tau_all[self._leg_v]

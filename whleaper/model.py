@@ -29,6 +29,9 @@ from .joints import JOINT_NAMES, SIDES, WHEEL_JOINT_NAMES
 from .params import DEFAULT_PARAMETER_FILE, DEFAULT_URDF_FILE, load_parameters
 
 
+_add_reduce = np.add.reduce
+
+
 def check_vector(name: str, value, size: int) -> np.ndarray:
     """``value`` as a float array of shape ``(size,)``, or a typed error naming ``name``."""
     try:
@@ -37,8 +40,10 @@ def check_vector(name: str, value, size: int) -> np.ndarray:
         raise ShapeMismatchError(f"{name}: not an array of numbers ({exc})") from None
     if arr.shape != (size,):
         raise ShapeMismatchError(f"{name}: expected shape ({size},), got {arr.shape}")
-    if not math.isfinite(arr.sum()):  # NaN or inf propagate into the sum (one reduction, not two)
+    if not math.isfinite(_add_reduce(arr)):  # NaN or inf propagate into the sum: one reduction
         bad = np.flatnonzero(~np.isfinite(arr)).tolist()
+        if not bad:  # finite values whose sum overflows: no physical quantity is that large
+            raise NonFiniteInputError(f"{name}: values too large to be physical (sum overflows)")
         raise NonFiniteInputError(f"{name}: non-finite value at index {bad}")
     return arr
 
@@ -345,7 +350,8 @@ class RobotModel:
         """
         leg = self.legs[side]
         if leg.axle_column is not None:  # axle along a parent axis: read one column (cheaper)
-            return data.oMi[leg.wheel_parent_joint_id].rotation[:, leg.axle_column] * leg.axle_column_sign
+            column = data.oMi[leg.wheel_parent_joint_id].rotation[:, leg.axle_column]
+            return column if leg.axle_column_sign > 0.0 else -column
         return data.oMi[leg.wheel_parent_joint_id].rotation @ leg.axle_in_parent
 
     def imu_placement(self) -> pin.SE3:
