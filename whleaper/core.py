@@ -73,9 +73,12 @@ class BalanceCore:
         gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
         self.x_ref += speed * self.dt
         self.psi_ref += yaw_rate * self.dt
-        ref = np.array([self.x_ref, speed, gain.theta_eq_rad, 0.0])
-        u_fwd = gain.torque_eq_nm - float(gain.k_forward @ (est.forward_state - ref))
-        u_yaw = -float(gain.k_yaw @ (est.yaw_state - np.array([self.psi_ref, yaw_rate])))
+        k0, k1, k2, k3 = gain.k_forward.tolist()
+        u_fwd = gain.torque_eq_nm - (k0 * (est.x_m - self.x_ref) + k1 * (est.x_dot_m_s - speed)
+                                     + k2 * (est.theta_rad - gain.theta_eq_rad) + k3 * est.theta_dot_rad_s)
+        ky0, ky1 = gain.k_yaw.tolist()
+        u_yaw = -(ky0 * (est.psi_rad - self.psi_ref) + ky1 * (est.psi_dot_rad_s - yaw_rate))
+        ref = np.array((self.x_ref, speed, gain.theta_eq_rad, 0.0))
         if pose is not self._pose:  # targets change only when a new pose command arrives
             self._targets = leg_targets_for_pose(robot, pose)
             self._pose = pose

@@ -23,10 +23,13 @@ import numpy as np
 import pinocchio as pin
 
 from .model import RobotModel
-from .pendulum import EquivalentPendulum, contact_point, equivalent_pendulum
+from .pendulum import EquivalentPendulum, _contact, equivalent_pendulum
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-_UP = np.array([0.0, 0.0, 1.0])
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def balanced_attitude(ep: EquivalentPendulum) -> np.ndarray:
@@ -101,21 +104,22 @@ class GravityFeedforward:
         up = st * ep.forward_axis + ct * ep.normal_axis
         model.gravity.linear = -self._g * up
         q = robot.configuration(qj, checked=True)
-        y = ep.axle_axis
-        c_l, c_r = ep.wheel_centers
-        p_l = contact_point(c_l, ep.wheel_axles[0], up, ep.wheel_radius)
-        p_r = contact_point(c_r, ep.wheel_axles[1], up, ep.wheel_radius)
+        y, u = ep.axle_axis.tolist(), up.tolist()
+        c_l, c_r = ep.wheel_centers[0].tolist(), ep.wheel_centers[1].tolist()
+        p_l = _contact(c_l, ep.wheel_axles[0].tolist(), u, ep.wheel_radius)
+        p_r = _contact(c_r, ep.wheel_axles[1].tolist(), u, ep.wheel_radius)
         m_w = 0.5 * ep.wheel_mass
-        com_y = (ep.m_p * float(ep.com @ y) + m_w * float((c_l + c_r) @ y)) / (ep.m_p + ep.wheel_mass)
-        y_l, y_r = float(p_l @ y), float(p_r @ y)
+        com = ep.com.tolist()
+        com_y = (ep.m_p * _dot(com, y) + m_w * (_dot(c_l, y) + _dot(c_r, y))) / (ep.m_p + ep.wheel_mass)
+        y_l, y_r = _dot(p_l, y), _dot(p_r, y)
         f_l = self._weight * (com_y - y_r) / (y_l - y_r)
         f_r = self._weight - f_l
         pin.forwardKinematics(model, data, q)
         fext = self._fext
-        ux, uy, uz = up.tolist()
+        ux, uy, uz = u
         for jid, p, fz in ((self._wheels[0], p_l, f_l), (self._wheels[1], p_r, f_r)):
             # Force on the wheel at p, as a wrench about the base origin, moved into the joint frame.
-            px, py, pz = p.tolist()
+            px, py, pz = p
             wrench = self._contact_wrench
             wrench.linear = fz * up
             wrench.angular = np.array((fz * (py * uz - pz * uy), fz * (pz * ux - px * uz), fz * (px * uy - py * ux)))

@@ -150,14 +150,14 @@ class LegIK:
         return {leg.side: (self.data.oMf[leg.wheel_center_frame_id].translation.copy(),
                            self.robot.axle(self.data, leg.side)) for leg in self.legs}
 
-    def _linearize(self, q_legs: np.ndarray, targets: dict[str, LegTargets]) -> list[tuple[float, float, float]]:
+    def _linearize(self, q_legs: np.ndarray, targets: dict[str, LegTargets]) -> list[tuple[float, float]]:
         """Fill the weighted task rows and errors ``self._ae = [a | e]`` at ``q_legs``.
 
         Every row is a combination of the wheel-centre frame Jacobian's rows, ``a = T J``: the
         position rows are the linear rows; since ``d(axle)/dq_k = ω_k × axle``, the heading row is
         ``(−a_z a_x/n, −a_z a_y/n, 1) · ω`` (``n = a_x² + a_y²``) and the camber row is
         ``(a_y, −a_x, 0) · ω / sqrt(1 − a_z²)``. Rows of free angles get zero weight.
-        Returns per leg the errors (position [m], heading, camber [rad]), unweighted.
+        Returns per leg the heading and camber errors [rad] (the position error is in ``_e``).
         """
         model, data = self.robot.model, self.data
         q = self._q_pin
@@ -173,7 +173,6 @@ class LegIK:
             jac = pin.getFrameJacobian(model, data, fid, _LWA)
             r = 5 * i
             e[r:r + 3] = t.wheel_center_m - position
-            ep = math.sqrt(float(e[r:r + 3] @ e[r:r + 3]))
             e_head = e_camb = 0.0
             if t.heading_rad is None and t.camber_rad is None:
                 tm[3:, 3:] = 0.0
@@ -193,7 +192,7 @@ class LegIK:
                     tm[4, 3], tm[4, 4], tm[4, 5] = k * ay, -k * ax, 0.0
             e[r + 3], e[r + 4] = sw * e_head, sw * e_camb
             ae[r:r + 5, sl] = tm @ jac[:, cols]
-            errors.append((ep, abs(e_head), abs(e_camb)))
+            errors.append((e_head, e_camb))
         ae[:, -1] = e
         return errors
 
@@ -240,7 +239,8 @@ class LegIK:
             if moved < s.converged_step_rad:
                 break
         out = {}
-        for side, (ep, eh, ec) in zip(self.sides, self._linearize(q, t)):
+        for i, (side, (eh, ec)) in enumerate(zip(self.sides, self._linearize(q, t))):
+            ep, eh, ec = float(np.linalg.norm(self._e[5 * i:5 * i + 3])), abs(eh), abs(ec)
             ok = ep <= s.position_tolerance_m and eh <= s.angle_tolerance_rad and ec <= s.angle_tolerance_rad
             out[side] = LegIkResult(q[self.slices[side]].copy(), ok, ep, eh, ec, it)
         return out

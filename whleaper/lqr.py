@@ -80,6 +80,7 @@ class GainSchedule:
                 x_eq, u_eq = wip.equilibrium(p, slope_rad)
                 self.theta_eq[a, c], self.torque_eq[a, c] = x_eq[2], u_eq
         self.k_yaw = np.array([yaw_gain(float(b), weights, dt) for b in self.b_grid])
+        self._table = np.concatenate([self.k_forward, self.theta_eq[..., None], self.torque_eq[..., None]], axis=2)
         self._l0, self._dl, self._nl = float(self.l_grid[0]), float(self.l_grid[1] - self.l_grid[0]), n_l
         self._i0, self._di, self._ni = float(self.i_grid[0]), float(self.i_grid[1] - self.i_grid[0]), n_i
         self._b0, self._db, self._nb = float(self.b_grid[0]), float(self.b_grid[1] - self.b_grid[0]), n_b
@@ -120,17 +121,14 @@ class GainSchedule:
         a, fa, ok_l = self._cell(l_p, self._l0, self._dl, self._nl)
         c, fc, ok_i = self._cell(I_p, self._i0, self._di, self._ni)
         e, fe, ok_b = self._cell(yaw_input_gain, self._b0, self._db, self._nb)
-        w00, w01, w10, w11 = (1 - fa) * (1 - fc), (1 - fa) * fc, fa * (1 - fc), fa * fc
-        kf = self.k_forward
-        k = w00 * kf[a, c] + w01 * kf[a, c + 1] + w10 * kf[a + 1, c] + w11 * kf[a + 1, c + 1]
-        k_yaw = (1 - fe) * self.k_yaw[e] + fe * self.k_yaw[e + 1]
-        th, tq = self.theta_eq, self.torque_eq
-        theta_eq = w00 * th[a, c] + w01 * th[a, c + 1] + w10 * th[a + 1, c] + w11 * th[a + 1, c + 1]
-        torque_eq = w00 * tq[a, c] + w01 * tq[a, c + 1] + w10 * tq[a + 1, c] + w11 * tq[a + 1, c + 1]
+        # Bilinear weights of the cell's four corners; one product interpolates K, θ_eq and M_eq.
+        weights = np.array(((1 - fa) * (1 - fc), (1 - fa) * fc, fa * (1 - fc), fa * fc))
+        row = weights @ self._table[a:a + 2, c:c + 2].reshape(4, 6)
+        k_yaw = np.array((1 - fe, fe)) @ self.k_yaw[e:e + 2]
         inside = ok_l and ok_i and ok_b
         if not inside:
             self.lookups_out_of_range += 1
-        return ScheduledGain(k, k_yaw, float(theta_eq), float(torque_eq), inside)
+        return ScheduledGain(row[:4], k_yaw, float(row[4]), float(row[5]), inside)
 
     def exact(self, params: wip.WipParameters) -> tuple[np.ndarray, np.ndarray]:
         """Exact forward and yaw gains for ``params`` (a Riccati solve each: not for the tick)."""
