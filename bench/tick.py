@@ -3,7 +3,13 @@
 Runs BalanceCore.tick over a synthetic 10 s trajectory at 1 kHz (a squat between 0.40 m and
 0.56 m, the body rocking +-3 deg, the pose command changing every tick so the IK works each tick)
 and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, "stages_p50_us": ...}.
+``held_pose_tick_us`` is the same tick while the pose command is held (the converged IK is skipped).
 A second pass times each stage on its own over the same inputs (where the time goes).
+
+The machine is shared and its speed drifts between runs (here by up to 1.7x), so a fixed reference
+workload (Python arithmetic, small numpy operations and one Pinocchio call, like the tick's own
+mix) is timed just before and just after the ticks, and the line also gives
+``tick_p50 / reference_p50``: that ratio is what to compare across runs and machines.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import sys
 import time
 
 import numpy as np
+import pinocchio as pin
 
 from whleaper.core import BalanceCore
 from whleaper.ik import PoseCommand
@@ -40,6 +47,19 @@ def synthetic_inputs(robot, n: int, dt: float):
         gyro = np.array([0.0, math.radians(3.0) * 2 * math.pi * 1.3 * math.cos(2 * math.pi * 1.3 * t), 0.0])
         pose = PoseCommand(base_height_m=height + 0.002 * math.sin(40 * t), leg_split_m=0.02 * math.sin(t))
         yield t, quat, gyro, qj, dqj, pose
+
+
+_A = np.arange(4.0)
+
+
+def reference_work(model, data, q) -> float:
+    """A fixed workload with the tick's kind of operations (timing reference, not robot code)."""
+    acc = 0.0
+    for k in range(40):
+        v = _A * (k + 1.0) + _A
+        acc += float(v @ _A) + math.sqrt(k + 1.0)
+    pin.crba(model, data, q)
+    return acc
 
 
 def stage_times(robot, core, inputs) -> dict[str, float]:
@@ -75,6 +95,17 @@ def main(argv=None) -> int:
     core = BalanceCore(robot)
     inputs = list(synthetic_inputs(robot, args.ticks + args.warmup, 1e-3))
     samples = np.zeros(args.ticks)
+    ref_data, ref_q = robot.model.createData(), robot.configuration(inputs[0][3])
+
+    def time_reference(n: int = 1000) -> list[float]:
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            reference_work(robot.model, ref_data, ref_q)
+            out.append((time.perf_counter_ns() - t0) * 1e-3)
+        return out
+
+    reference = time_reference()
     for k, (t, quat, gyro, qj, dqj, pose) in enumerate(inputs):
         t0 = time.perf_counter_ns()
         core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
@@ -83,10 +114,24 @@ def main(argv=None) -> int:
             samples[k - args.warmup] = (t1 - t0) * 1e-3
         if k % 2000 == 0:
             print(f"tick {k}/{len(inputs)}", file=sys.stderr)
+    # Held pose: the same command object every tick, so once converged the IK step is skipped.
+    held = PoseCommand(base_height_m=0.48)
+    steady = np.zeros(min(args.ticks, 3000))
+    for k, (t, quat, gyro, qj, dqj, _) in enumerate(inputs[: steady.size]):
+        t0 = time.perf_counter_ns()
+        core.tick(t, quat, gyro, qj, dqj, held, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+        steady[k] = (time.perf_counter_ns() - t0) * 1e-3
+    steady = steady[100:]
+    reference += time_reference()
     p50, p99 = np.percentile(samples, [50, 99])
     print(json.dumps({"tick_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1),
                                   "max": round(float(samples.max()), 1)}, "ticks": args.ticks,
-                      "target_p99_us": 150, "stages_p50_us": stage_times(robot, core, inputs[:3000])}))
+                      "target_p99_us": 150,
+                      "held_pose_tick_us": {"p50": round(float(np.median(steady)), 1),
+                                            "p99": round(float(np.percentile(steady, 99)), 1)},
+                      "reference_p50_us": round(float(np.median(reference)), 1),
+                      "tick_over_reference_p50": round(float(p50 / np.median(reference)), 2),
+                      "stages_p50_us": stage_times(robot, core, inputs[:3000])}))
     return 0
 
 

@@ -107,3 +107,17 @@ def test_core_runs_on_another_wheeled_biped(robot):
                     PoseCommand(base_height_m=0.45))
     assert np.all(np.isfinite(out.tau_ff)) and np.all(np.abs(out.tau_ff) <= upkie.effort_nm)
     assert 0.0 < out.state.pendulum.l_p < 0.5
+
+
+def test_held_pose_skips_the_converged_ik_and_commands_the_same_angles(robot):
+    core = BalanceCore(robot)
+    quat, gyro, qj, dqj = _sensors(robot, leg_pose(robot, -30, 60), 0.0, np.zeros(4))
+    pose = PoseCommand(base_height_m=0.47, leg_split_m=0.05)
+    outputs = [core.tick(k * DT, quat, gyro, qj, dqj, pose).q_des for k in range(60)]
+    solves = core.ik.solves
+    later = [core.tick((60 + k) * DT, quat, gyro, qj, dqj, pose).q_des for k in range(20)]
+    assert core.ik.solves == solves  # converged: no further QP
+    np.testing.assert_allclose(later[-1], outputs[-1], atol=1e-12)
+    new_pose = PoseCommand(base_height_m=0.50, leg_split_m=0.05)
+    core.tick(1.0, quat, gyro, qj, dqj, new_pose)
+    assert core.ik.solves == solves + 1  # a new command wakes the IK up

@@ -71,6 +71,9 @@ def cmd_pendulum(args: argparse.Namespace) -> int:
     print(f"gain schedule: l_p {schedule.l_grid[0]:.3f}..{schedule.l_grid[-1]:.3f} m x "
           f"I_p {schedule.i_grid[0]:.3f}..{schedule.i_grid[-1]:.3f} kg m² ({len(schedule.l_grid)}x{len(schedule.i_grid)}); "
           f"largest gain error against exact Riccati solves at {args.check} random poses: {100 * max(errors):.3f} %")
+    if args.plot:
+        from .plots import plot_control_core
+        print(f"plot: {plot_control_core(robot, args.plot, args.dt, weights, schedule)}")
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -85,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("pendulum", help="print the equivalent pendulum and LQR gains at a few poses")
     p.add_argument("--dt", type=float, default=1e-3, help="control period [s]")
     p.add_argument("--check", type=int, default=200, help="random poses to check the gain schedule at")
+    p.add_argument("--plot", metavar="PNG", help="also write a figure: pendulum over the squat, gains, LQR responses")
     p.set_defaults(func=cmd_pendulum)
     u = sub.add_parser("urdf", help="regenerate robots/urdf/whleaper.urdf from robots/whleaper.toml")
     u.add_argument("--params", default=description.DEFAULT_PARAMETER_FILE)

@@ -56,6 +56,7 @@ class BalanceCore:
         self.ik_iterations = ik_iterations_per_tick
         self._neg_effort = -robot.effort_nm
         self._pose: PoseCommand | None = None
+        self._ik_converged = False
         self._targets: dict[str, LegTargets] = {}
         self.reset()
 
@@ -82,10 +83,17 @@ class BalanceCore:
         if pose is not self._pose:  # targets change only when a new pose command arrives
             self._targets = leg_targets_for_pose(robot, pose)
             self._pose = pose
+            self._ik_converged = False
         q_meas = robot.check_joints("joint_positions", joint_positions)
         q_des = q_meas.copy()
-        for _ in range(self.ik_iterations):
-            self.ik.step(self._targets)
+        # Once the IK has converged on unchanged targets another step would return the same
+        # angles: skip it (a held pose costs no QP).
+        for _ in range(0 if self._ik_converged else self.ik_iterations):
+            before = self.ik.q
+            after = self.ik.step(self._targets)
+            if float(np.abs(after - before).max()) < self.ik.settings.converged_step_rad:
+                self._ik_converged = True
+                break
         q_des[self._leg_idx] = self.ik.q
         tau, _ = self.feedforward.torques(q_meas, ep)  # gravity at the measured pose
         # Wheel torques: M_right − M_left = u_yaw, M_right + M_left = u_fwd.
