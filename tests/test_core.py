@@ -7,7 +7,7 @@ import pytest
 
 from whleaper import wip
 from whleaper.core import BalanceCore
-from whleaper.errors import NonFiniteInputError, ShapeMismatchError
+from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
 from whleaper.ik import PoseCommand
 from whleaper.pendulum import equivalent_pendulum
 
@@ -71,8 +71,9 @@ def test_core_drives_at_the_commanded_speed(robot, core):
 
 def test_core_outputs_respect_joint_ranges_and_torque_limits_whatever_is_asked(robot, core):
     quat, gyro, qj, dqj = _sensors(robot, leg_pose(robot, -30, 60), 0.0, [0.0, 0.0, 0.4, 5.0])
-    for _ in range(50):
-        out = core.tick(0.0, quat, gyro, qj, dqj, PoseCommand(base_height_m=2.0, leg_split_m=3.0, base_twist_rad=1.0),
+    core.reset()
+    for k in range(50):
+        out = core.tick(k * DT, quat, gyro, qj, dqj, PoseCommand(base_height_m=2.0, leg_split_m=3.0, base_twist_rad=1.0),
                         speed_m_s=100.0, yaw_rate_rad_s=-100.0)
         legs = [i for i in range(robot.num_joints) if not robot.joint_names[i].endswith("wheel")]
         assert np.all(out.q_des[legs] >= robot.lower_rad[legs]) and np.all(out.q_des[legs] <= robot.upper_rad[legs])
@@ -81,6 +82,7 @@ def test_core_outputs_respect_joint_ranges_and_torque_limits_whatever_is_asked(r
 
 def test_core_rejects_bad_sensor_data_with_typed_errors(robot, core):
     quat, gyro, qj, dqj = _sensors(robot, leg_pose(robot, -30, 60), 0.0, np.zeros(4))
+    core.reset()
     bad_q = qj.copy()
     bad_q[2] = np.nan
     with pytest.raises(NonFiniteInputError):
@@ -89,8 +91,12 @@ def test_core_rejects_bad_sensor_data_with_typed_errors(robot, core):
         core.tick(0.0, quat[:3], gyro, qj, dqj, PoseCommand())
     with pytest.raises(NonFiniteInputError):
         core.tick(0.0, quat, gyro, qj, dqj, PoseCommand(), speed_m_s=math.nan)
+    with pytest.raises(InvalidInputError, match="PoseCommand"):
+        core.tick(0.0, quat, gyro, qj, dqj, {"base_height_m": 0.5})
     out = core.tick(0.001, quat, gyro, qj, dqj, PoseCommand())  # still works afterwards
     assert np.all(np.isfinite(out.tau_ff))
+    with pytest.raises(InvalidInputError, match="not after"):  # a stale or reordered message
+        core.tick(0.0005, quat, gyro, qj, dqj, PoseCommand())
 
 
 def test_core_runs_on_another_wheeled_biped(robot):

@@ -137,3 +137,27 @@ def test_bad_sensor_data_raises_typed_errors_and_leaves_the_estimator_usable(rob
         est.update(0.0, *({**good, field: bad}).values())
     s = est.update(0.001, *good.values())
     assert math.isfinite(s.theta_rad)
+
+
+def test_an_imu_mounted_rotated_gives_the_same_estimate(robot, rng, tmp_path):
+    """The IMU's mounting rotation (from the URDF) is undone: same tilt as an aligned IMU."""
+    from whleaper.model import RobotConfig, RobotModel
+    from whleaper.params import DEFAULT_URDF_FILE
+    text = DEFAULT_URDF_FILE.read_text().replace(
+        '<child link="imu"/>\n    <origin xyz="0 0 0.05" rpy="0 0 0"/>',
+        '<child link="imu"/>\n    <origin xyz="0 0 0.05" rpy="3.14159265358979 0 1.5707963267949"/>')
+    assert 'rpy="3.14159265358979' in text
+    path = tmp_path / "rotated_imu.urdf"
+    path.write_text(text)
+    rotated = RobotModel(RobotConfig(path, ("left_wheel", "right_wheel"), imu_frame="imu", wheel_radius_m=0.09))
+    base_r_imu = rotated.imu_placement().rotation
+    est_aligned, est_rotated = StateEstimator(robot), StateEstimator(rotated)
+    for t in (0.1, 0.2, 0.3):
+        quat, gyro, qj, dqj = _sensors(robot, t, rng, noise=False)
+        r_base = pin.Quaternion(quat[0], *quat[1:]).matrix()
+        q_imu = pin.Quaternion(r_base @ base_r_imu)  # what the mounted IMU reports
+        a = est_aligned.update(t, quat, gyro, qj, dqj)
+        b = est_rotated.update(t, [q_imu.w, q_imu.x, q_imu.y, q_imu.z], base_r_imu.T @ gyro, qj, dqj)
+        assert b.theta_rad == pytest.approx(a.theta_rad, abs=1e-9)
+        assert b.theta_dot_rad_s == pytest.approx(a.theta_dot_rad_s, abs=1e-9)
+        assert b.pitch_rad == pytest.approx(a.pitch_rad, abs=1e-9)

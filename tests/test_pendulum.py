@@ -7,7 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from whleaper.errors import NonFiniteInputError, ShapeMismatchError
+from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
 from whleaper.model import RobotConfig, RobotModel
 from whleaper.pendulum import contact_point, equivalent_pendulum
 
@@ -157,3 +157,5 @@ def test_bad_poses_raise_typed_errors(robot, bad, error):
 def test_bad_ground_normal_raises(robot):
     with pytest.raises(NonFiniteInputError):
         equivalent_pendulum(robot, leg_pose(robot, -30, 60), ground_normal=np.array([0.0, np.inf, 1.0]))
+    with pytest.raises(InvalidInputError, match="parallel"):
+        equivalent_pendulum(robot, leg_pose(robot, -30, 60), ground_normal=np.array([0.0, 1.0, 0.0]))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import UnknownJointError
+from .errors import InvalidInputError, UnknownJointError
 from .estimation import EstimatedState, StateEstimator
 from .feedforward import GravityFeedforward
 from .ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
@@ -67,6 +67,8 @@ class BalanceCore:
     def tick(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities,
              pose: PoseCommand, speed_m_s: float = 0.0, yaw_rate_rad_s: float = 0.0) -> CoreOutput:
         robot = self.robot
+        if not isinstance(pose, PoseCommand):
+            raise InvalidInputError(f"pose: expected a PoseCommand, got {type(pose).__name__}")
         speed = check_scalar("speed_m_s", speed_m_s)
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
         est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities)

@@ -98,6 +98,8 @@ class StateEstimator:
     def update(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities) -> EstimatedState:
         """One estimation step at time ``t_s`` [s]; every array is checked (typed errors)."""
         t_s = check_scalar("t_s", t_s)
+        if self._t_prev is not None and t_s <= self._t_prev:
+            raise InvalidInputError(f"t_s: time {t_s:.6f} s is not after the previous update ({self._t_prev:.6f} s)")
         quat = check_vector("imu_quat_wxyz", imu_quat_wxyz, 4)
         n2 = float(quat @ quat)
         if not 0.5 < n2 < 2.0:

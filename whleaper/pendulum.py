@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from .errors import InvalidInputError
 from .model import RobotModel, check_vector
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -146,7 +147,10 @@ def _pendulum_from_data(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, gro
         if len(up) != 3 or not math.isfinite(up[0] + up[1] + up[2]):
             check_vector("ground_normal", ground_normal, 3)  # raises the typed error
     uy = up[0] * y[0] + up[1] * y[1] + up[2] * y[2]
-    z = _unit(up[0] - uy * y[0], up[1] - uy * y[1], up[2] - uy * y[2])
+    zx, zy, zz = up[0] - uy * y[0], up[1] - uy * y[1], up[2] - uy * y[2]
+    if zx * zx + zy * zy + zz * zz < 1e-12:
+        raise InvalidInputError("ground_normal: zero, or parallel to the wheel axle")
+    z = _unit(zx, zy, zz)
     x = (y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0])
     mid = (0.5 * (cl[0] + cr[0]), 0.5 * (cl[1] + cr[1]), 0.5 * (cl[2] + cr[2]))
     r = (c_p[0] - mid[0], c_p[1] - mid[1], c_p[2] - mid[2])
