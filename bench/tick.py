@@ -67,6 +67,7 @@ def stage_times(robot, core, inputs) -> dict[str, float]:
     from whleaper.ik import leg_targets_for_pose
     from whleaper.wip import yaw_input_gain
     clock = time.perf_counter_ns
+    core.reset()
     stages = {k: [] for k in ("estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward")}
     for t, quat, gyro, qj, dqj, pose in inputs:
         t0 = clock()
@@ -117,6 +118,7 @@ def main(argv=None) -> int:
     # Held pose: the same command object every tick, so once converged the IK step is skipped.
     held = PoseCommand(base_height_m=0.48)
     steady = np.zeros(min(args.ticks, 3000))
+    core.reset()  # the held-pose pass replays the first inputs: restart the estimator's clock
     for k, (t, quat, gyro, qj, dqj, _) in enumerate(inputs[: steady.size]):
         t0 = time.perf_counter_ns()
         core.tick(t, quat, gyro, qj, dqj, held, speed_m_s=0.3, yaw_rate_rad_s=0.1)

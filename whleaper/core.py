@@ -71,7 +71,9 @@ class BalanceCore:
             raise InvalidInputError(f"pose: expected a PoseCommand, got {type(pose).__name__}")
         speed = check_scalar("speed_m_s", speed_m_s)
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
-        est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities)
+        q_meas = robot.check_joints("joint_positions", joint_positions)
+        dq_meas = robot.check_joints("joint_velocities", joint_velocities)
+        est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
         ep = est.pendulum
         gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
         self.x_ref += speed * self.dt
@@ -86,18 +88,17 @@ class BalanceCore:
             self._targets = leg_targets_for_pose(robot, pose)
             self._pose = pose
             self._ik_converged = False
-        q_meas = robot.check_joints("joint_positions", joint_positions)
         q_des = q_meas.copy()
         # Once the IK has converged on unchanged targets another step would return the same
         # angles: skip it (a held pose costs no QP).
         for _ in range(0 if self._ik_converged else self.ik_iterations):
             before = self.ik.q
-            after = self.ik.step(self._targets)
-            if float(np.abs(after - before).max()) < self.ik.settings.converged_step_rad:
+            moved = self.ik.step(self._targets) - before
+            if float(moved @ moved) < self.ik.settings.converged_step_rad ** 2:
                 self._ik_converged = True
                 break
         q_des[self._leg_idx] = self.ik.q
-        tau, _ = self.feedforward.torques(q_meas, ep)  # gravity at the measured pose
+        tau, _ = self.feedforward.torques(q_meas, ep, checked=True)  # gravity at the measured pose
         # Wheel torques: M_right − M_left = u_yaw, M_right + M_left = u_fwd.
         left, right = robot.legs["left"], robot.legs["right"]
         m_l = 0.5 * (u_fwd - u_yaw)

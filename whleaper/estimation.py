@@ -95,8 +95,10 @@ class StateEstimator:
         self._x_dot_prev: float | None = None
         self._t_prev: float | None = None
 
-    def update(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities) -> EstimatedState:
-        """One estimation step at time ``t_s`` [s]; every array is checked (typed errors)."""
+    def update(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities, *,
+               checked: bool = False) -> EstimatedState:
+        """One estimation step at time ``t_s`` [s]; every array is checked (typed errors), the
+        joint arrays only if ``checked`` is false (a caller that has checked them already)."""
         t_s = check_scalar("t_s", t_s)
         if self._t_prev is not None and t_s <= self._t_prev:
             raise InvalidInputError(f"t_s: time {t_s:.6f} s is not after the previous update ({self._t_prev:.6f} s)")
@@ -106,8 +108,11 @@ class StateEstimator:
             raise InvalidInputError(f"imu_quat_wxyz: not a unit quaternion (norm² {n2:.3g})")
         gyro = check_vector("gyro_rad_s", gyro_rad_s, 3)
         robot = self.robot
-        qj = robot.check_joints("joint_positions", joint_positions)
-        dqj = robot.check_joints("joint_velocities", joint_velocities)
+        if checked:
+            qj, dqj = joint_positions, joint_velocities
+        else:
+            qj = robot.check_joints("joint_positions", joint_positions)
+            dqj = robot.check_joints("joint_velocities", joint_velocities)
         model, data = robot.model, robot.data
         r_imu = quat_wxyz_to_matrix(quat)
         if self._imu_aligned:

@@ -84,7 +84,8 @@ class GravityFeedforward:
         self._weight = robot.total_mass_kg * self._g
         self._wheels = (robot.legs["left"].wheel_joint_id, robot.legs["right"].wheel_joint_id)
 
-    def torques(self, joint_positions, pendulum: EquivalentPendulum | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def torques(self, joint_positions, pendulum: EquivalentPendulum | None = None, *,
+                checked: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Joint torques [N m] (all joints, wheels 0) and the contact forces on the robot [N]
         (2x3 in the base frame; rows left, right).
 
@@ -96,7 +97,7 @@ class GravityFeedforward:
         ``pendulum`` may be evaluated with any ground normal (the estimator's measured one).
         """
         robot, model, data = self.robot, self.model, self.data
-        qj = robot.check_joints("joint_positions", joint_positions)
+        qj = joint_positions if checked else robot.check_joints("joint_positions", joint_positions)
         ep = pendulum if pendulum is not None else equivalent_pendulum(robot, qj, checked=True)
         # Balanced attitude: the up axis in base coordinates is the pendulum direction,
         # sin(θ) x + cos(θ) z in the pendulum's axle frame (the third row of balanced_attitude).
