@@ -29,7 +29,7 @@ import pinocchio as pin
 
 from .errors import InvalidInputError
 from .model import RobotModel, check_scalar, check_vector
-from .pendulum import EquivalentPendulum, _pendulum_from_data
+from .pendulum import EquivalentPendulum, _pendulum_and_floats
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -86,6 +86,15 @@ class StateEstimator:
         placement = robot.imu_placement()
         self._base_r_imu = placement.rotation.copy()
         self._imu_aligned = bool(np.allclose(self._base_r_imu, np.eye(3), atol=1e-12))
+        # Is each wheel's CoM (with what turns with it) at its centre frame? Then its velocity is
+        # the centre's, which the estimator reads anyway.
+        data = robot.model.createData()
+        pin.centerOfMass(robot.model, data, robot.configuration(np.zeros(robot.num_joints), checked=True), True)
+        pin.framesForwardKinematics(robot.model, data, robot.configuration(np.zeros(robot.num_joints), checked=True))
+        self._wheel_com_at_centre = all(
+            np.linalg.norm(data.oMi[leg.wheel_joint_id].act(data.com[leg.wheel_joint_id])
+                           - data.oMf[leg.wheel_center_frame_id].translation) < 1e-12
+            for leg in robot.legs.values())
         self._left, self._right = robot.legs["left"], robot.legs["right"]
         self.reset()
 
@@ -119,42 +128,41 @@ class StateEstimator:
             r_base, omega = r_imu, gyro
         else:
             r_base, omega = r_imu @ self._base_r_imu.T, self._base_r_imu @ gyro
-        up = r_base[2]  # world z seen from the base: third row of world_R_base
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r_base.tolist()
         q = robot.configuration(qj, checked=True)
         v = robot.velocity(dqj, omega, checked=True)
         pin.crba(model, data, q, pin.Convention.WORLD)
         lf, rf = self._left.wheel_center_frame_id, self._right.wheel_center_frame_id
         c_l = pin.updateFramePlacement(model, data, lf).translation
         c_r = pin.updateFramePlacement(model, data, rf).translation
-        ep = _pendulum_from_data(robot, c_l, c_r, up)
+        # The world's up axis seen from the base (third row of world_R_base) is the ground normal.
+        ep, (x_ax, y_ax, z_ax, r, rx, rz, cl, cr, p_l, p_r) = _pendulum_and_floats(robot, c_l, c_r, (r20, r21, r22))
         pin.centerOfMass(model, data, q, v, True)  # also forward kinematics with velocities
         # Velocities (base axes) of the pendulum CoM and of the wheel centres.
         wl, wr = self._left.wheel_joint_id, self._right.wheel_joint_id
         m_tot, m_l, m_r = data.mass[0], data.mass[wl], data.mass[wr]
         m_p = m_tot - m_l - m_r
-        # Subtree CoM velocities of joints > 0 are in their joint's frame: rotate them to base axes.
-        v0 = data.vcom[0].tolist()
-        vl = (data.oMi[wl].rotation @ data.vcom[wl]).tolist()
-        vr = (data.oMi[wr].rotation @ data.vcom[wr]).tolist()
         vc_l = pin.getFrameVelocity(model, data, lf, _LWA).linear.tolist()
         vc_r = pin.getFrameVelocity(model, data, rf, _LWA).linear.tolist()
+        v0 = data.vcom[0].tolist()
+        if self._wheel_com_at_centre:  # then the wheels' CoM velocities are their centres'
+            vl, vr = vc_l, vc_r
+        else:  # subtree CoM velocities of joints > 0 are in their joint's frame
+            vl = (data.oMi[wl].rotation @ data.vcom[wl]).tolist()
+            vr = (data.oMi[wr].rotation @ data.vcom[wr]).tolist()
         rdot = [(m_tot * v0[i] - m_l * vl[i] - m_r * vr[i]) / m_p - 0.5 * (vc_l[i] + vc_r[i]) for i in range(3)]
-        x_ax, y_ax, z_ax = ep.forward_axis.tolist(), ep.axle_axis.tolist(), ep.normal_axis.tolist()
-        r = (ep.com - ep.axle_midpoint).tolist()
-        rx, rz = _dot(r, x_ax), _dot(r, z_ax)
         rdx, rdz = _dot(rdot, x_ax), _dot(rdot, z_ax)
         theta_dot = (rdx * rz - rdz * rx) / (rx * rx + rz * rz)
         # Rolling: centre velocity = ω_wheel × (c − p_contact), ω_wheel absolute, in base axes.
         speed = 0.0
-        for c, p, jid in ((c_l, ep.contact_points[0], wl), (c_r, ep.contact_points[1], wr)):
+        for c, p, jid in ((cl, p_l, wl), (cr, p_r, wr)):
             w_abs = pin.getVelocity(model, data, jid, _LWA).angular.tolist()
-            speed += 0.5 * _dot(_skew_mul(w_abs, (c - p).tolist()), x_ax)
+            speed += 0.5 * _dot(_skew_mul(w_abs, (c[0] - p[0], c[1] - p[1], c[2] - p[2])), x_ax)
         # Axle heading in the world and its rate: rotation of the centre line about the up axis.
-        lat = (c_l - c_r).tolist()
-        inv = 1.0 / math.sqrt(_dot(lat, lat))
+        lx, ly, lz = cl[0] - cr[0], cl[1] - cr[1], cl[2] - cr[2]
+        inv = 1.0 / math.sqrt(lx * lx + ly * ly + lz * lz)
         ydot = [(vc_l[i] - vc_r[i]) * inv for i in range(3)]
         psi_dot = _dot(_skew_mul(y_ax, ydot), z_ax)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r_base.tolist()
         psi_raw = math.atan2(r10 * x_ax[0] + r11 * x_ax[1] + r12 * x_ax[2],
                              r00 * x_ax[0] + r01 * x_ax[1] + r02 * x_ax[2])
         self._psi = psi_raw if self._psi is None else self._psi + (

@@ -123,7 +123,12 @@ def _contact(c, a, n, radius: float) -> tuple[float, float, float]:
 
 
 def _pendulum_from_data(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, ground_normal) -> EquivalentPendulum:
-    """Pendulum from ``robot.data`` after CRBA (world convention) at the pose of interest.
+    return _pendulum_and_floats(robot, c_l, c_r, ground_normal)[0]
+
+
+def _pendulum_and_floats(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, ground_normal):
+    """Pendulum (and its vectors as float tuples) from ``robot.data`` after CRBA (world convention)
+    at the pose of interest.
 
     Composite inertias in the world frame are linear in their dynamic parameters
     ``[m, m c, I_O]`` (about the world origin, here the base origin), so the pendulum's are the
@@ -162,7 +167,7 @@ def _pendulum_from_data(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, gro
     radius = robot.wheel_radius_m
     p_l = _contact(cl, a_l, z, radius)
     p_r = _contact(cr, a_r, z, radius)
-    return EquivalentPendulum(
+    ep = EquivalentPendulum(
         m_p=m_p,
         I_p=_axis_inertia(pp, y),
         l_p=math.hypot(rx, rz),
@@ -181,3 +186,5 @@ def _pendulum_from_data(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, gro
         wheel_axles=(np.array(a_l), np.array(a_r)),
         contact_points=(np.array(p_l), np.array(p_r)),
     )
+    # The same vectors as float tuples, for the estimator's arithmetic (no conversions back).
+    return ep, (x, y, z, r, rx, rz, cl, cr, p_l, p_r)
