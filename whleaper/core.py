@@ -32,8 +32,8 @@ class CoreOutput:
 
 
 class BalanceCore:
-    """One SLIDE tick. Holds the estimator, the gain schedule, one persistent IK QP per leg and
-    the LQR references (position and heading integrate the commanded speeds)."""
+    """One SLIDE tick. Holds the estimator, the gain schedule, the persistent IK QP of both legs
+    and the LQR references (position and heading integrate the commanded speeds)."""
 
     def __init__(self, robot: RobotModel, schedule: GainSchedule | None = None, dt: float = 1e-3,
                  weights: LqrWeights | None = None, ik_iterations_per_tick: int = 1, posture=None):
