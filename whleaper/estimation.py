@@ -34,7 +34,7 @@ from .pendulum import EquivalentPendulum, _pendulum_and_floats
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: cheaper to build at 1 kHz
 class EstimatedState:
     base_rotation: np.ndarray  # world_R_base (3x3)
     roll_rad: float  # base attitude, ZYX Euler angles
