@@ -127,3 +127,16 @@ def test_held_pose_skips_the_converged_ik_and_commands_the_same_angles(robot):
     new_pose = PoseCommand(base_height_m=0.50, leg_split_m=0.05)
     core.tick(1.0, quat, gyro, qj, dqj, new_pose)
     assert core.ik.solves == solves + 1  # a new command wakes the IK up
+
+
+def test_core_converges_to_the_camber_aware_pose_of_solve_pose(robot):
+    core = BalanceCore(robot)
+    quat, gyro, qj, dqj = _sensors(robot, leg_pose(robot, -30, 60), 0.0, np.zeros(4))
+    pose = PoseCommand(base_height_m=0.48, leg_split_m=0.30)
+    for k in range(300):
+        out = core.tick(k * DT, quat, gyro, qj, dqj, pose)
+    from whleaper.ik import LegIK
+    reference = LegIK(robot, posture=core.ik.posture).solve_pose(pose)
+    expected = np.concatenate([reference[s].q for s in ("left", "right")])
+    np.testing.assert_allclose(out.q_des[core._leg_idx], expected, atol=1e-6)
+    assert core._ik_converged  # and then it stops solving

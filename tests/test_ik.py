@@ -119,3 +119,24 @@ def test_bad_targets_raise_typed_errors(robot, ik):
         leg_targets_for_pose(robot, PoseCommand(base_height_m=math.inf))
     with pytest.raises(UnknownJointError):
         LegIK(robot, sides=("middle",))
+
+
+def test_solve_pose_puts_the_contact_points_of_cambered_wheels_where_commanded(robot, ik):
+    """Splitting the legs cambers the wheels: the contact, not the centre, must land on the mark."""
+    from whleaper.pendulum import contact_point
+    cmd = PoseCommand(base_height_m=0.48, base_roll_rad=0.03, leg_split_m=0.30, wheel_heading_rad=0.02)
+    result = ik.solve_pose(cmd, q0=ik.posture)
+    assert all(r.reachable for r in result.values())
+    q = np.concatenate([result[s].q for s in ("left", "right")])
+    base_rot = pin.rpy.rpyToMatrix(cmd.base_roll_rad, 0.0, 0.0)
+    base_pos = np.array([0.0, 0.0, cmd.base_height_m])
+    contacts, cambers = {}, {}
+    for side, (p, a) in ik.forward(q).items():
+        centre, axle = base_rot @ p + base_pos, base_rot @ a
+        contacts[side] = contact_point(centre, axle, np.array([0.0, 0.0, 1.0]), robot.wheel_radius_m)
+        cambers[side] = abs(wheel_angles(axle)[1])
+    assert min(cambers.values()) > math.radians(10)  # really cambered: 16 deg of hip roll
+    for side in ("left", "right"):
+        assert contacts[side][2] == pytest.approx(0.0, abs=1 * MM)
+        assert contacts[side][0] == pytest.approx(0.0, abs=1 * MM)
+    assert contacts["left"][1] - contacts["right"][1] == pytest.approx(0.24 + 0.30, abs=1 * MM)

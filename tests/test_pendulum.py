@@ -159,3 +159,13 @@ def test_bad_ground_normal_raises(robot):
         equivalent_pendulum(robot, leg_pose(robot, -30, 60), ground_normal=np.array([0.0, np.inf, 1.0]))
     with pytest.raises(InvalidInputError, match="parallel"):
         equivalent_pendulum(robot, leg_pose(robot, -30, 60), ground_normal=np.array([0.0, 1.0, 0.0]))
+
+
+def test_a_returned_pendulum_is_not_changed_by_later_calls(robot):
+    """Pinocchio returns views into its data: nothing kept in a result may alias them."""
+    first = equivalent_pendulum(robot, leg_pose(robot, -30, 60))
+    kept = [np.copy(first.wheel_centers[0]), np.copy(first.wheel_axles[0]), np.copy(first.com)]
+    equivalent_pendulum(robot, leg_pose(robot, -60, 120, hip_roll_deg=-20, hip_yaw_deg=5))
+    np.testing.assert_array_equal(first.wheel_centers[0], kept[0])
+    np.testing.assert_array_equal(first.wheel_axles[0], kept[1])
+    np.testing.assert_array_equal(first.com, kept[2])

@@ -57,6 +57,8 @@ class BalanceCore:
         self._neg_effort = -robot.effort_nm
         self._pose: PoseCommand | None = None
         self._ik_converged = False
+        self._refresh_targets = False
+        self._target_axles: dict[str, np.ndarray] = {}
         self._targets: dict[str, LegTargets] = {}
         self.reset()
 
@@ -84,20 +86,27 @@ class BalanceCore:
         ky0, ky1 = gain.k_yaw.tolist()
         u_yaw = -(ky0 * (est.psi_rad - self.psi_ref) + ky1 * (est.psi_dot_rad_s - yaw_rate))
         ref = np.array((self.x_ref, speed, gain.theta_eq_rad, 0.0))
-        if pose is not self._pose:  # targets change only when a new pose command arrives
-            self._targets = leg_targets_for_pose(robot, pose)
-            self._pose = pose
-            self._ik_converged = False
+        ik = self.ik
+        if pose is not self._pose or self._refresh_targets:
+            # Targets change when a new pose command arrives, or when the wheels' camber (which
+            # moves their contact points) has moved since the targets were made.
+            self._target_axles = dict(ik.axles)  # a snapshot: the IK replaces its entries
+            self._targets = leg_targets_for_pose(robot, pose, self._target_axles)
+            self._pose, self._refresh_targets, self._ik_converged = pose, False, False
         q_des = q_meas.copy()
         # Once the IK has converged on unchanged targets another step would return the same
         # angles: skip it (a held pose costs no QP).
-        for _ in range(0 if self._ik_converged else self.ik_iterations):
-            before = self.ik.q
-            moved = self.ik.step(self._targets) - before
-            if float(moved @ moved) < self.ik.settings.converged_step_rad ** 2:
-                self._ik_converged = True
-                break
-        q_des[self._leg_idx] = self.ik.q
+        if not self._ik_converged:
+            for _ in range(self.ik_iterations):
+                before = ik.q
+                moved = ik.step(self._targets) - before
+                if float(moved @ moved) < ik.settings.converged_step_rad ** 2:
+                    self._ik_converged = True
+                    break
+            used = self._target_axles
+            if max(float(np.abs(ik.axles[side] - used[side]).max()) for side in used) > 1e-6:
+                self._refresh_targets = True
+        q_des[self._leg_idx] = ik.q
         tau, _ = self.feedforward.torques(q_meas, ep, checked=True)  # gravity at the measured pose
         # Wheel torques: M_right − M_left = u_yaw, M_right + M_left = u_fwd.
         left, right = robot.legs["left"], robot.legs["right"]

@@ -125,7 +125,7 @@ class StateEstimator:
         model, data = robot.model, robot.data
         r_imu = quat_wxyz_to_matrix(quat)
         if self._imu_aligned:
-            r_base, omega = r_imu, gyro
+            r_base, omega = r_imu, gyro.copy()  # the state must not alias the caller's buffer
         else:
             r_base, omega = r_imu @ self._base_r_imu.T, self._base_r_imu @ gyro
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r_base.tolist()

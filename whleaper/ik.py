@@ -138,6 +138,8 @@ class LegIK:
         self.qp.init(np.eye(self.n), np.zeros(self.n), None, None, None, None, None, self.lower, self.upper)
         self.solves = 0
         self.failures = 0  # QP steps that did not reach the solver's tolerance
+        #: each wheel's axle (base frame) at the last linearisation with an angle target
+        self.axles: dict[str, np.ndarray] = {side: ax for side, (_, ax) in self.forward(self.q).items()}
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         return np.minimum(np.maximum(q, self.lower), self.upper)
@@ -177,7 +179,9 @@ class LegIK:
             if t.heading_rad is None and t.camber_rad is None:
                 tm[3:, 3:] = 0.0
             else:
-                ax, ay, az = self.robot.axle(data, leg.side).tolist()
+                axle = self.robot.axle(data, leg.side)
+                self.axles[leg.side] = axle
+                ax, ay, az = axle.tolist()
                 if t.heading_rad is None:
                     tm[3, 3:] = 0.0
                 else:
@@ -239,11 +243,29 @@ class LegIK:
             if moved < s.converged_step_rad:
                 break
         out = {}
+        self.q = q
         for i, (side, (eh, ec)) in enumerate(zip(self.sides, self._linearize(q, t))):
             ep, eh, ec = float(np.linalg.norm(self._e[5 * i:5 * i + 3])), abs(eh), abs(ec)
             ok = ep <= s.position_tolerance_m and eh <= s.angle_tolerance_rad and ec <= s.angle_tolerance_rad
             out[side] = LegIkResult(q[self.slices[side]].copy(), ok, ep, eh, ec, it)
         return out
+
+    def solve_pose(self, command: "PoseCommand", q0=None) -> dict[str, LegIkResult]:
+        """Joint angles realising a :class:`PoseCommand` with the wheels' contact points where the
+        command puts them (camber included); see :func:`leg_targets_for_pose`."""
+        return _solve_pose(self, command, q0)
+
+
+def _solve_pose(ik: "LegIK", command: "PoseCommand", q0=None, rounds: int = 10) -> dict[str, "LegIkResult"]:
+    """Targets from the wheels' current axles, solve, repeat until the axles agree (camber moves
+    the contact point, the contact point moves the target)."""
+    result = ik.solve(leg_targets_for_pose(ik.robot, command), q0=q0)
+    for _ in range(rounds):
+        used = {side: a.copy() for side, a in ik.axles.items()}
+        result = ik.solve(leg_targets_for_pose(ik.robot, command, used))
+        if max(float(np.abs(ik.axles[s] - used[s]).max()) for s in used) < 1e-9:
+            break
+    return result
 
 
 @dataclass(frozen=True)
@@ -281,14 +303,19 @@ def hip_centers(robot: RobotModel) -> dict[str, np.ndarray]:
             for side, leg in robot.legs.items()}
 
 
-def leg_targets_for_pose(robot: RobotModel, command: PoseCommand) -> dict[str, LegTargets]:
+def leg_targets_for_pose(robot: RobotModel, command: PoseCommand,
+                         axles: dict[str, np.ndarray] | None = None) -> dict[str, LegTargets]:
     """Per-leg targets that realise a :class:`PoseCommand` with both wheels on the ground.
 
-    In the ground frame (origin on the ground under the base origin, z up, x along the wheels) the
-    wheel centres sit at ``(wheel_forward, ±(track/2), R)``; the base is at height ``h`` with attitude
-    ``Rz(twist) Rx(roll)``. Each target is that centre seen from the base. The wheel camber is left
-    free; the centre height assumes an upright wheel (at 20 deg of camber the centre is really
-    ``R (1 − cos 20°)`` = 5 mm lower for Whleaper's wheels).
+    Ground frame: origin on the ground under the base origin, z up, x along the wheels. The wheels
+    touch the ground at ``(wheel_forward, ±(track/2), 0)``, with ``track`` the hip spacing plus the
+    leg split; the base is at height ``h`` with attitude ``Rz(twist) Rx(roll)``. A wheel whose axle is
+    ``a`` has its centre ``R`` from the contact along ``unit(z − (z·a) a)``: straight above it for an
+    upright wheel, ``R sin c`` inward and ``R cos c`` high for a camber ``c``. ``axles`` are the
+    wheels' current axles in the base frame (``LegIK.axles``); without them the wheels are taken as
+    upright (at 20° of camber the centre is then 5 mm low and 31 mm to the side for Whleaper's
+    wheels), and :meth:`LegIK.solve_pose` iterates the two to agreement. Each target is the
+    centre seen from the base; the camber itself is left free.
     """
     cmd = command.checked()
     hips = robot.__dict__.get("_hip_centers") or robot.__dict__.setdefault("_hip_centers", hip_centers(robot))
@@ -303,10 +330,17 @@ def leg_targets_for_pose(robot: RobotModel, command: PoseCommand) -> dict[str, L
     gx, gy = -math.sin(cmd.wheel_heading_rad), math.cos(cmd.wheel_heading_rad)
     ax, ay = r00 * gx + r10 * gy, r01 * gx + r11 * gy
     heading_base = math.atan2(-ax, ay)
-    dz = robot.wheel_radius_m - cmd.base_height_m
+    radius = robot.wheel_radius_m
     out = {}
     for side, sign in zip(SIDES, (1.0, -1.0)):
-        dx, dy = cmd.wheel_forward_m, sign * half_track
+        ox, oy, oz = 0.0, 0.0, radius  # contact -> centre, ground frame
+        if axles is not None:
+            bx, by, bz = check_vector(f"axles[{side}]", axles[side], 3).tolist()
+            a0, a1, a2 = r00 * bx + r01 * by + r02 * bz, r10 * bx + r11 * by + r12 * bz, r20 * bx + r21 * by + r22 * bz
+            ux, uy, uz = -a2 * a0, -a2 * a1, 1.0 - a2 * a2
+            k = radius / math.sqrt(ux * ux + uy * uy + uz * uz)
+            ox, oy, oz = k * ux, k * uy, k * uz
+        dx, dy, dz = cmd.wheel_forward_m + ox, sign * half_track + oy, oz - cmd.base_height_m
         centre = np.array((r00 * dx + r10 * dy + r20 * dz, r01 * dx + r11 * dy + r21 * dz,
                            r02 * dx + r12 * dy + r22 * dz))
         out[side] = LegTargets(centre, heading_base, None)

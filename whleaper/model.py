@@ -347,11 +347,13 @@ class RobotModel:
 
         Read from the wheel's parent joint, which every kinematics routine updates when it updates
         the wheel centre (a frame Jacobian of the centre does not always place the wheel joint).
+        Always a new array: Pinocchio's ``.rotation`` is a view into ``data``, which the next
+        kinematics call overwrites.
         """
         leg = self.legs[side]
         if leg.axle_column is not None:  # axle along a parent axis: read one column (cheaper)
             column = data.oMi[leg.wheel_parent_joint_id].rotation[:, leg.axle_column]
-            return column if leg.axle_column_sign > 0.0 else -column
+            return column.copy() if leg.axle_column_sign > 0.0 else -column
         return data.oMi[leg.wheel_parent_joint_id].rotation @ leg.axle_in_parent
 
     def imu_placement(self) -> pin.SE3:

@@ -182,7 +182,7 @@ def _pendulum_and_floats(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, gr
         wheel_radius=radius,
         wheel_track=(p_l[0] - p_r[0]) * y[0] + (p_l[1] - p_r[1]) * y[1] + (p_l[2] - p_r[2]) * y[2],
         yaw_inertia=_axis_inertia(pi_tot.tolist(), z, mid),
-        wheel_centers=(c_l, c_r),
+        wheel_centers=(np.array(cl), np.array(cr)),  # copies: c_l, c_r are views into robot.data
         wheel_axles=(np.array(a_l), np.array(a_r)),
         contact_points=(np.array(p_l), np.array(p_r)),
     )
