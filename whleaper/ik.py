@@ -9,9 +9,10 @@ angles ``q`` (4 leg joints: hip roll, hip yaw, hip pitch, knee) and solves
 
 where ``e_t`` are task errors (position [m], heading and camber [rad]), ``λ`` a Levenberg-Marquardt
 damping that grows with the squared error (short steps far from the target) and vanishes at the
-solution, ``q_post`` the posture the leg returns to when a task leaves
-it free, and the box the joint ranges (Table I) as hard bounds. One ProxSuite dense QP per leg is
-created once and warm-started from its previous solution. A target outside the workspace ends at the
+solution, ``q_post`` the posture the leg returns to when a task leaves it free, and the box the
+joint ranges (Table I) as hard bounds. The legs are independent, so the legs asked for (both, by
+default) share one block-diagonal ProxSuite dense QP, created once and warm-started from its
+previous solution. A target outside the workspace ends at the
 closest feasible pose (the weighted least-squares optimum inside the bounds) with
 ``reachable = False``; a joint limit is never exceeded.
 
