@@ -28,8 +28,6 @@ import pinocchio as pin
 from .errors import InvalidInputError
 from .model import RobotModel, check_vector
 
-_UP = np.array([0.0, 0.0, 1.0])
-
 
 @dataclass(slots=True)  # not frozen: a frozen dataclass's __init__ costs microseconds at 1 kHz
 class EquivalentPendulum:
