@@ -29,7 +29,7 @@ import pinocchio as pin
 
 from .errors import InvalidInputError
 from .model import RobotModel, check_scalar, check_vector
-from .pendulum import EquivalentPendulum, _pendulum_and_floats
+from .pendulum import EquivalentPendulum, _dot, _pendulum_and_floats
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -68,10 +68,6 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
         (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
         (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
     ))
-
-
-def _dot(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def _skew_mul(a, b) -> tuple[float, float, float]:

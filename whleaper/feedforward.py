@@ -23,13 +23,9 @@ import numpy as np
 import pinocchio as pin
 
 from .model import RobotModel
-from .pendulum import EquivalentPendulum, _contact, equivalent_pendulum
+from .pendulum import EquivalentPendulum, _contact, _dot, equivalent_pendulum
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-
-
-def _dot(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def balanced_attitude(ep: EquivalentPendulum) -> np.ndarray:
@@ -43,23 +39,6 @@ def balanced_attitude(ep: EquivalentPendulum) -> np.ndarray:
         y,
         (s * x[0] + c * z[0], s * x[1] + c * z[1], s * x[2] + c * z[2]),
     ))
-
-
-def quaternion_xyzw(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = rot.tolist()
-    trace = m00 + m11 + m22
-    if trace > 0.0:
-        k = 0.5 / math.sqrt(trace + 1.0)
-        return np.array(((m21 - m12) * k, (m02 - m20) * k, (m10 - m01) * k, 0.25 / k))
-    if m00 > m11 and m00 > m22:
-        k = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
-        return np.array((0.25 * k, (m01 + m10) / k, (m02 + m20) / k, (m21 - m12) / k))
-    if m11 > m22:
-        k = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
-        return np.array(((m01 + m10) / k, 0.25 * k, (m12 + m21) / k, (m02 - m20) / k))
-    k = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
-    return np.array(((m02 + m20) / k, (m12 + m21) / k, 0.25 * k, (m10 - m01) / k))
 
 
 class GravityFeedforward:

@@ -298,12 +298,6 @@ class PoseCommand:
         return PoseCommand(*(check_scalar(k, getattr(self, k)) for k in self.__dataclass_fields__))
 
 
-def hip_centers(robot: RobotModel) -> dict[str, np.ndarray]:
-    """Position of each leg's first joint in the base frame (constant)."""
-    return {side: robot.model.jointPlacements[robot.model.getJointId(leg.pose_joints[0])].translation.copy()
-            for side, leg in robot.legs.items()}
-
-
 def leg_targets_for_pose(robot: RobotModel, command: PoseCommand,
                          axles: dict[str, np.ndarray] | None = None) -> dict[str, LegTargets]:
     """Per-leg targets that realise a :class:`PoseCommand` with both wheels on the ground.
@@ -319,7 +313,7 @@ def leg_targets_for_pose(robot: RobotModel, command: PoseCommand,
     centre seen from the base; the camber itself is left free.
     """
     cmd = command.checked()
-    hips = robot.__dict__.get("_hip_centers") or robot.__dict__.setdefault("_hip_centers", hip_centers(robot))
+    hips = robot.hip_centers
     half_track = 0.5 * abs(float(hips["left"][1] - hips["right"][1])) + 0.5 * cmd.leg_split_m
     # rot = Rz(twist) Rx(roll); targets are rotᵀ (centre − base), written out on floats.
     cz, sz = math.cos(cmd.base_twist_rad), math.sin(cmd.base_twist_rad)
@@ -349,4 +343,4 @@ def leg_targets_for_pose(robot: RobotModel, command: PoseCommand,
 
 
 __all__ = ["LegTargets", "LegIkResult", "IkSettings", "LegIK", "PoseCommand", "leg_targets_for_pose",
-           "wheel_angles", "hip_centers"]
+           "wheel_angles"]

@@ -70,17 +70,16 @@ class GainSchedule:
         self.l_grid = np.linspace(*l_range, n_l)
         self.i_grid = np.linspace(*i_range, n_i)
         self.b_grid = np.linspace(*b_range, n_b)
-        self.k_forward = np.zeros((n_l, n_i, 4))
-        self.theta_eq = np.zeros((n_l, n_i))
-        self.torque_eq = np.zeros((n_l, n_i))
+        # Per grid point: K (4 entries), θ_eq, M_eq, so one product interpolates all six.
+        self._table = np.zeros((n_l, n_i, 6))
         for a, l_p in enumerate(self.l_grid):
             for c, i_p in enumerate(self.i_grid):
                 p = replace(base, l_p=float(l_p), I_p=float(i_p))
-                self.k_forward[a, c] = forward_gain(p, weights, dt, slope_rad)
                 x_eq, u_eq = wip.equilibrium(p, slope_rad)
-                self.theta_eq[a, c], self.torque_eq[a, c] = x_eq[2], u_eq
+                self._table[a, c, :4] = forward_gain(p, weights, dt, slope_rad)
+                self._table[a, c, 4:] = x_eq[2], u_eq
+        self.k_forward = self._table[..., :4]  # (n_l, n_i, 4) view of the tabulated gains
         self.k_yaw = np.array([yaw_gain(float(b), weights, dt) for b in self.b_grid])
-        self._table = np.concatenate([self.k_forward, self.theta_eq[..., None], self.torque_eq[..., None]], axis=2)
         self._l0, self._dl, self._nl = float(self.l_grid[0]), float(self.l_grid[1] - self.l_grid[0]), n_l
         self._i0, self._di, self._ni = float(self.i_grid[0]), float(self.i_grid[1] - self.i_grid[0]), n_i
         self._b0, self._db, self._nb = float(self.b_grid[0]), float(self.b_grid[1] - self.b_grid[0]), n_b

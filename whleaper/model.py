@@ -247,6 +247,9 @@ class RobotModel:
                                   np.array([self._index[n] for n in chain], int),
                                   np.array([model.joints[model.getJointId(n)].idx_v for n in chain], int),
                                   self._index[wheel], model.joints[jid].idx_v)
+        #: position of each leg's first joint (the wheel's, for a robot without legs) in the base frame
+        self.hip_centers = {side: model.jointPlacements[model.getJointId((*leg.pose_joints, leg.wheel_joint)[0])].translation.copy()
+                            for side, leg in self.legs.items()}
         # Orient each wheel axis to point left (from the right wheel centre to the left one).
         left_c = data.oMf[self.legs["left"].wheel_center_frame_id].translation
         right_c = data.oMf[self.legs["right"].wheel_center_frame_id].translation

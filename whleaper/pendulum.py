@@ -80,7 +80,7 @@ def equivalent_pendulum(robot: RobotModel, joint_positions, ground_normal=None, 
     left, right = robot.legs["left"], robot.legs["right"]
     c_l = pin.updateFramePlacement(model, data, left.wheel_center_frame_id).translation
     c_r = pin.updateFramePlacement(model, data, right.wheel_center_frame_id).translation
-    return _pendulum_from_data(robot, c_l, c_r, ground_normal)
+    return _pendulum_and_floats(robot, c_l, c_r, ground_normal)[0]
 
 
 def _axis_inertia(p: list[float], u: tuple[float, float, float], point: tuple[float, float, float] | None = None) -> float:
@@ -104,6 +104,11 @@ def _axis_inertia(p: list[float], u: tuple[float, float, float], point: tuple[fl
     return i_c + m * (dx * dx + dy * dy + dz * dz - du * du)
 
 
+def _dot(a, b) -> float:
+    """Dot product of two 3-sequences of floats."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _unit(x: float, y: float, z: float) -> tuple[float, float, float]:
     s = 1.0 / math.sqrt(x * x + y * y + z * z)
     return x * s, y * s, z * s
@@ -118,10 +123,6 @@ def _contact(c, a, n, radius: float) -> tuple[float, float, float]:
         return c[0] - radius * n[0], c[1] - radius * n[1], c[2] - radius * n[2]
     s = radius / length
     return c[0] + s * dx, c[1] + s * dy, c[2] + s * dz
-
-
-def _pendulum_from_data(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, ground_normal) -> EquivalentPendulum:
-    return _pendulum_and_floats(robot, c_l, c_r, ground_normal)[0]
 
 
 def _pendulum_and_floats(robot: RobotModel, c_l: np.ndarray, c_r: np.ndarray, ground_normal):
