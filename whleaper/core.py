@@ -62,7 +62,9 @@ class BalanceCore:
         self._targets: dict[str, LegTargets] = {}
         self.reset()
 
-    def reset(self, x_m: float = 0.0, psi_rad: float = 0.0) -> None:
+    def reset(self, x_m: float = 0.0, psi_rad: float | None = 0.0) -> None:
+        """Restarts the estimate and the references at ``x_m`` and heading ``psi_rad``; with
+        ``psi_rad`` None both take the heading of the first estimate (the robot keeps its heading)."""
         self.estimator.reset(x_m, psi_rad)
         self.x_ref, self.psi_ref = x_m, psi_rad
 
@@ -79,6 +81,8 @@ class BalanceCore:
         ep = est.pendulum
         gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
         self.x_ref += speed * self.dt
+        if self.psi_ref is None:
+            self.psi_ref = est.psi_rad
         self.psi_ref += yaw_rate * self.dt
         k0, k1, k2, k3 = gain.k_forward.tolist()
         u_fwd = gain.torque_eq_nm - (k0 * (est.x_m - self.x_ref) + k1 * (est.x_dot_m_s - speed)

@@ -1,0 +1,127 @@
+"""A small client of the stack over zenoh: RPC calls, teleop, telemetry and events.
+
+Used by the teleop client, the kinematics query tool, the launcher, the benchmarks and the tests::
+
+    with StackClient("whleaper") as client:
+        client.mode("stand")
+        client.sim("release")
+        print(client.kinematics("pendulum", q=[...]))
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import deque
+
+from whleaper.keys import Keys
+from whleaper.messages import Teleop, decode_json, decode_telemetry, encode_json, encode_teleop
+
+from services.transport import DEFAULT_CONFIG, make_config
+
+import zenoh
+
+
+class RpcError(RuntimeError):
+    """An RPC answered with an error reply (``type`` is the service's error class)."""
+
+    def __init__(self, type_: str, message: str):
+        super().__init__(f"{type_}: {message}")
+        self.type, self.message = type_, message
+
+
+class StackClient:
+    def __init__(self, robot_id: str = "whleaper", connect: list[str] | None = None, config=DEFAULT_CONFIG,
+                 listen: list[str] | None = None, telemetry: bool = False, events: bool = False):
+        self.keys = Keys(robot_id)
+        self.session = zenoh.open(make_config(config, connect, listen))
+        self._teleop_pub = None
+        self.telemetry: deque = deque(maxlen=2000)  # decoded telemetry, newest last
+        self.events: deque = deque(maxlen=2000)
+        self._subs = []
+        self._queriers: dict[str, zenoh.Querier] = {}
+        if telemetry:
+            self._subs.append(self.session.declare_subscriber(self.keys.telemetry, self._on_telemetry))
+        if events:
+            self._subs.append(self.session.declare_subscriber(
+                self.keys.events, lambda s: self.events.append(decode_json(s.payload.to_bytes(), "event"))))
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, **kwargs) -> "StackClient":
+        return cls(args.robot_id, args.connect, args.config, args.listen, **kwargs)
+
+    def _on_telemetry(self, sample) -> None:
+        try:
+            self.telemetry.append(decode_telemetry(sample.payload.to_bytes()))
+        except ValueError:
+            pass
+
+    def querier(self, key: str, timeout_s: float = 5.0) -> zenoh.Querier:
+        q = self._queriers.get(key)
+        if q is None:
+            # No consolidation: a reply is handed over as it arrives (zenoh's default holds
+            # replies until the query is complete, which with several routes can be the timeout).
+            q = self._queriers[key] = self.session.declare_querier(
+                key, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+        return q
+
+    def call(self, key: str, body: dict | None = None, timeout_s: float = 5.0) -> dict:
+        """One JSON query; returns the reply's body, raises :class:`RpcError` on an error reply and
+        TimeoutError when nobody answers. Waits (within the timeout) until a service serving
+        ``key`` is known: a query sent before the routes are known would go nowhere."""
+        deadline = time.monotonic() + timeout_s
+        querier = self.querier(key, timeout_s)
+        while not querier.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no service serves {key} (waited {timeout_s} s)")
+            time.sleep(0.002)
+        replies = querier.get(payload=encode_json(body or {}))
+        for reply in replies:
+            if reply.ok is not None:
+                return decode_json(reply.ok.payload.to_bytes(), "reply")
+            err = decode_json(reply.err.payload.to_bytes(), "error reply").get("error", {})
+            raise RpcError(err.get("type", "Error"), err.get("message", ""))
+        raise TimeoutError(f"no reply from {key} within {timeout_s} s")
+
+    def sim(self, op: str, **fields) -> dict:
+        return self.call(self.keys.sim, {"op": op, **fields})
+
+    def mode(self, mode: str | None = None, **fields) -> dict:
+        body = dict(fields)
+        if mode is not None:
+            body["mode"] = mode
+        return self.call(self.keys.mode, body)
+
+    def kinematics(self, query: str, **fields) -> dict:
+        return self.call(self.keys.kinematics(query), fields)
+
+    def send_teleop(self, msg: Teleop) -> None:
+        if self._teleop_pub is None:
+            self._teleop_pub = self.session.declare_publisher(self.keys.teleop)
+        self._teleop_pub.put(encode_teleop(msg))
+
+    def wait_telemetry(self, predicate, timeout_s: float) -> dict | None:
+        """The first telemetry (newest first) satisfying ``predicate``, waiting up to ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.telemetry and predicate(self.telemetry[-1]):
+                return self.telemetry[-1]
+            time.sleep(0.005)
+        return None
+
+    def alive(self) -> set[str]:
+        """Names of the services whose liveliness tokens are present."""
+        names = set()
+        for reply in self.session.liveliness().get(f"{self.keys.prefix}/alive/*", timeout=1.0):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return names
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> "StackClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

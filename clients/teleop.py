@@ -1,0 +1,178 @@
+"""The teleop client: a gamepad (pygame), the keyboard of a terminal, or a scripted timeline.
+
+    python -m clients.teleop --script scenarios/course.toml   # what tests and demos use
+    python -m clients.teleop --gamepad [--mapping clients/gamepad.toml]
+    python -m clients.teleop --keyboard
+
+Every mode sends teleop messages (DESIGN §2) at about 50 Hz with this client's id. It asks for
+control (``take_control``) when it starts and whenever the user presses the take-over button; the
+controller follows only the client holding control, except for the emergency stop, which counts
+from any client.
+
+The scripted mode runs on robot time: it reads the controller's telemetry clock, so a timeline
+plays the same in real time and in lockstep simulation. It exits 0 when the timeline ends, 1 if
+the controller never answered or reported a fall, 2 on a bad timeline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from whleaper.errors import InvalidInputError
+from whleaper.messages import TELEMETRY_FALLEN, TELEOP_VALUES, Mode, Teleop
+from whleaper.timeline import Entry, Timeline, load_timeline
+
+from services.transport import add_common_arguments, log
+
+from .api import RpcError, StackClient
+
+NAME = "teleop"
+
+
+class TeleopSender:
+    """The message this client sends, updated by an input source, sent with a fresh seq."""
+
+    def __init__(self, client: StackClient, client_id: int):
+        self.client = client
+        self.msg = Teleop(client_id=client_id, take_control=True)
+        self._take_control_left = 10  # repeat the take-over in the first messages (the first may be lost)
+
+    def update(self, **fields) -> None:
+        """Sets teleop values, ``mode_request`` (a :class:`Mode`), ``estop``, ``clear_estop`` or
+        ``take_control`` for the next message."""
+        if fields.get("take_control"):
+            self._take_control_left = 10
+        self.msg = replace(self.msg, **{k: v for k, v in fields.items() if k != "take_control"})
+
+    def send(self, t_s: float) -> None:
+        take = self._take_control_left > 0
+        self._take_control_left -= take
+        msg = replace(self.msg, seq=self.msg.seq + 1, t_s=t_s, take_control=take)
+        self.client.send_teleop(msg)
+        # A mode request is an edge: ask once, then send "no request" so the same mode can be asked again.
+        self.msg = replace(msg, mode_request=Mode.NONE, clear_estop=False)
+
+
+def _describe(entry: Entry) -> str:
+    parts = [entry.say] if entry.say else []
+    if entry.mode != Mode.NONE:
+        parts.append(f"mode {entry.mode.name}")
+    parts += [f"{k} {v:g}" for k, v in entry.values.items()]
+    parts += [f"sim {s['op']}" for s in entry.sim]
+    if entry.estop is not None:
+        parts.append("EMERGENCY STOP" if entry.estop else "estop released")
+    return ", ".join(parts)
+
+
+def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float = 60.0, quiet: bool = False) -> int:
+    """Plays ``timeline`` against the running stack; returns the exit code."""
+    sender = TeleopSender(client, client_id)
+    first = client.wait_telemetry(lambda tel: True, wait_s)
+    if first is None:
+        log(NAME, f"no telemetry from the controller within {wait_s:.0f} s")
+        return 1
+    t0, done, last_seq, sent = first["t_s"], 0, -1, 0
+    log(NAME, f"playing '{timeline.name}' ({timeline.duration_s:.1f} s of robot time), client id {client_id}")
+    while True:
+        tel = client.telemetry[-1] if client.telemetry else None
+        if tel is None or tel["seq"] == last_seq:
+            time.sleep(0.002)
+            continue
+        last_seq = tel["seq"]
+        t = tel["t_s"] - t0
+        for entry in timeline.due(t, done):
+            done += 1
+            if not quiet:
+                log(NAME, f"t={entry.t:6.2f} s  {_describe(entry)}")
+            fields = dict(entry.values)
+            if entry.mode != Mode.NONE:
+                fields["mode_request"] = entry.mode
+            if entry.estop is not None:
+                fields["estop"] = entry.estop
+            if entry.clear_estop:
+                fields["clear_estop"] = True
+            sender.update(**fields)
+            for request in entry.sim:
+                try:
+                    client.sim(**request)
+                except (RpcError, TimeoutError) as exc:
+                    log(NAME, f"sim {request.get('op')}: {exc}")
+        sent += 1
+        if sent % 2 == 1:  # telemetry is 100 Hz of robot time: teleop at 50 Hz
+            sender.send(tel["t_s"])
+        if t >= timeline.duration_s:
+            sender.send(tel["t_s"])
+            break
+    final = client.telemetry[-1]
+    log(NAME, f"'{timeline.name}' done at t={final['t_s'] - t0:.2f} s, mode {Mode(final['mode']).name}")
+    return 1 if final["flags"] & TELEMETRY_FALLEN else 0
+
+
+def run_interactive(client: StackClient, source, client_id: int, rate_hz: float = 50.0) -> int:
+    """Sends what ``source`` (gamepad or keyboard) reads, ``rate_hz`` times a second, until it
+    asks to quit (``poll`` returns None)."""
+    sender = TeleopSender(client, client_id)
+    period = 1.0 / rate_hz
+    next_t = time.monotonic()
+    while True:
+        fields = source.poll()
+        if fields is None:
+            break
+        if fields:
+            sender.update(**fields)
+        tel = client.telemetry[-1] if client.telemetry else None
+        sender.send(tel["t_s"] if tel else 0.0)
+        if hasattr(source, "show") and tel is not None:
+            source.show(tel)
+        next_t += period
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Whleaper teleop client")
+    add_common_arguments(parser)
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--script", type=Path, help="play a timeline file (TOML)")
+    mode.add_argument("--gamepad", action="store_true", help="Xbox-style gamepad through pygame")
+    mode.add_argument("--keyboard", action="store_true", help="keys of this terminal")
+    parser.add_argument("--mapping", type=Path, help="gamepad axis/button mapping (TOML)")
+    parser.add_argument("--client-id", type=int, default=0, help="non-zero id (default: random)")
+    parser.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the controller")
+    args = parser.parse_args(argv)
+    client_id = args.client_id or random.Random(os.getpid() ^ time.time_ns()).randrange(1, 2 ** 31)
+    if args.script is not None:
+        try:
+            timeline = load_timeline(args.script)
+        except InvalidInputError as exc:
+            log(NAME, str(exc))
+            return 2
+    client = StackClient.from_args(args, telemetry=True)
+    try:
+        print(f"READY {NAME}", flush=True)
+        if args.script is not None:
+            return play(client, timeline, client_id, args.wait)
+        if args.gamepad:
+            from .gamepad import GamepadSource
+            source = GamepadSource(args.mapping)
+        else:
+            from .keyboard import KeyboardSource
+            source = KeyboardSource()
+        try:
+            return run_interactive(client, source, client_id)
+        finally:
+            source.close()
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        client.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""The controller process: answers every state with a command, at the robot side's pace.
+
+It subscribes ``state`` and ``teleop``, publishes ``command`` (one per state), ``telemetry``
+(100 Hz) and ``events``, and serves ``rpc/mode`` and the kinematics RPC ``rpc/kinematics/<query>``.
+The logic is :class:`whleaper.controller.Controller`; this file only moves bytes:
+
+- zenoh callbacks only hand payloads over (a slot for the latest state, queues for the rest);
+- the main thread decodes, runs the tick, publishes the command, then telemetry and events, then
+  serves mode requests (they change the controller, so they run between ticks);
+- kinematics queries run in a worker thread with their own model data, beside the loop.
+
+Every payload that fails to decode is counted (telemetry ``decode_errors``, ``rpc/mode`` status)
+and dropped; the service keeps running. It starts in DAMP, whatever it was doing before a restart.
+
+    python -m services.controller [--robot-id ID] [--connect …]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from whleaper.controller import Controller
+from whleaper.errors import WhleaperError
+from whleaper.keys import KINEMATICS_QUERIES
+from whleaper.lqr import GainSchedule
+from whleaper.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
+from whleaper.model import load_whleaper
+from whleaper.rpc import KinematicsService
+from whleaper.teleop import parse_mode
+
+from .transport import Service, add_common_arguments, log, reply_error, reply_json
+
+
+class ControllerService(Service):
+    def __init__(self, args: argparse.Namespace):
+        super().__init__("controller", args)
+        # A thread that wants the GIL waits at most this long: keeps the RPC worker from delaying
+        # the 1 kHz loop by the default 5 ms.
+        sys.setswitchinterval(2e-4)
+        t0 = time.perf_counter()
+        robot = load_whleaper()
+        schedule = GainSchedule.for_robot(robot)
+        self.ctl = Controller(robot, schedule=schedule)
+        # The RPC has its own model (and data): it runs beside the loop.
+        self.kinematics = KinematicsService(load_whleaper(), schedule, self._current_gain)
+        log(self.name, f"model and gain schedule ready in {time.perf_counter() - t0:.1f} s")
+        self.dropped_states = 0  # states superseded before the loop took them
+        self.compute_us: list[float] = []
+        self.command_seq = 0
+        self.rpc_served = 0
+        k = self.keys
+        self.cmd_pub = self.session.declare_publisher(k.command, express=True)
+        self.telemetry_pub = self.session.declare_publisher(k.telemetry)
+        # Channels, not callbacks: zenoh's threads fill them without the GIL; the loop polls them.
+        self.state_sub = self.session.declare_subscriber(k.state, zenoh.handlers.RingChannel(8))
+        self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(256))
+        self.mode_rpc = self.session.declare_queryable(k.mode, zenoh.handlers.FifoChannel(64))
+        self.kinematics_rpc = self.session.declare_queryable(k.kinematics("*"), zenoh.handlers.FifoChannel(256))
+        self.worker = threading.Thread(target=self._serve_kinematics, name="kinematics-rpc", daemon=True)
+
+    def _current_gain(self):
+        last = self.ctl.last
+        return last.gain if last is not None else None
+
+    def _count(self, exc: BaseException) -> None:
+        self.count_error(exc)
+        if isinstance(exc, DecodeError):
+            self.ctl.counters["decode_errors"] += 1
+
+    # --- main loop ----------------------------------------------------------------------------
+
+    def _next_state(self):
+        """The newest state that has arrived (older ones are counted as dropped), or None."""
+        sample = self.state_sub.try_recv()
+        if sample is None:
+            return None
+        while True:
+            newer = self.state_sub.try_recv()
+            if newer is None:
+                return sample
+            self.dropped_states += 1
+            sample = newer
+
+    def run(self) -> None:
+        ctl = self.ctl
+        self.worker.start()
+        self.ready()
+        last_state = time.monotonic()
+        while not self.stop.is_set():
+            sample = self._next_state()
+            if sample is None:
+                self._drain_teleop()  # with no state coming, teleop (an emergency stop) still counts
+                self._after_tick()
+                idle = time.monotonic() - last_state
+                if idle > 0.5 and ctl.mode != Mode.DAMP:
+                    ctl.damp("no state for 0.5 s: robot side lost")
+                if idle > 0.02:
+                    time.sleep(0.001)  # nobody is sending states: do not spin
+                else:
+                    os.sched_yield()  # a state is due: a yielding spin answers ~3x sooner than a wake-up
+                continue
+            t0 = time.perf_counter()
+            last_state = time.monotonic()
+            try:
+                state = decode_state(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self._count(exc)
+                continue
+            self._drain_teleop()
+            if not ctl.accept(state):
+                continue
+            cmd = ctl.step(state)
+            self.command_seq += 1
+            self.cmd_pub.put(encode_command(self.command_seq, state.seq, state.t_s, cmd.q_des, cmd.dq_des, cmd.kp,
+                                            cmd.kd, cmd.tau_ff, cmd.enable))
+            compute = 1e6 * (time.perf_counter() - t0)
+            self.compute_us.append(compute)
+            telemetry = ctl.record_compute(compute)
+            if telemetry is not None:
+                self.telemetry_pub.put(telemetry)
+            self._after_tick()
+
+    def _drain_teleop(self) -> None:
+        while True:
+            sample = self.teleop_sub.try_recv()
+            if sample is None:
+                return
+            try:
+                self.ctl.on_teleop(decode_teleop(sample.payload.to_bytes()))
+            except DecodeError as exc:
+                self._count(exc)
+
+    def _after_tick(self) -> None:
+        ctl = self.ctl
+        while ctl.events:
+            ev = ctl.events.pop(0)
+            log(self.name, ev["message"])
+            self.event(ev.pop("kind"), ev.pop("message"), **ev)
+        while True:
+            query = self.mode_rpc.try_recv()
+            if query is None:
+                break
+            try:
+                payload = query.payload
+                reply_json(query, self.handle_mode(decode_json(payload.to_bytes() if payload is not None else b"{}",
+                                                               "mode request")))
+            except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, the loop goes on
+                self._count(exc)
+                reply_error(query, exc)
+
+    # --- RPC ----------------------------------------------------------------------------------
+
+    def handle_mode(self, request: dict) -> dict:
+        ctl = self.ctl
+        unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear"}
+        if unknown:
+            raise _bad(f"mode request: unknown field(s) {sorted(unknown)}")
+        out = {"ok": True}
+        if request.get("estop"):
+            ctl.emergency_stop("mode RPC")
+        if request.get("clear_estop"):
+            ctl.clear_emergency_stop("mode RPC")
+        if "mode" in request:
+            ok, reason = ctl.request_mode(parse_mode(request["mode"]), "mode RPC")
+            out.update(ok=ok, reason=reason)
+        out.update(mode=ctl.mode.name, estop=ctl.estop, fallen=ctl.fallen, counters=dict(ctl.counters),
+                   errors=dict(self.errors), dropped_states=self.dropped_states, teleop_holder=ctl.teleop.holder,
+                   teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served)
+        if request.get("stats"):
+            lat = np.array(self.compute_us) if self.compute_us else np.zeros(1)
+            out["compute_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                 "max": float(lat.max()), "ticks": len(self.compute_us)}
+            if request.get("clear"):
+                self.compute_us = []
+        return out
+
+    def _serve_kinematics(self) -> None:
+        while not self.stop.is_set():
+            try:
+                query = self.kinematics_rpc.recv()  # blocks without the GIL
+            except Exception:  # noqa: BLE001 - the channel closes with the session
+                return
+            name = str(query.key_expr).rsplit("/", 1)[-1]
+            try:
+                payload = query.payload
+                request = decode_json(payload.to_bytes() if payload is not None else b"{}", name)
+                reply_json(query, self.kinematics.handle(name, request))
+            except WhleaperError as exc:
+                self.count_error(exc)
+                reply_error(query, exc)
+            except Exception as exc:  # noqa: BLE001 - never stop serving
+                self.count_error(exc)
+                reply_error(query, exc)
+            self.rpc_served += 1
+
+
+def _bad(message: str):
+    from whleaper.errors import InvalidInputError
+    return InvalidInputError(message)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Whleaper controller service")
+    add_common_arguments(parser)
+    args = parser.parse_args(argv)
+    service = ControllerService(args)
+    try:
+        service.run()
+    finally:
+        log("controller", f"stopping; {service.ctl.counters['states']} states handled")
+        service.stop.set()
+        service.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""``whleaper up``: starts the stack as separate processes and runs it.
+
+    whleaper up                                  # simulator + controller + the scripted demo course
+    whleaper up --script scenarios/squat.toml    # another timeline
+    whleaper up --gamepad | --keyboard           # drive it yourself
+    whleaper up --no-teleop --keep               # just the stack; clients connect to tcp/127.0.0.1:7447
+
+It starts a zenoh router, the simulator and the controller (and the teleop client), waits until
+each is live, prints their progress, and shuts every process down cleanly on Ctrl-C or when the
+script ends. It exits non-zero if a child dies or the script reports a fall.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+from whleaper.keys import check_robot_id
+
+from .processes import ChildProcess, Stack
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def _summary(stack: Stack) -> None:
+    from clients.api import StackClient
+    try:
+        with StackClient(stack.robot_id, [stack.connect]) as client:
+            status = client.sim("status")
+            mode = client.mode(stats=True)
+            stats = client.sim("stats")
+    except Exception as exc:  # noqa: BLE001 - a summary is best effort
+        print(f"[up] no summary: {exc}", flush=True)
+        return
+    truth = status["truth"]
+    x, y, _ = truth["wheel_centre_m"]
+    roll, pitch, yaw = truth["base_rpy_rad"]
+    print(f"[up] robot at x {x:+.2f} m, y {y:+.2f} m, heading {math.degrees(yaw):+.1f}°, "
+          f"pitch {math.degrees(pitch):+.1f}°, controller in {mode['mode']}", flush=True)
+    c = mode["compute_us"]
+    print(f"[up] {stats['ticks']} ticks simulated ({status['t_s']:.1f} s), state→command latency p50 "
+          f"{stats['latency_us']['p50']:.0f} µs p99 {stats['latency_us']['p99']:.0f} µs, controller compute p50 "
+          f"{c['p50']:.0f} µs p99 {c['p99']:.0f} µs, decode errors {mode['counters']['decode_errors']}", flush=True)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="whleaper up", description=__doc__.splitlines()[0])
+    teleop = parser.add_mutually_exclusive_group()
+    teleop.add_argument("--script", type=Path, default=SCENARIOS / "course.toml", help="timeline to play (TOML)")
+    teleop.add_argument("--gamepad", action="store_true")
+    teleop.add_argument("--keyboard", action="store_true")
+    teleop.add_argument("--no-teleop", action="store_true", help="start no teleop client")
+    parser.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--gui", action="store_true", help="pybullet GUI")
+    parser.add_argument("--robot-id", default="whleaper")
+    parser.add_argument("--port", type=int, default=7447, help="router port on loopback")
+    parser.add_argument("--router-listen", action="append", metavar="ENDPOINT",
+                        help="router endpoints (default tcp/127.0.0.1:PORT; e.g. tcp/0.0.0.0:7447 for an operator station)")
+    parser.add_argument("--config", type=Path, help="zenoh configuration of the services")
+    parser.add_argument("--keep", action="store_true", help="keep the stack running after the script ends")
+    parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
+    args = parser.parse_args(argv)
+    check_robot_id(args.robot_id)
+    sim_args = ["--report-every", "5"] + (["--gui"] if args.gui else [])
+    stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
+                  config=args.config, router_listen=args.router_listen)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    t0 = time.monotonic()
+    code = 0
+    try:
+        print(f"[up] starting router (tcp/127.0.0.1:{args.port}), simulator ({args.timing}) and controller, "
+              f"robot id {args.robot_id!r}", flush=True)
+        stack.__enter__()
+        print(f"[up] stack live in {time.monotonic() - t0:.1f} s", flush=True)
+        teleop: ChildProcess | None = None
+        if not args.no_teleop:
+            extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]
+            teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra)
+        while True:
+            dead = [n for n in stack.dead() if n != "teleop"]
+            if dead:
+                print(f"[up] {', '.join(dead)} died: shutting down", flush=True)
+                code = 1
+                break
+            if teleop is not None and not teleop.alive:
+                code = teleop.popen.returncode
+                print(f"[up] teleop finished ({'ok' if code == 0 else f'exit {code}'})", flush=True)
+                _summary(stack)
+                if not args.keep:
+                    break
+                teleop = None
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        print("\n[up] interrupted: shutting down", flush=True)
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"[up] {exc}", flush=True)
+        code = 1
+    finally:
+        codes = stack.close()
+        bad = {n: c for n, c in codes.items() if c not in (0, None, -2, 130)}
+        print(f"[up] stopped ({', '.join(f'{n} {c}' for n, c in codes.items())})", flush=True)
+        if bad and code == 0 and "teleop" not in bad:
+            code = 1
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Starting and stopping the stack's processes: used by ``whleaper up``, the benchmarks and the
+integration tests.
+
+Each child is ``python -m <module> …`` with its stdout read by a thread: the line ``READY <name>``
+marks it live (no sleeping), and every other line is kept (and echoed with a prefix if asked).
+:class:`Stack` starts a router, the simulator and the controller on a free loopback port with a
+robot id of its own, and always tears them down: SIGINT first (the services close their zenoh
+sessions), SIGKILL after a grace period.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections import deque
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ChildProcess:
+    """One child process; ``ready`` is set when it prints ``READY <name>``."""
+
+    def __init__(self, name: str, module: str, args: list[str], echo: bool = False, env: dict | None = None):
+        self.name, self.echo = name, echo
+        self.lines: deque[str] = deque(maxlen=5000)
+        self.ready = threading.Event()
+        self.popen = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                      env={**os.environ, **(env or {})}, cwd=Path(__file__).resolve().parents[1])
+        self._reader = threading.Thread(target=self._read, name=f"{name}-stdout", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.popen.stdout:
+            line = line.rstrip("\n")
+            if line == f"READY {self.name}":
+                self.ready.set()
+                continue
+            if "leaked" in line or "nanobind" in line or line.startswith(" - ") or "pybullet build time" in line:
+                continue  # noise some bindings print at interpreter exit
+            self.lines.append(line)
+            if self.echo:
+                print(line if line.startswith("[") else f"[{self.name}] {line}", flush=True)
+
+    def wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.ready.wait(0.05):
+            if self.popen.poll() is not None:
+                raise RuntimeError(f"{self.name} exited with code {self.popen.returncode} before it was ready:\n"
+                                   + "\n".join(list(self.lines)[-20:]))
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.name} not ready within {timeout_s:.0f} s:\n" + "\n".join(list(self.lines)[-20:]))
+
+    @property
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def stop(self, grace_s: float = 5.0) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+            try:
+                self.popen.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait()
+        self._reader.join(1.0)
+        return self.popen.returncode
+
+    def kill(self) -> None:
+        """SIGKILL, no cleanup (what a crash looks like to the others)."""
+        self.popen.kill()
+        self.popen.wait()
+
+
+class Stack:
+    """Router + simulator + controller as separate processes, on a free port with a unique robot id.
+
+    ``with Stack(timing="lockstep") as stack:`` — ``stack.connect`` is the router endpoint for
+    clients, ``stack.robot_id`` the key space."""
+
+    def __init__(self, timing: str = "lockstep", robot_id: str | None = None, port: int | None = None,
+                 sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
+                 controller: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
+                 router_listen: list[str] | None = None):
+        self.timing, self.echo, self.ready_timeout_s = timing, echo, ready_timeout_s
+        self.robot_id = robot_id or f"test-{uuid.uuid4().hex[:8]}"
+        self.port = port or free_port()
+        self.connect = f"tcp/127.0.0.1:{self.port}"
+        self.sim_args, self.controller_args = list(sim_args), list(controller_args)
+        self.with_controller = controller
+        self.config = config
+        self.router_listen = router_listen or [self.connect]
+        self.children: dict[str, ChildProcess] = {}
+
+    def common(self) -> list[str]:
+        out = ["--robot-id", self.robot_id, "--connect", self.connect]
+        if self.config is not None:
+            out += ["--config", str(self.config)]
+        return out
+
+    def start_child(self, name: str, module: str, args: list[str]) -> ChildProcess:
+        child = ChildProcess(name, module, args, self.echo)
+        self.children[name] = child
+        return child
+
+    def start_controller(self) -> ChildProcess:
+        child = self.start_child("controller", "services.controller", self.common() + self.controller_args)
+        child.wait_ready(self.ready_timeout_s)
+        return child
+
+    def __enter__(self) -> "Stack":
+        try:
+            router_args = [a for ep in self.router_listen for a in ("--listen", ep)]
+            self.start_child("router", "services.router", router_args).wait_ready(self.ready_timeout_s)
+            sim = self.start_child("simulator", "services.simulator",
+                                   self.common() + ["--timing", self.timing] + self.sim_args)
+            ctl = self.start_child("controller", "services.controller", self.common() + self.controller_args) \
+                if self.with_controller else None
+            sim.wait_ready(self.ready_timeout_s)
+            if ctl is not None:
+                ctl.wait_ready(self.ready_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def dead(self) -> list[str]:
+        return [name for name, child in self.children.items() if not child.alive]
+
+    def close(self) -> dict[str, int]:
+        codes = {}
+        for name in [n for n in self.children if n != "router"] + (["router"] if "router" in self.children else []):
+            codes[name] = self.children[name].stop()
+        return codes
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,262 @@
+"""The simulator process: the robot side of the stack in pybullet, the clock of the loop.
+
+Each tick it publishes a state message, takes the controller's command (clamped to the joint
+limits), runs the emulated motors and steps the physics by 1 ms.
+
+- ``--timing realtime``: ticks paced by the wall clock; the command applied is the latest one that
+  arrived (answering this tick's state if it came within the period).
+- ``--timing lockstep``: after publishing a state the simulator waits for the command answering
+  it, then steps: deterministic and as fast as the loop allows (what tests use). If no answer
+  comes within ``--lockstep-wait`` seconds the tick goes on without it.
+- Watchdog: no valid command for ``--watchdog-ticks`` ticks (20 = 20 ms), or a command with
+  ``enable`` cleared, and the motors damp (kp = 0, kd > 0, tau = 0).
+
+Simulator-control RPC (``whleaper/<id>/rpc/sim``, JSON ``{"op": …}``): ``reset``, ``release``,
+``push``, ``terrain``, ``lock``, ``status``, ``stats`` (latency statistics since the last
+``stats`` with ``"clear": true``). See docs/protocol.md.
+
+    python -m services.simulator [--timing lockstep] [--gui] [--robot-id ID] [--connect …]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import zenoh
+
+from whleaper.errors import WhleaperError
+from whleaper.messages import (STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, DecodeError, decode_command,
+                               decode_json, encode_state)
+from whleaper.model import load_whleaper
+from whleaper.motors import clamp_command
+from whleaper.rpc import POSE_FIELDS
+from whleaper.ik import PoseCommand
+
+from .sim_world import ImuNoise, SimWorld
+from .transport import Service, add_common_arguments, log, reply_error, reply_json
+
+
+class LatencyStats:
+    """State→command latency of the answers, as the simulator sees them (one clock)."""
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self):
+        self.latencies_us: list[float] = []
+        self.ticks = 0
+        self.on_time = 0
+
+    def summary(self) -> dict:
+        lat = np.array(self.latencies_us) if self.latencies_us else np.zeros(1)
+        return {"ticks": self.ticks, "answered": len(self.latencies_us), "on_time": self.on_time,
+                "on_time_ratio": self.on_time / self.ticks if self.ticks else 0.0,
+                "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                               "max": float(lat.max())}}
+
+
+class Simulator(Service):
+    def __init__(self, args: argparse.Namespace):
+        super().__init__("simulator", args)
+        self.robot = load_whleaper()
+        noise = ImuNoise(args.gyro_noise, args.accel_noise, tuple(args.gyro_bias), args.attitude_noise)
+        self.world = SimWorld(self.robot, dt=args.dt, gui=args.gui, wheel_friction=args.wheel_friction,
+                              ground_friction=args.ground_friction, imu_noise=noise, seed=args.seed)
+        self.lockstep = args.timing == "lockstep"
+        self.dt = args.dt
+        self.seq = 0
+        self.applied_seq = -1  # state_seq of the command in use
+        self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
+        self.ticks_without_command = 10 ** 9  # start in damping
+        self.watchdog_trips = 0
+        self.last_command_t: float | None = None  # robot time of the tick the last command arrived in
+        self.stale_commands = 0
+        self.stats = LatencyStats()
+        self._published_at = 0.0
+        self._answered = False
+        self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
+        # Channels, not callbacks: zenoh's threads fill them without the GIL and the main loop
+        # polls them (a yielding spin: ~3x lower latency than a blocking wake-up on this machine).
+        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(16))
+        self.rpc = self.session.declare_queryable(self.keys.sim, zenoh.handlers.FifoChannel(64))
+
+    def _poll_commands(self) -> None:
+        """Takes every command that has arrived; adopts the newest valid one."""
+        while True:
+            sample = self.cmd_sub.try_recv()
+            if sample is None:
+                return
+            arrival = time.perf_counter()
+            try:
+                cmd = decode_command(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.count_error(exc)
+                continue
+            seq = cmd.state_seq
+            if seq <= self.applied_seq or self.seq - seq > 100 or seq > self.seq:
+                self.stale_commands += 1
+                continue
+            if seq == self.seq and not self._answered:
+                self._answered = True
+                latency = arrival - self._published_at
+                self.stats.latencies_us.append(1e6 * latency)
+                self.stats.on_time += latency <= self.dt
+            self.command = clamp_command(self.world.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
+                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
+            self.applied_seq = seq
+            self._fresh = True
+            self.last_command_t = self.world.t
+
+    def _wait_answer(self, deadline: float) -> None:
+        """Polls for commands until the answer to the current state came or ``deadline``."""
+        while True:
+            self._poll_commands()
+            if self._answered or time.perf_counter() >= deadline:
+                return
+            os.sched_yield()
+
+    def run(self) -> None:
+        args, world = self.args, self.world
+        world.set_terrain("flat")
+        world.reset(hold=True)
+        self.ready()
+        next_tick = time.perf_counter()
+        last_report = time.monotonic()
+        while not self.stop.is_set():
+            self._serve_requests()
+            sensors = world.read()
+            damping = self.command is None or self.ticks_without_command >= args.watchdog_ticks
+            flags = STATE_IMU_VALID | (STATE_DAMPING if damping else 0) | (STATE_SUPPORTED if world.hold_cid is not None else 0)
+            self.seq += 1
+            payload = encode_state(self.seq, world.t, sensors.quat_wxyz, sensors.gyro, sensors.accel, sensors.q,
+                                   sensors.dq, world.applied_tau, None, world.faults(), flags)
+            self._answered, self._fresh = False, False
+            self._published_at = time.perf_counter()
+            self.state_pub.put(payload)
+            self.stats.ticks += 1
+            if self.lockstep:
+                # Wait for the answer while a controller is answering; with nobody answering, keep
+                # a real-time pace (and take an answer as soon as one comes).
+                answering = self.ticks_without_command < args.watchdog_ticks
+                self._wait_answer(self._published_at + (args.lockstep_wait if answering else self.dt))
+            else:
+                self._wait_answer(next_tick + self.dt - args.step_margin)
+            self.ticks_without_command = 0 if self._fresh else self.ticks_without_command + 1
+            damping = self.command is None or self.ticks_without_command >= args.watchdog_ticks
+            if self.ticks_without_command == args.watchdog_ticks:
+                self.watchdog_trips += 1
+                self.event("watchdog", f"no valid command for {args.watchdog_ticks} ticks: motors damping",
+                           t_s=world.t, last_command_t_s=self.last_command_t)
+            world.step(sensors, None if damping else self.command)
+            next_tick += self.dt
+            if not self.lockstep:
+                while time.perf_counter() < next_tick:  # late answers still count for the latency
+                    self._poll_commands()
+                    os.sched_yield()
+                if time.perf_counter() - next_tick > 0.1:
+                    next_tick = time.perf_counter()  # fell far behind (debugger, suspend): do not race
+            if time.monotonic() - last_report > args.report_every > 0:
+                last_report = time.monotonic()
+                s = self.stats.summary()
+                log(self.name, f"t={world.t:.1f} s ticks={s['ticks']} on time {100 * s['on_time_ratio']:.1f}% "
+                    f"latency p50 {s['latency_us']['p50']:.0f} µs damping={damping}")
+
+    # --- simulator-control RPC (served between ticks, in the main thread) ---------------------
+
+    def _serve_requests(self) -> None:
+        while True:
+            query = self.rpc.try_recv()
+            if query is None:
+                return
+            try:
+                payload = query.payload
+                request = decode_json(payload.to_bytes() if payload is not None else b"{}", "sim request")
+                reply_json(query, self.handle(request))
+            except WhleaperError as exc:
+                self.count_error(exc)
+                reply_error(query, exc)
+            except Exception as exc:  # noqa: BLE001 - an RPC never stops the simulator
+                self.count_error(exc)
+                reply_error(query, exc)
+
+    def handle(self, request: dict) -> dict:
+        world = self.world
+        op = request.get("op")
+        if op == "reset":
+            pose = request.get("pose")
+            command = None
+            if pose is not None:
+                if not isinstance(pose, dict) or set(pose) - set(POSE_FIELDS):
+                    raise _bad(f"pose: expected an object with fields from {sorted(POSE_FIELDS)}")
+                command = PoseCommand(**{POSE_FIELDS[k]: float(v) for k, v in pose.items()})
+            out = world.reset(q=request.get("q"), pose=command, pitch_rad=request.get("pitch_rad", 0.0),
+                              yaw_rad=request.get("yaw_rad", 0.0), x_m=request.get("x_m", 0.0),
+                              y_m=request.get("y_m", 0.0), hold=bool(request.get("hold", True)))
+            self.event("sim_reset", "robot reset", **{k: v for k, v in out.items() if k != "q"})
+            return out
+        if op == "release":
+            world.release()
+            return {"held": False}
+        if op == "push":
+            world.push(request.get("force_n", [0, 0, 0]), request.get("duration_s", 0.1))
+            return {"pushing_until_s": world.t + float(request.get("duration_s", 0.1))}
+        if op == "terrain":
+            spec = {k: v for k, v in request.items() if k != "op"}
+            return world.set_terrain(**spec)
+        if op == "lock":
+            return {"locked": world.lock(request.get("joints", []))}
+        if op == "status":
+            return {"t_s": world.t, "seq": self.seq, "timing": self.args.timing,
+                    "damping": self.command is None or self.ticks_without_command >= self.args.watchdog_ticks,
+                    "ticks_without_command": min(self.ticks_without_command, 10 ** 6),
+                    "watchdog_trips": self.watchdog_trips, "last_command_t_s": self.last_command_t, "stale_commands": self.stale_commands,
+                    "decode_errors": dict(self.errors), "terrain": world.terrain, "truth": world.truth(),
+                    "applied_tau_nm": world.applied_tau.tolist()}
+        if op == "stats":
+            out = self.stats.summary()
+            if request.get("clear"):
+                self.stats.clear()
+            return out
+        raise _bad(f"op {op!r}: expected reset, release, push, terrain, lock, status or stats")
+
+
+def _bad(message: str):
+    from whleaper.errors import InvalidInputError
+    return InvalidInputError(message)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Whleaper simulator process (pybullet)")
+    add_common_arguments(parser)
+    parser.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--gui", action="store_true", help="pybullet GUI instead of DIRECT")
+    parser.add_argument("--dt", type=float, default=1e-3, help="physics and control period [s]")
+    parser.add_argument("--watchdog-ticks", type=int, default=20, help="ticks without a valid command before damping")
+    parser.add_argument("--lockstep-wait", type=float, default=0.1, help="lockstep: longest wait for an answer [s]")
+    parser.add_argument("--step-margin", type=float, default=2e-4,
+                        help="realtime: time kept at the end of a period for the physics step [s]")
+    parser.add_argument("--wheel-friction", type=float, default=1.0)
+    parser.add_argument("--ground-friction", type=float, default=1.0)
+    parser.add_argument("--gyro-noise", type=float, default=0.0, help="gyro noise std [rad/s]")
+    parser.add_argument("--gyro-bias", type=float, nargs=3, default=(0.0, 0.0, 0.0), help="gyro bias [rad/s]")
+    parser.add_argument("--accel-noise", type=float, default=0.0, help="accelerometer noise std [m/s²]")
+    parser.add_argument("--attitude-noise", type=float, default=0.0, help="orientation noise std [rad]")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--report-every", type=float, default=0.0, help="progress line every N s (0: none)")
+    args = parser.parse_args(argv)
+    sim = Simulator(args)
+    try:
+        sim.run()
+    finally:
+        log("simulator", f"stopping after {sim.seq} ticks ({sim.world.t:.2f} s simulated)")
+        sim.world.close()
+        sim.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""zenoh plumbing shared by the services and clients: configuration, sessions, readiness, events.
+
+Every process is its own zenoh session (DESIGN §2). ``--config`` picks a json5 file (default
+``services/config/local.json5``: loopback only, multicast scouting off, connect to the stack's
+router); ``--connect``/``--listen`` replace its endpoints; ``--robot-id`` picks the key space.
+
+Readiness: a service prints ``READY <name>`` on stdout (and declares a liveliness token
+``whleaper/<id>/alive/<name>``) once everything it serves is declared; the launcher and the tests
+wait for that line instead of sleeping.
+
+zenoh rules followed here: callbacks never block and never call zenoh (they hand data to the main
+thread), and sessions are closed explicitly (an unclosed session can hang the process at exit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import zenoh
+
+from whleaper.keys import Keys
+from whleaper.messages import encode_json
+
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot-id", default=os.environ.get("WHLEAPER_ROBOT_ID", "whleaper"),
+                        help="key space whleaper/<robot id>/… (default: $WHLEAPER_ROBOT_ID or 'whleaper')")
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="zenoh json5 configuration")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the config's)")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to listen on (repeatable; replaces the config's)")
+
+
+def make_config(path: Path = DEFAULT_CONFIG, connect: list[str] | None = None, listen: list[str] | None = None,
+                mode: str | None = None) -> zenoh.Config:
+    config = zenoh.Config.from_file(str(path))
+    if mode is not None:
+        config.insert_json5("mode", json.dumps(mode))
+    if connect is not None:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen is not None:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return config
+
+
+def open_session(args: argparse.Namespace, mode: str | None = None) -> zenoh.Session:
+    return zenoh.open(make_config(args.config, args.connect, args.listen, mode))
+
+
+class Service:
+    """A running process: its session, keys, stop flag (SIGINT/SIGTERM), events and error counts."""
+
+    def __init__(self, name: str, args: argparse.Namespace):
+        self.name, self.args = name, args
+        self.keys = Keys(args.robot_id)
+        self.session = open_session(args)
+        self.stop = threading.Event()
+        self.errors: Counter[str] = Counter()  # rejected inputs by error type
+        self._events_pub = self.session.declare_publisher(self.keys.events)
+        self._token = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+
+    def ready(self) -> None:
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+        log(self.name, f"ready (robot id {self.keys.robot_id!r})")
+        print(f"READY {self.name}", flush=True)
+
+    def event(self, kind: str, message: str, **extra) -> None:
+        """Publishes an event (JSON). Call from the main thread, never from a zenoh callback."""
+        body = {"source": self.name, "kind": kind, "message": message, **extra}
+        self._events_pub.put(encode_json(body))
+
+    def count_error(self, exc: BaseException) -> None:
+        self.errors[type(exc).__name__] += 1
+
+    def close(self) -> None:
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+        finally:
+            self.session.close()
+
+
+def log(name: str, message: str) -> None:
+    print(f"[{name}] {message}", file=sys.stderr, flush=True)
+
+
+def reply_json(query: zenoh.Query, body: dict) -> None:
+    query.reply(query.key_expr, encode_json(body))
+
+
+def reply_error(query: zenoh.Query, exc: BaseException) -> None:
+    from whleaper.messages import error_reply
+    query.reply_err(encode_json(error_reply(exc)))
+
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return predicate()

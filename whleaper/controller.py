@@ -1,0 +1,307 @@
+"""The controller's logic, without any transport: one :class:`Controller` answers each decoded
+state with a motor command, runs the mode machine and keeps the counters its telemetry reports.
+
+Modes (DESIGN §3)::
+
+    DAMP ──stand──▶ STAND ──slide──▶ SLIDE
+      ▲               │  ◀──stand──    │
+      └──damp, emergency stop, fall, stale state, tick error (from any mode)
+
+- DAMP is the start state and the safe state: the command is sent with ``enable`` cleared, and the
+  robot side damps every motor (kp = 0, kd > 0, tau = 0).
+- STAND position-controls the legs to the teleop pose (targets move at most ``stand_joint_rate``
+  from the pose STAND began in), the wheels damped. Whleaper cannot stand still on its wheels by
+  itself: STAND is for a robot on its support (the simulator's ``hold``), or a short transient.
+- SLIDE balances with :class:`~whleaper.core.BalanceCore` (estimate → pendulum → scheduled LQR →
+  leg IK → gravity feed-forward) and drives with the teleop speeds.
+- WALK and JUMP are refused with a reason until their issues land.
+- An emergency stop (any teleop client, or the mode RPC) latches DAMP; only ``clear_estop`` from
+  the control holder or the mode RPC clears it, and the controller stays in DAMP.
+
+Every input is decoded and checked before it gets here; errors inside a tick are caught, counted,
+and answered with DAMP.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core import BalanceCore, CoreOutput
+from .ik import leg_targets_for_pose
+from .lqr import GainSchedule
+from .messages import (TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT, Mode, State,
+                       Teleop)
+from .model import RobotModel
+from .teleop import TeleopFilter, TeleopLimits
+
+
+def _default_kp() -> dict[str, float]:
+    return {"hip_roll": 80.0, "hip_yaw": 40.0, "hip_pitch": 80.0, "knee": 120.0}
+
+
+def _default_kd() -> dict[str, float]:
+    return {"hip_roll": 1.5, "hip_yaw": 0.8, "hip_pitch": 2.0, "knee": 2.5}
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    dt: float = 1e-3  # [s] control period (the robot side's tick)
+    leg_kp: dict[str, float] = field(default_factory=_default_kp)  # [N m/rad] per joint kind
+    leg_kd: dict[str, float] = field(default_factory=_default_kd)  # [N m s/rad]
+    stand_wheel_kd: float = 0.3  # [N m s/rad] wheels in STAND
+    stand_joint_rate: float = 1.0  # [rad/s] leg targets move at most this fast in STAND
+    fall_tilt_rad: float = 0.6  # pendulum tilt (from its equilibrium) or base roll beyond which SLIDE falls
+    max_state_gap_s: float = 0.05  # robot-time gap between states that invalidates the estimate
+    telemetry_period_s: float = 0.01
+    limits: TeleopLimits = field(default_factory=TeleopLimits)
+
+
+@dataclass(slots=True)
+class MotorCommand:
+    enable: bool
+    q_des: np.ndarray
+    dq_des: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+
+
+class Controller:
+    def __init__(self, robot: RobotModel, settings: ControllerSettings | None = None,
+                 schedule: GainSchedule | None = None):
+        self.robot, self.settings = robot, settings or ControllerSettings()
+        s = self.settings
+        self.core = BalanceCore(robot, schedule=schedule, dt=s.dt)
+        self.teleop = TeleopFilter(s.limits)
+        n = robot.num_joints
+        self._zeros = np.zeros(n)
+        self._leg_idx = self.core._leg_idx
+        self._wheel_idx = np.array([leg.wheel_idx for leg in robot.legs.values()])
+        kinds = [name.split("_", 1)[1] if name.split("_", 1)[0] in robot.legs else name for name in robot.joint_names]
+        self._kp = np.array([s.leg_kp.get(k, 0.0) for k in kinds])
+        self._kd = np.array([s.leg_kd.get(k, 0.0) for k in kinds])
+        self._kp[self._wheel_idx] = 0.0
+        self._kd_slide = self._kd.copy()
+        self._kd_slide[self._wheel_idx] = 0.0
+        self._kd_stand = self._kd.copy()
+        self._kd_stand[self._wheel_idx] = s.stand_wheel_kd
+        self.mode = Mode.DAMP
+        self.estop = False
+        self.fallen = False
+        self.events: list[dict] = []  # drained by the service
+        self.t_s: float | None = None  # robot time of the last state
+        self.state_seq = 0
+        self.last: CoreOutput | None = None
+        self.counters = {"states": 0, "decode_errors": 0, "stale_states": 0, "tick_errors": 0, "overruns": 0}
+        self._stand_q: np.ndarray | None = None
+        self._next_telemetry = 0.0
+        self._compute_us: list[float] = []
+        self._telemetry_seq = 0
+        self._last_tau = np.zeros(n)
+        self._q_last: np.ndarray | None = None
+
+    # --- requests -----------------------------------------------------------------------------
+
+    def request_mode(self, mode: Mode, source: str = "rpc") -> tuple[bool, str]:
+        """Asks for ``mode``; returns (accepted, reason)."""
+        mode = Mode(mode)
+        if mode == Mode.NONE:
+            return False, "no mode requested"
+        if mode == self.mode:
+            return True, f"already in {mode.name}"
+        if mode == Mode.DAMP:
+            self._enter(Mode.DAMP, f"requested by {source}")
+            return True, "DAMP"
+        if self.estop:
+            return False, "emergency stop latched: clear it first (the controller stays in DAMP)"
+        if mode == Mode.WALK:
+            return False, "WALK needs the walking policy, which this controller does not have yet"
+        if mode == Mode.JUMP:
+            return False, "JUMP is not implemented in this controller yet"
+        if self.t_s is None:
+            return False, f"no state received yet: {mode.name} needs the robot's state"
+        if mode == Mode.STAND:
+            self._enter(Mode.STAND, f"requested by {source}")
+            return True, "STAND (Whleaper cannot stand still on its wheels: keep it on its support or go on to SLIDE)"
+        if mode == Mode.SLIDE:
+            if self.mode != Mode.STAND:
+                return False, f"SLIDE is entered from STAND, not from {self.mode.name}"
+            self._enter(Mode.SLIDE, f"requested by {source}")
+            return True, "SLIDE"
+        return False, f"unknown mode {mode!r}"
+
+    def emergency_stop(self, source: str) -> None:
+        if not self.estop:
+            self.estop = True
+            self._event("estop", f"emergency stop from {source}")
+        if self.mode != Mode.DAMP:
+            self._enter(Mode.DAMP, f"emergency stop from {source}")
+
+    def damp(self, reason: str) -> None:
+        """Goes to DAMP (from any mode) for ``reason``."""
+        if self.mode != Mode.DAMP:
+            self._enter(Mode.DAMP, reason)
+
+    def clear_emergency_stop(self, source: str) -> None:
+        if self.estop:
+            self.estop = False
+            self._event("estop_cleared", f"emergency stop cleared by {source}; staying in DAMP")
+
+    def on_teleop(self, msg: Teleop) -> None:
+        """One decoded teleop message, at the robot time of the latest state."""
+        estop, clear, mode = self.teleop.receive(msg, self.t_s if self.t_s is not None else 0.0)
+        if estop:
+            self.emergency_stop(f"teleop client {msg.client_id}")
+        elif clear:
+            self.clear_emergency_stop(f"teleop client {msg.client_id}")
+        if mode != Mode.NONE:
+            ok, reason = self.request_mode(mode, f"teleop client {msg.client_id}")
+            if not ok:
+                self._event("mode_refused", f"{mode.name} refused: {reason}")
+
+    # --- the tick -----------------------------------------------------------------------------
+
+    def accept(self, state: State) -> bool:
+        """Whether ``state`` is newer than the last one (else it is counted as stale and dropped).
+        A gap longer than ``max_state_gap_s`` is accepted but ends SLIDE/STAND (the estimate is
+        no longer valid)."""
+        if self.t_s is not None and state.t_s <= self.t_s:
+            self.counters["stale_states"] += 1
+            return False
+        if self.t_s is not None and state.t_s - self.t_s > self.settings.max_state_gap_s:
+            self.counters["stale_states"] += 1
+            if self.mode != Mode.DAMP:
+                self._enter(Mode.DAMP, f"state gap of {1e3 * (state.t_s - self.t_s):.0f} ms")
+        return True
+
+    def step(self, state: State) -> MotorCommand:
+        """The command answering ``state`` (already accepted)."""
+        self.t_s, self.state_seq, self._q_last = state.t_s, state.seq, state.q_rad
+        self.counters["states"] += 1
+        self.teleop.update(state.t_s, self.settings.dt)
+        try:
+            if self.mode == Mode.SLIDE:
+                return self._slide(state)
+            if self.mode == Mode.STAND:
+                return self._stand(state)
+        except Exception as exc:  # noqa: BLE001 - any failure in a tick is answered by damping
+            self.counters["tick_errors"] += 1
+            self._enter(Mode.DAMP, f"tick error: {type(exc).__name__}: {exc}")
+        return self._damp(state)
+
+    def _damp(self, state: State) -> MotorCommand:
+        self._last_tau = self._zeros
+        return MotorCommand(False, state.q_rad.copy(), self._zeros, self._zeros, self._kd_stand, self._zeros)
+
+    def _stand(self, state: State) -> MotorCommand:
+        core, s = self.core, self.settings
+        q = state.q_rad
+        roll, pitch = _roll_pitch(state.imu_quat_wxyz)
+        if max(abs(roll), abs(pitch)) > s.fall_tilt_rad:
+            self.fallen = True
+            self._enter(Mode.DAMP, f"fall in STAND: roll {math.degrees(roll):.0f}°, pitch {math.degrees(pitch):.0f}°")
+            return self._damp(state)
+        if self._stand_q is None:
+            self._stand_q = q[self._leg_idx].copy()
+        pose = self.teleop.pose
+        ik = core.ik
+        if pose is not core._pose:
+            core._targets = leg_targets_for_pose(self.robot, pose, dict(ik.axles))
+            core._pose, core._ik_converged = pose, False
+        if not core._ik_converged:
+            before = ik.q
+            moved = ik.step(core._targets) - before
+            core._ik_converged = float(moved @ moved) < ik.settings.converged_step_rad ** 2
+        step = s.stand_joint_rate * s.dt
+        self._stand_q += np.clip(ik.q - self._stand_q, -step, step)
+        q_des = q.copy()
+        q_des[self._leg_idx] = self._stand_q
+        tau = self._zeros.copy()
+        self._last_tau = tau
+        return MotorCommand(True, q_des, self._zeros, self._kp, self._kd_stand, tau)
+
+    def _slide(self, state: State) -> MotorCommand:
+        core, s = self.core, self.settings
+        values = self.teleop.values
+        out = core.tick(state.t_s, state.imu_quat_wxyz, state.gyro_rad_s, state.q_rad, state.dq_rad_s,
+                        self.teleop.pose, values["speed_m_s"], values["yaw_rate_rad_s"])
+        self.last = out
+        est = out.state
+        if abs(est.theta_rad - out.gain.theta_eq_rad) > s.fall_tilt_rad or abs(est.roll_rad) > s.fall_tilt_rad:
+            self.fallen = True
+            self._enter(Mode.DAMP, f"fall: tilt {math.degrees(est.theta_rad):.0f}°, roll {math.degrees(est.roll_rad):.0f}°")
+            return self._damp(state)
+        self._last_tau = out.tau_ff
+        return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
+
+    # --- mode changes, events, telemetry ------------------------------------------------------
+
+    def _enter(self, mode: Mode, reason: str) -> None:
+        previous = self.mode
+        if mode == Mode.STAND and previous != Mode.STAND:
+            self._stand_q = None  # start from the measured pose
+        if mode == Mode.SLIDE:
+            self.core.reset(0.0, None)  # position and heading references from the first estimate
+            self.fallen = False
+        if mode == Mode.DAMP:
+            self.last = None
+        self.mode = mode
+        self._event("mode", f"{previous.name} → {mode.name}: {reason}", mode=mode.name, previous=previous.name)
+
+    def _event(self, kind: str, message: str, **extra) -> None:
+        self.events.append({"t_s": self.t_s, "kind": kind, "message": message, **extra})
+
+    def record_compute(self, compute_us: float) -> bytes | None:
+        """Records one tick's compute time; returns a telemetry payload when one is due."""
+        self._compute_us.append(compute_us)
+        if compute_us > 1e6 * self.settings.dt:
+            self.counters["overruns"] += 1
+        if self.t_s is None or self.t_s < self._next_telemetry:
+            return None
+        self._next_telemetry = self.t_s + self.settings.telemetry_period_s - 1e-9
+        return self.telemetry()
+
+    def telemetry(self) -> bytes:
+        samples = sorted(self._compute_us) or [0.0]
+        self._compute_us = []
+        n = len(samples)
+        stats = (samples[n // 2], samples[min(n - 1, int(0.99 * n))], samples[-1])
+        f = np.zeros(TELEMETRY.num_floats)
+        sl = TELEMETRY.slices
+        out = self.last
+        if out is not None:
+            est, gain, ep = out.state, out.gain, out.state.pendulum
+            f[sl["roll_rad"]], f[sl["pitch_rad"]], f[sl["yaw_rad"]] = est.roll_rad, est.pitch_rad, est.yaw_rad
+            f[sl["lqr_state"]] = (est.x_m, est.x_dot_m_s, est.theta_rad, est.theta_dot_rad_s)
+            f[sl["lqr_reference"]] = out.reference
+            f[sl["yaw_state"]] = (est.psi_rad, est.psi_dot_rad_s)
+            f[sl["yaw_reference"]] = (self.core.psi_ref or 0.0, self.teleop.values["yaw_rate_rad_s"])
+            f[sl["pendulum"]] = (ep.m_p, ep.I_p, ep.l_p, ep.tilt_offset_rad)
+            f[sl["k_forward"]] = gain.k_forward
+            f[sl["k_yaw"]] = gain.k_yaw
+            f[sl["wheel_torque_nm"]] = out.wheel_torque_nm
+        if self._q_last is not None:
+            f[sl["q_rad"]] = self._q_last
+        pose = self.teleop.pose
+        f[sl["pose_command"]] = (pose.base_height_m, pose.base_roll_rad, pose.leg_split_m,
+                                 pose.wheel_heading_rad, pose.base_twist_rad)
+        v = self.teleop.values
+        f[sl["speed_command"]] = (v["speed_m_s"], v["yaw_rate_rad_s"])
+        f[sl["tau_cmd_nm"]] = self._last_tau
+        f[sl["compute_us"]] = stats
+        flags = (TELEMETRY_ESTOP if self.estop else 0) | (TELEMETRY_TELEOP_TIMEOUT if self.teleop.timed_out else 0) | (
+            TELEMETRY_FALLEN if self.fallen else 0)
+        c = self.counters
+        self._telemetry_seq += 1
+        return TELEMETRY.pack(flags, self._telemetry_seq, self.t_s or 0.0, f, (
+            int(self.mode), self.teleop.holder, self.state_seq & 0xFFFFFFFF, c["states"] & 0xFFFFFFFF,
+            c["decode_errors"] & 0xFFFFFFFF, c["stale_states"], c["tick_errors"], c["overruns"]))
+
+def _roll_pitch(quat_wxyz: np.ndarray) -> tuple[float, float]:
+    w, x, y, z = quat_wxyz.tolist()
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    return roll, pitch

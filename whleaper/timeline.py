@@ -1,0 +1,120 @@
+"""Scripted teleop timelines: what the scripted teleop client plays, and what scenarios are made of.
+
+A timeline is a TOML file of ``[[at]]`` entries, each at a robot time ``t`` [s] counted from the
+start of the script. Values hold until an entry changes them (the controller's rate limits make the
+ramps)::
+
+    name = "drive course"
+    [[at]]
+    t = 0.0
+    mode = "stand"                 # damp, stand, slide, walk, jump
+    height_m = 0.52
+    [[at]]
+    t = 1.0
+    mode = "slide"
+    sim = { op = "release" }       # any simulator-control RPC (reset, push, terrain, lock, …)
+    [[at]]
+    t = 2.0
+    speed_m_s = 0.5
+    say = "forward 0.5 m/s"        # printed when the entry plays
+    [[at]]
+    t = 6.0
+    end = true                     # the script ends here (default: at the last entry)
+
+Fields of an entry: ``t``, the teleop values (``speed_m_s``, ``yaw_rate_rad_s``, ``height_m``,
+``roll_rad``, ``split_m``, ``heading_rad``, ``twist_rad``, ``lateral_speed_m_s``), ``mode``,
+``estop``, ``clear_estop``, ``sim`` (one request or a list), ``say``, ``end``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import InvalidInputError
+from .messages import TELEOP_VALUES, Mode
+from .teleop import parse_mode
+
+_ENTRY_FIELDS = {"t", "mode", "estop", "clear_estop", "sim", "say", "end", *TELEOP_VALUES}
+
+
+@dataclass(frozen=True)
+class Entry:
+    t: float
+    values: dict[str, float] = field(default_factory=dict)
+    mode: Mode = Mode.NONE
+    estop: bool | None = None
+    clear_estop: bool = False
+    sim: tuple[dict, ...] = ()
+    say: str = ""
+    end: bool = False
+
+
+@dataclass(frozen=True)
+class Timeline:
+    name: str
+    entries: tuple[Entry, ...]
+
+    @property
+    def duration_s(self) -> float:
+        ends = [e.t for e in self.entries if e.end]
+        return ends[0] if ends else (self.entries[-1].t if self.entries else 0.0)
+
+    def due(self, t_s: float, done: int) -> list[Entry]:
+        """Entries not yet played (index ``done`` on) whose time has come at ``t_s``."""
+        out = []
+        for e in self.entries[done:]:
+            if e.t > t_s + 1e-9:
+                break
+            out.append(e)
+        return out
+
+
+def parse_timeline(doc: dict, name: str = "timeline") -> Timeline:
+    if not isinstance(doc, dict):
+        raise InvalidInputError(f"{name}: expected a table")
+    raw = doc.get("at", [])
+    if not isinstance(raw, list) or not raw:
+        raise InvalidInputError(f"{name}: expected [[at]] entries")
+    entries = []
+    for i, item in enumerate(raw):
+        where = f"{name}: entry {i + 1}"
+        if not isinstance(item, dict):
+            raise InvalidInputError(f"{where}: expected a table")
+        unknown = set(item) - _ENTRY_FIELDS
+        if unknown:
+            raise InvalidInputError(f"{where}: unknown field(s) {sorted(unknown)}; fields are {sorted(_ENTRY_FIELDS)}")
+        t = item.get("t")
+        if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t) or t < 0:
+            raise InvalidInputError(f"{where}: 't' must be a time >= 0 s")
+        if entries and t < entries[-1].t:
+            raise InvalidInputError(f"{where}: times must not decrease ({t} after {entries[-1].t})")
+        values = {}
+        for k in TELEOP_VALUES:
+            if k in item:
+                v = item[k]
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                    raise InvalidInputError(f"{where}: {k} must be a finite number")
+                values[k] = float(v)
+        sim = item.get("sim", ())
+        sim = (sim,) if isinstance(sim, dict) else tuple(sim)
+        if not all(isinstance(s, dict) and isinstance(s.get("op"), str) for s in sim):
+            raise InvalidInputError(f"{where}: 'sim' must be a table (or list of tables) with an 'op'")
+        entries.append(Entry(float(t), values, parse_mode(item["mode"]) if "mode" in item else Mode.NONE,
+                             bool(item["estop"]) if "estop" in item else None, bool(item.get("clear_estop", False)),
+                             sim, str(item.get("say", "")), bool(item.get("end", False))))
+    return Timeline(str(doc.get("name", name)), tuple(entries))
+
+
+def load_timeline(path: Path | str) -> Timeline:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except FileNotFoundError:
+        raise InvalidInputError(f"timeline {path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InvalidInputError(f"timeline {path}: {exc}") from None
+    return parse_timeline(doc, path.stem)
