@@ -59,8 +59,8 @@ class ControllerService(Service):
         self.cmd_pub = self.session.declare_publisher(k.command, express=True)
         self.telemetry_pub = self.session.declare_publisher(k.telemetry)
         # Channels, not callbacks: zenoh's threads fill them without the GIL; the loop polls them.
-        self.state_sub = self.session.declare_subscriber(k.state, zenoh.handlers.RingChannel(8))
-        self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(256))
+        self.state_sub = self.session.declare_subscriber(k.state, zenoh.handlers.RingChannel(256))
+        self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(1024))
         self.mode_rpc = self.session.declare_queryable(k.mode, zenoh.handlers.FifoChannel(64))
         self.kinematics_rpc = self.session.declare_queryable(k.kinematics("*"), zenoh.handlers.FifoChannel(256))
         self.worker = threading.Thread(target=self._serve_kinematics, name="kinematics-rpc", daemon=True)
@@ -77,16 +77,21 @@ class ControllerService(Service):
     # --- main loop ----------------------------------------------------------------------------
 
     def _next_state(self):
-        """The newest state that has arrived (older ones are counted as dropped), or None."""
-        sample = self.state_sub.try_recv()
-        if sample is None:
-            return None
+        """The newest valid state that has arrived, or None. Every payload is decoded (a flood of
+        junk cannot hide a real state); older valid ones are counted as dropped."""
+        newest = None
         while True:
-            newer = self.state_sub.try_recv()
-            if newer is None:
-                return sample
-            self.dropped_states += 1
-            sample = newer
+            sample = self.state_sub.try_recv()
+            if sample is None:
+                return newest
+            try:
+                state = decode_state(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self._count(exc)
+                continue
+            if newest is not None:
+                self.dropped_states += 1
+            newest = state
 
     def run(self) -> None:
         ctl = self.ctl
@@ -94,8 +99,8 @@ class ControllerService(Service):
         self.ready()
         last_state = time.monotonic()
         while not self.stop.is_set():
-            sample = self._next_state()
-            if sample is None:
+            state = self._next_state()
+            if state is None:
                 self._drain_teleop()  # with no state coming, teleop (an emergency stop) still counts
                 self._after_tick()
                 idle = time.monotonic() - last_state
@@ -108,11 +113,6 @@ class ControllerService(Service):
                 continue
             t0 = time.perf_counter()
             last_state = time.monotonic()
-            try:
-                state = decode_state(sample.payload.to_bytes())
-            except DecodeError as exc:
-                self._count(exc)
-                continue
             self._drain_teleop()
             if not ctl.accept(state):
                 continue

@@ -91,14 +91,14 @@ class Stack:
 
     def __init__(self, timing: str = "lockstep", robot_id: str | None = None, port: int | None = None,
                  sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
-                 controller: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
+                 controller: bool = True, simulator: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
                  router_listen: list[str] | None = None):
         self.timing, self.echo, self.ready_timeout_s = timing, echo, ready_timeout_s
         self.robot_id = robot_id or f"test-{uuid.uuid4().hex[:8]}"
         self.port = port or free_port()
         self.connect = f"tcp/127.0.0.1:{self.port}"
         self.sim_args, self.controller_args = list(sim_args), list(controller_args)
-        self.with_controller = controller
+        self.with_controller, self.with_simulator = controller, simulator
         self.config = config
         self.router_listen = router_listen or [self.connect]
         self.children: dict[str, ChildProcess] = {}
@@ -124,10 +124,11 @@ class Stack:
             router_args = [a for ep in self.router_listen for a in ("--listen", ep)]
             self.start_child("router", "services.router", router_args).wait_ready(self.ready_timeout_s)
             sim = self.start_child("simulator", "services.simulator",
-                                   self.common() + ["--timing", self.timing] + self.sim_args)
+                                   self.common() + ["--timing", self.timing] + self.sim_args) if self.with_simulator else None
             ctl = self.start_child("controller", "services.controller", self.common() + self.controller_args) \
                 if self.with_controller else None
-            sim.wait_ready(self.ready_timeout_s)
+            if sim is not None:
+                sim.wait_ready(self.ready_timeout_s)
             if ctl is not None:
                 ctl.wait_ready(self.ready_timeout_s)
         except BaseException:

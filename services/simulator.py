@@ -81,7 +81,7 @@ class Simulator(Service):
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
         # Channels, not callbacks: zenoh's threads fill them without the GIL and the main loop
         # polls them (a yielding spin: ~3x lower latency than a blocking wake-up on this machine).
-        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(16))
+        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
         self.rpc = self.session.declare_queryable(self.keys.sim, zenoh.handlers.FifoChannel(64))
 
     def _poll_commands(self) -> None:

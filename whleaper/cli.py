@@ -1,8 +1,14 @@
 """The ``whleaper`` command.
 
-``whleaper pendulum`` (the default) loads the model and prints, at a few poses, the equivalent
-pendulum and the LQR gains the controller would use there; ``whleaper urdf`` regenerates the URDF
-from the parameter file.
+- ``whleaper up`` (the default): the whole stack in simulation, driving the demo course
+  (``services.launcher``); ``whleaper sim``, ``controller``, ``router``, ``teleop``, ``query``
+  run one process each (``--help`` on each).
+- ``whleaper pendulum``: loads the model and prints, at a few poses, the equivalent pendulum and
+  the LQR gains the controller would use there.
+- ``whleaper urdf``: regenerates the URDF from the parameter file.
+
+The process commands are imported only when used: the library itself never imports zenoh or
+pybullet.
 """
 
 from __future__ import annotations
@@ -82,8 +88,25 @@ def cmd_urdf(args: argparse.Namespace) -> int:
     return description.main(["--params", str(args.params), "--out", str(args.out)])
 
 
+#: Commands that run one of the stack's processes: name -> (module, help).
+PROCESSES = {
+    "up": ("services.launcher", "start simulator, controller and teleop; drive the demo course"),
+    "sim": ("services.simulator", "the pybullet simulator process"),
+    "controller": ("services.controller", "the controller service"),
+    "router": ("services.router", "the stack's zenoh router"),
+    "teleop": ("clients.teleop", "teleop client: --script FILE, --gamepad or --keyboard"),
+    "query": ("clients.query", "query the kinematics RPC (pendulum, ik, fk, com, limits, gains, mode)"),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="whleaper", description="Whleaper control stack")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in PROCESSES:
+        import importlib
+        name, rest = (argv[0], argv[1:]) if argv else ("up", [])
+        return importlib.import_module(PROCESSES[name][0]).main(rest)
+    parser = argparse.ArgumentParser(prog="whleaper", description="Whleaper control stack", epilog="processes: " + "; ".join(
+        f"{name}: {h}" for name, (_, h) in PROCESSES.items()))
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser("pendulum", help="print the equivalent pendulum and LQR gains at a few poses")
     p.add_argument("--dt", type=float, default=1e-3, help="control period [s]")
@@ -95,8 +118,6 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--out", default=description.DEFAULT_URDF_FILE)
     u.set_defaults(func=cmd_urdf)
     args = parser.parse_args(argv)
-    if args.command is None:
-        args = parser.parse_args(["pendulum", *(argv or [])])
     return args.func(args)
 
 

@@ -1,0 +1,105 @@
+"""The commands a user types: `whleaper up` runs the stack and the demo course and shuts down
+cleanly (Ctrl-C too), exits non-zero when a child dies; `whleaper query` asks the RPC."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+
+from services.processes import Stack, free_port
+
+
+def _whleaper(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "whleaper.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def _pids(robot_id: str) -> list[int]:
+    out = subprocess.run(["pgrep", "-f", "--", f"--robot-id {robot_id}"], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split() if int(p) != os.getpid()]
+
+
+def _wait_line(proc, text: str, timeout_s: float) -> list[str]:
+    lines, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if text in line:
+            return lines
+    raise AssertionError(f"{text!r} not printed:\n{''.join(lines[-30:])}")
+
+
+def test_up_drives_the_demo_course_and_stops_every_process():
+    robot_id = f"up-{uuid.uuid4().hex[:6]}"
+    proc = _whleaper("up", "--timing", "lockstep", "--port", str(free_port()), "--robot-id", robot_id)
+    try:
+        out, _ = proc.communicate(timeout=180)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, out
+    assert "stack live" in out and "t= 10.50 s  backward" in out and "'drive course' done" in out
+    summary = next(line for line in out.splitlines() if line.startswith("[up] robot at"))
+    x = float(summary.split("x ")[1].split(" m")[0])
+    y = float(summary.split("y ")[1].split(" m")[0])
+    heading = float(summary.split("heading ")[1].split("°")[0])
+    assert math.hypot(x - 2.0, y + 2.0) < 0.1 and abs(heading - 90.0) < 5.0
+    assert _pids(robot_id) == []
+
+
+def test_ctrl_c_shuts_the_stack_down_cleanly_and_a_dead_child_fails_the_launcher():
+    robot_id = f"up-{uuid.uuid4().hex[:6]}"
+    proc = _whleaper("up", "--no-teleop", "--port", str(free_port()), "--robot-id", robot_id)
+    try:
+        _wait_line(proc, "stack live", 90)
+        assert len(_pids(robot_id)) >= 2
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0, out
+        assert "interrupted: shutting down" in out and "simulator 0" in out and "controller 0" in out
+        assert _pids(robot_id) == []
+    finally:
+        proc.kill()
+    robot_id = f"up-{uuid.uuid4().hex[:6]}"
+    proc = _whleaper("up", "--no-teleop", "--port", str(free_port()), "--robot-id", robot_id)
+    try:
+        _wait_line(proc, "stack live", 90)
+        sim = [p for p in _pids(robot_id) if "services.simulator" in open(f"/proc/{p}/cmdline").read()]
+        os.kill(sim[0], signal.SIGKILL)
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 1 and "simulator died" in out
+        assert _pids(robot_id) == []
+    finally:
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def controller_only():
+    with Stack(simulator=False) as stack:
+        yield stack
+
+
+def test_query_tool_prints_the_pendulum_and_ik_and_reports_errors(controller_only, robot):
+    from whleaper.model import nominal_joint_positions
+    from whleaper.pendulum import equivalent_pendulum
+    common = ["--robot-id", controller_only.robot_id, "--connect", controller_only.connect]
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "pendulum", "--json", *common],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["l_p"] == pytest.approx(equivalent_pendulum(robot, nominal_joint_positions(robot)).l_p)
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "ik", "--height", "0.40", "--split", "0.06", *common],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "left  reachable True" in out.stdout and "left_knee" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "pendulum", "--joint", "left_elbow=1", *common],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "UnknownJointError" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "com", "--robot-id", "nobody", "--connect",
+                          controller_only.connect, "--timeout", "1"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "no controller answered" in out.stderr

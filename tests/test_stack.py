@@ -1,0 +1,375 @@
+"""The stack as a user runs it: router, simulator (pybullet, lockstep) and controller as separate
+processes over zenoh, driven through teleop and the RPCs. Every test starts from the robot on its
+support at the origin, then STAND → SLIDE → support released."""
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from clients.api import RpcError, StackClient
+from clients.teleop import play
+from services.processes import Stack
+from whleaper.messages import Mode, Teleop
+from whleaper.teleop import TeleopFilter
+from whleaper.timeline import load_timeline, parse_timeline
+from whleaper.params import REPO_ROOT
+
+TEST_CLIENT = 4242
+
+
+class Run:
+    """One stack and a client of it."""
+
+    def __init__(self, stack: Stack):
+        self.stack = stack
+        self.client = StackClient(stack.robot_id, [stack.connect], telemetry=True, events=True)
+
+    def robot_time(self) -> float:
+        tel = self.client.wait_telemetry(lambda t: True, 10.0)
+        assert tel is not None, "no telemetry"
+        return tel["t_s"]
+
+    def wait(self, seconds: float) -> None:
+        """Waits ``seconds`` of robot time."""
+        end = self.robot_time() + seconds
+        assert self.client.wait_telemetry(lambda t: t["t_s"] >= end, 20.0 + 3.0 * seconds) is not None, \
+            f"robot time stalled (dead: {self.stack.dead()})"
+
+    def truth(self) -> dict:
+        return self.client.sim("status")["truth"]
+
+    def teleop(self, **values) -> None:
+        self.client.send_teleop(Teleop(client_id=TEST_CLIENT, take_control=True, **values))
+
+    def start_balancing(self, pose: dict | None = None, pitch_rad: float = 0.0) -> dict:
+        c = self.client
+        c.mode("damp", clear_estop=True)
+        c.sim("terrain", kind="flat")
+        c.sim("reset", hold=True, pitch_rad=pitch_rad, **({"pose": pose} if pose else {}))
+        self.teleop(height_m=(pose or {}).get("height_m", 0.52))
+        assert c.mode("stand")["ok"]
+        self.wait(0.5)
+        assert c.mode("slide")["ok"]
+        self.wait(0.05)
+        c.sim("release")
+        return self.truth()
+
+    def mode(self) -> Mode:
+        return Mode(self.client.telemetry[-1]["mode"])
+
+    def sample(self, seconds: float, every_s: float = 0.02) -> list[tuple[dict, dict]]:
+        """(telemetry, truth) pairs every ``every_s`` of robot time for ``seconds``."""
+        out, end = [], self.robot_time() + seconds
+        next_t = self.robot_time()
+        while True:
+            tel = self.client.wait_telemetry(lambda t: t["t_s"] >= next_t, 10.0)
+            assert tel is not None
+            if tel["t_s"] >= end:
+                return out
+            out.append((tel, self.truth()))
+            next_t = tel["t_s"] + every_s
+
+    def close(self) -> None:
+        self.client.close()
+
+
+@pytest.fixture(scope="module")
+def run():
+    with Stack(timing="lockstep") as stack:
+        r = Run(stack)
+        try:
+            yield r
+        finally:
+            r.close()
+
+
+def _yaw_unwrapped(yaws):
+    return np.unwrap(np.array(yaws))
+
+
+def test_balances_30_s_at_nominal_height(run):
+    start = run.start_balancing()
+    run.wait(1.0)  # settling
+    samples = run.sample(29.0, every_s=0.05)
+    tilt = np.array([tel["lqr_state"][2] - tel["lqr_reference"][2] for tel, _ in samples])
+    pitch = np.array([tr["base_rpy_rad"][1] for _, tr in samples])
+    end = samples[-1][1]
+    drift = math.dist(end["wheel_centre_m"][:2], start["wheel_centre_m"][:2])
+    assert all(tel["mode"] == Mode.SLIDE for tel, _ in samples)
+    assert math.degrees(math.sqrt(np.mean(tilt ** 2))) < 0.5  # estimated pendulum tilt about equilibrium
+    assert math.degrees(np.std(pitch)) < 0.5  # ground truth: the base does not rock
+    assert drift < 0.05
+    assert len(samples) > 500  # 29 s really ran
+
+
+def _expected_pose(timeline, t_slide: float):
+    """Where the script says the robot ends: the controller's own limits and ramps, integrated."""
+    filt, dt = TeleopFilter(), 1e-3
+    x = y = psi = 0.0
+    entries, i, t = timeline.entries, 0, 0.0
+    while t < timeline.duration_s:
+        while i < len(entries) and entries[i].t <= t + 1e-9:
+            if entries[i].values:
+                filt.receive(Teleop(client_id=1, take_control=True, **{**filt.values, **entries[i].values}), t)
+            i += 1
+        filt.latest_t = t  # the scripted client keeps sending: no timeout
+        filt.update(t, dt)
+        if t >= t_slide:
+            v, w = filt.values["speed_m_s"], filt.values["yaw_rate_rad_s"]
+            x += v * math.cos(psi) * dt
+            y += v * math.sin(psi) * dt
+            psi += w * dt
+        t += dt
+    return x, y, psi
+
+
+def test_drives_the_scripted_course_to_where_the_script_says(run):
+    timeline = load_timeline(REPO_ROOT / "scenarios" / "course.toml")
+    c = run.client
+    c.mode("damp")
+    c.sim("reset", hold=True)
+    start = run.truth()
+    assert play(c, timeline, client_id=TEST_CLIENT, quiet=True) == 0
+    end = run.truth()
+    x, y, psi = _expected_pose(timeline, t_slide=1.0)
+    assert (x, y) == pytest.approx((2.0, -2.0), abs=0.02)  # the course: 2 m forward, 90° left, 2 m back
+    dx = end["wheel_centre_m"][0] - start["wheel_centre_m"][0]
+    dy = end["wheel_centre_m"][1] - start["wheel_centre_m"][1]
+    dyaw = end["base_rpy_rad"][2] - start["base_rpy_rad"][2]
+    assert math.hypot(dx - x, dy - y) < 0.10
+    assert abs(math.degrees(math.remainder(dyaw - psi, 2 * math.pi))) < 5.0
+    assert run.mode() == Mode.SLIDE
+
+
+def _timeline(*entries):
+    return parse_timeline({"at": [dict(e) for e in entries]})
+
+
+def test_reaches_2_m_s_in_a_straight_run(run):
+    run.start_balancing()
+    run.wait(0.5)
+    speeds = []
+    timeline = _timeline({"t": 0.0, "speed_m_s": 2.0}, {"t": 3.0, "speed_m_s": 0.0}, {"t": 5.0, "end": True})
+    player = threading.Thread(target=play, args=(run.client, timeline, TEST_CLIENT, 10.0, True))
+    player.start()
+    try:
+        for _ in range(110):  # 5.5 s
+            speeds.append(run.truth()["forward_speed_m_s"])
+            run.wait(0.05)
+    finally:
+        player.join(30)
+    assert max(speeds) > 1.95
+    assert run.mode() == Mode.SLIDE
+    assert abs(speeds[-1]) < 0.3  # and stopped again
+
+
+def test_tracks_a_yaw_rate_of_2_rad_s(run):
+    run.start_balancing()
+    run.wait(0.5)
+    timeline = _timeline({"t": 0.0, "yaw_rate_rad_s": 2.0}, {"t": 3.0, "yaw_rate_rad_s": 0.0}, {"t": 3.5, "end": True})
+    player = threading.Thread(target=play, args=(run.client, timeline, TEST_CLIENT, 10.0, True))
+    player.start()
+    try:
+        run.wait(1.2)
+        t0, yaw0 = run.truth()["t_s"], run.truth()["base_rpy_rad"][2]
+        yaws, times = [yaw0], [t0]
+        for _ in range(15):
+            run.wait(0.1)
+            tr = run.truth()
+            yaws.append(tr["base_rpy_rad"][2])
+            times.append(tr["t_s"])
+    finally:
+        player.join(30)
+    rate = (_yaw_unwrapped(yaws)[-1] - yaws[0]) / (times[-1] - times[0])
+    assert rate == pytest.approx(2.0, rel=0.15)
+    assert run.mode() == Mode.SLIDE
+
+
+def test_squats_while_balancing(run):
+    run.start_balancing()
+    run.wait(0.5)
+    c = run.client
+    for height in (0.36, 0.56):
+        run.teleop(height_m=height)
+        t_cmd = run.robot_time()
+        settled_at = None
+        while run.robot_time() - t_cmd < 2.0:
+            run.teleop(height_m=height)
+            run.wait(0.05)
+            z = run.truth()["base_position_m"][2]
+            if abs(z - height) < 0.01 and settled_at is None:
+                settled_at = run.robot_time() - t_cmd
+            elif abs(z - height) >= 0.01:
+                settled_at = None
+        assert settled_at is not None and settled_at < 1.0, f"height {height}: not settled within 1 s"
+        assert run.mode() == Mode.SLIDE
+
+
+def test_recovers_from_a_push_of_1_m_s(run):
+    start = run.start_balancing()
+    run.wait(1.0)
+    mass = 12.8
+    duration = 0.05
+    run.client.sim("push", force_n=[mass * 1.0 / duration, 0.0, 0.0], duration_s=duration)
+    run.wait(duration + 0.002)
+    dv = run.truth()["base_velocity_m_s"][0]
+    assert dv > 0.9  # the push really changed the base velocity by about 1 m/s
+    far = 0.0
+    for _ in range(40):
+        run.wait(0.1)
+        far = max(far, run.truth()["wheel_centre_m"][0] - start["wheel_centre_m"][0])
+    end = run.truth()
+    assert run.mode() == Mode.SLIDE
+    assert abs(end["wheel_centre_m"][0] - start["wheel_centre_m"][0]) < 1.0
+    assert far > 0.05  # it was pushed away, then came back
+
+
+def test_recovers_from_a_10_degree_tilt(run):
+    run.start_balancing(pitch_rad=math.radians(10.0))
+    run.wait(3.0)
+    tel = run.client.telemetry[-1]
+    assert run.mode() == Mode.SLIDE
+    assert abs(math.degrees(tel["lqr_state"][2] - tel["lqr_reference"][2])) < 1.0
+
+
+def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_replies(run, robot):
+    from whleaper.lqr import GainSchedule
+    from whleaper.model import nominal_joint_positions
+    from whleaper.pendulum import equivalent_pendulum
+    from whleaper.ik import LegIK, PoseCommand
+    c = run.client
+    q = nominal_joint_positions(robot)
+    q[robot.joint_index("left_hip_roll")] = -0.1
+    ep = equivalent_pendulum(robot, q)
+    reply = c.kinematics("pendulum", q=q.tolist())
+    assert reply["m_p"] == pytest.approx(ep.m_p, rel=1e-12)
+    assert reply["l_p"] == pytest.approx(ep.l_p, rel=1e-12)
+    assert reply["I_p"] == pytest.approx(ep.I_p, rel=1e-12)
+    com = c.kinematics("com", q=q.tolist())
+    assert com["mass_kg"] == pytest.approx(robot.total_mass_kg)
+    fk = c.kinematics("fk", q=q.tolist(), frames=["left_wheel_center"])
+    assert fk["frames"]["left_wheel_center"]["position_m"] == pytest.approx(ep.wheel_centers[0].tolist(), abs=1e-12)
+    ik = c.kinematics("ik", pose={"height_m": 0.45, "split_m": 0.05})
+    ref = LegIK(robot, posture=np.concatenate([q[l.pose_idx] for l in robot.legs.values()]) * 0 +
+                np.concatenate([nominal_joint_positions(robot)[l.pose_idx] for l in robot.legs.values()])
+                ).solve_pose(PoseCommand(base_height_m=0.45, leg_split_m=0.05))
+    assert all(ik["reachable"].values())
+    assert ik["q"][0:4] == pytest.approx(ref["left"].q.tolist(), abs=1e-6)
+    limits = c.kinematics("limits")["joints"]
+    assert [j["name"] for j in limits] == list(robot.joint_names)
+    assert limits[3]["effort_nm"] == 50.0 and limits[4]["upper_rad"] is None
+    gains = c.kinematics("gains", q=q.tolist())
+    assert len(gains["k_forward"]) == 4 and gains["in_range"]
+    bad = [("pendulum", {"q": [1, 2]}, "ShapeMismatchError"),
+           ("pendulum", {"q": {"left_elbow": 0.1}}, "UnknownJointError"),
+           ("fk", {"frames": ["no_such_frame"]}, "UnknownFrameError"),
+           ("ik", {"pose": {"height_m": "high"}}, "ShapeMismatchError"),
+           ("com", {"q": [math.pi] * 10}, "InvalidInputError"),
+           ("limits", {"extra": 1}, "InvalidInputError")]
+    for query, body, error in bad:
+        with pytest.raises(RpcError) as info:
+            c.kinematics(query, **body)
+        assert info.value.type == error, (query, body, info.value)
+    replies = c.session.get(c.keys.kinematics("pendulum"), payload=b"{not json", timeout=5.0)
+    errs = [r.err for r in replies if r.err is not None]
+    assert errs and b"DecodeError" in errs[0].payload.to_bytes()
+    # Still serving after the errors.
+    assert c.kinematics("com")["mass_kg"] == pytest.approx(robot.total_mass_kg)
+
+
+def test_mode_rpc_refuses_walk_and_jump_with_a_reason(run):
+    run.start_balancing()
+    for mode in ("walk", "jump"):
+        reply = run.client.mode(mode)
+        assert not reply["ok"] and mode.upper() in reply["reason"]
+        assert reply["mode"] == "SLIDE"
+    with pytest.raises(RpcError) as info:
+        run.client.mode("fly")
+    assert info.value.type == "InvalidInputError"
+
+
+def test_emergency_stop_from_a_client_without_control_latches_damp(run):
+    run.start_balancing()
+    other = 777
+    run.client.send_teleop(Teleop(client_id=other, speed_m_s=1.0))  # not holding control: ignored
+    run.wait(0.2)
+    assert run.client.telemetry[-1]["speed_command"][0] == 0.0
+    run.client.send_teleop(Teleop(client_id=other, estop=True))
+    run.wait(0.1)
+    assert run.mode() == Mode.DAMP
+    assert not run.client.mode("stand")["ok"]  # latched
+    assert run.client.mode("stand", clear_estop=True)["ok"]
+    run.client.mode("damp")
+
+
+def _garbage(rng, valid: bytes, n: int):
+    """Random, truncated, extended, wrong-version and NaN-carrying payloads."""
+    out = []
+    for i in range(n):
+        kind = i % 5
+        if kind == 0:
+            out.append(rng.bytes(int(rng.integers(0, 1000))))
+        elif kind == 1:
+            out.append(valid[: int(rng.integers(0, len(valid)))])
+        elif kind == 2:
+            out.append(valid + rng.bytes(int(rng.integers(1, 64))))
+        elif kind == 3:
+            out.append(bytes([int(rng.integers(2, 256))]) + valid[1:])
+        else:
+            b = bytearray(valid)
+            off = 16 + 8 * int(rng.integers(0, (len(valid) - 16) // 8 - 2))
+            b[off:off + 8] = np.float64(np.nan if rng.random() < 0.5 else np.inf).tobytes()
+            out.append(bytes(b))
+    return out
+
+
+def test_10000_bad_payloads_on_each_key_stop_no_service(run, rng):
+    from whleaper.messages import encode_command, encode_state, encode_teleop
+    start = run.start_balancing()
+    run.wait(0.5)
+    c = run.client
+    before = c.mode()["counters"]["decode_errors"]
+    sim_before = sum(c.sim("status")["decode_errors"].values())
+    z = np.zeros(10)
+    valid = {c.keys.state: encode_state(1, 0.0, [1, 0, 0, 0], [0, 0, 0], [0, 0, 9.81], z, z, z),
+             c.keys.command: encode_command(1, 1, 0.0, z, z, z, z, z),
+             c.keys.teleop: encode_teleop(Teleop(client_id=9))}
+    pubs = {key: c.session.declare_publisher(key) for key in valid}
+    for key, payload in valid.items():
+        for i, junk in enumerate(_garbage(rng, payload, 10_000)):
+            pubs[key].put(junk)
+            if i % 50 == 49:
+                time.sleep(0.002)  # about 20 kHz: more than the services' rates, less than their queues
+    run.wait(1.0)
+    assert run.stack.dead() == []
+    after = c.mode()["counters"]["decode_errors"]
+    sim_after = sum(c.sim("status")["decode_errors"].values())
+    assert after - before >= 19_000  # state and teleop junk counted by the controller
+    assert sim_after - sim_before >= 9_500  # command junk counted by the simulator
+    assert run.mode() == Mode.SLIDE  # and the robot is still balancing
+    assert math.dist(run.truth()["wheel_centre_m"][:2], start["wheel_centre_m"][:2]) < 0.2
+
+
+def test_killed_controller_leaves_the_motors_damping_within_20_ms_and_a_restart_stays_in_damp(run):
+    run.start_balancing()
+    run.wait(0.5)
+    ctl = run.stack.children["controller"]
+    ctl.kill()
+    deadline = time.monotonic() + 10
+    event = None
+    while time.monotonic() < deadline and event is None:
+        event = next((e for e in list(run.client.events) if e.get("kind") == "watchdog"), None)
+        time.sleep(0.01)
+    assert event is not None, "no watchdog event"
+    assert event["t_s"] - event["last_command_t_s"] <= 0.020 + 1e-9
+    assert run.client.sim("status")["damping"]
+    run.stack.start_controller()
+    run.client.telemetry.clear()
+    run.wait(1.0)
+    assert run.mode() == Mode.DAMP
+    status = run.client.sim("status")
+    assert status["damping"]  # the new controller sends disabled commands until asked
+    assert run.client.mode("stand")["ok"]
