@@ -11,6 +11,7 @@ Used by the teleop client, the kinematics query tool, the launcher, the benchmar
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections import deque
 
@@ -76,7 +77,14 @@ class StackClient:
                 raise TimeoutError(f"no service serves {key} (waited {timeout_s} s)")
             time.sleep(0.002)
         replies = querier.get(payload=encode_json(body or {}))
-        for reply in replies:
+        # Poll rather than block: a blocked thread's wake-up costs more than the query itself.
+        while True:
+            reply = replies.try_recv()
+            if reply is None:
+                if time.monotonic() > deadline + 1.0:
+                    break
+                os.sched_yield()
+                continue
             if reply.ok is not None:
                 return decode_json(reply.ok.payload.to_bytes(), "reply")
             err = decode_json(reply.err.payload.to_bytes(), "error reply").get("error", {})
@@ -108,6 +116,35 @@ class StackClient:
                 return self.telemetry[-1]
             time.sleep(0.005)
         return None
+
+    def robot_time(self, timeout_s: float = 10.0) -> float:
+        """The controller's latest robot time (needs ``telemetry=True``)."""
+        tel = self.wait_telemetry(lambda t: True, timeout_s)
+        if tel is None:
+            raise TimeoutError("no telemetry from the controller")
+        return tel["t_s"]
+
+    def wait_robot_time(self, seconds: float, timeout_s: float | None = None) -> None:
+        """Waits until ``seconds`` of robot time have passed."""
+        end = self.robot_time() + seconds
+        if self.wait_telemetry(lambda t: t["t_s"] >= end, timeout_s or 20.0 + 3.0 * seconds) is None:
+            raise TimeoutError(f"robot time did not advance by {seconds} s")
+
+    def start_balancing(self, pose: dict | None = None, pitch_rad: float = 0.0, client_id: int = 4242) -> dict:
+        """From anything to balancing: DAMP, flat terrain, robot reset on its support (``pose``,
+        extra ``pitch_rad``), STAND for 0.5 s, SLIDE, support released. Returns the ground truth
+        at release. Needs ``telemetry=True``."""
+        self.mode("damp", clear_estop=True)
+        self.sim("terrain", kind="flat")
+        self.sim("reset", hold=True, pitch_rad=pitch_rad, **({"pose": pose} if pose else {}))
+        self.send_teleop(Teleop(client_id=client_id, take_control=True, height_m=(pose or {}).get("height_m", 0.52)))
+        for mode, wait in (("stand", 0.5), ("slide", 0.05)):
+            reply = self.mode(mode)
+            if not reply["ok"]:
+                raise RuntimeError(f"{mode} refused: {reply['reason']}")
+            self.wait_robot_time(wait)
+        self.sim("release")
+        return self.sim("status")["truth"]
 
     def alive(self) -> set[str]:
         """Names of the services whose liveliness tokens are present."""

@@ -38,6 +38,9 @@ from whleaper.teleop import parse_mode
 from .transport import Service, add_common_arguments, log, reply_error, reply_json
 
 
+RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
+
+
 class ControllerService(Service):
     def __init__(self, args: argparse.Namespace):
         super().__init__("controller", args)
@@ -182,11 +185,20 @@ class ControllerService(Service):
         return out
 
     def _serve_kinematics(self) -> None:
+        """Serves kinematics queries. Waits blocked (no CPU, no GIL) until a query comes, then
+        polls for ``RPC_SPIN_S`` after each reply: a client's next query is answered without a
+        blocked thread's wake-up (~0.4 ms here), at the price of sharing the GIL while queries
+        keep coming."""
+        spin_until = 0.0
         while not self.stop.is_set():
             try:
-                query = self.kinematics_rpc.recv()  # blocks without the GIL
+                query = self.kinematics_rpc.try_recv() if time.perf_counter() < spin_until else \
+                    self.kinematics_rpc.recv()
             except Exception:  # noqa: BLE001 - the channel closes with the session
                 return
+            if query is None:
+                os.sched_yield()
+                continue
             name = str(query.key_expr).rsplit("/", 1)[-1]
             try:
                 payload = query.payload
@@ -198,7 +210,9 @@ class ControllerService(Service):
             except Exception as exc:  # noqa: BLE001 - never stop serving
                 self.count_error(exc)
                 reply_error(query, exc)
+            del query  # the query completes (its final reply goes out) when released
             self.rpc_served += 1
+            spin_until = time.perf_counter() + RPC_SPIN_S
 
 
 def _bad(message: str):

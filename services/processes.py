@@ -22,6 +22,16 @@ from collections import deque
 from pathlib import Path
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the parent dies, even by SIGKILL (Linux), so a
+    killed launcher or test leaves no stray process behind."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -37,7 +47,8 @@ class ChildProcess:
         self.ready = threading.Event()
         self.popen = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                      env={**os.environ, **(env or {})}, cwd=Path(__file__).resolve().parents[1])
+                                      env={**os.environ, **(env or {})}, cwd=Path(__file__).resolve().parents[1],
+                                      preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         self._reader = threading.Thread(target=self._read, name=f"{name}-stdout", daemon=True)
         self._reader.start()
 

@@ -28,15 +28,11 @@ class Run:
         self.client = StackClient(stack.robot_id, [stack.connect], telemetry=True, events=True)
 
     def robot_time(self) -> float:
-        tel = self.client.wait_telemetry(lambda t: True, 10.0)
-        assert tel is not None, "no telemetry"
-        return tel["t_s"]
+        return self.client.robot_time()
 
     def wait(self, seconds: float) -> None:
         """Waits ``seconds`` of robot time."""
-        end = self.robot_time() + seconds
-        assert self.client.wait_telemetry(lambda t: t["t_s"] >= end, 20.0 + 3.0 * seconds) is not None, \
-            f"robot time stalled (dead: {self.stack.dead()})"
+        self.client.wait_robot_time(seconds)
 
     def truth(self) -> dict:
         return self.client.sim("status")["truth"]
@@ -45,17 +41,7 @@ class Run:
         self.client.send_teleop(Teleop(client_id=TEST_CLIENT, take_control=True, **values))
 
     def start_balancing(self, pose: dict | None = None, pitch_rad: float = 0.0) -> dict:
-        c = self.client
-        c.mode("damp", clear_estop=True)
-        c.sim("terrain", kind="flat")
-        c.sim("reset", hold=True, pitch_rad=pitch_rad, **({"pose": pose} if pose else {}))
-        self.teleop(height_m=(pose or {}).get("height_m", 0.52))
-        assert c.mode("stand")["ok"]
-        self.wait(0.5)
-        assert c.mode("slide")["ok"]
-        self.wait(0.05)
-        c.sim("release")
-        return self.truth()
+        return self.client.start_balancing(pose, pitch_rad, TEST_CLIENT)
 
     def mode(self) -> Mode:
         return Mode(self.client.telemetry[-1]["mode"])

@@ -1,0 +1,99 @@
+"""Closed loop in real time at 1 kHz: simulator and controller as separate processes over zenoh,
+the robot balancing, for ``--seconds`` (default 60); then the same loop in one process without
+zenoh, so the cost of the network shows as a ratio.
+
+Prints one JSON line:
+- ``on_time_ratio``: share of ticks whose command arrived within the period (target >= 0.999);
+- ``latency_us``: state published → answering command received, at the simulator (one clock;
+  target p99 <= 1000);
+- ``compute_us``: the controller's compute per tick, decode to publish (target p99 <= 250);
+- ``inprocess_latency_us``: sensors read → command ready with both in one process (message
+  encode/decode included, no transport); ``network_over_inprocess_p50``: the ratio of the p50s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from common import percentiles, progress
+
+from clients.api import StackClient
+from services.processes import Stack
+
+
+def inprocess(ticks: int) -> list[float]:
+    """Simulator and controller in one process: the same work minus zenoh."""
+    from services.sim_world import SimWorld
+    from whleaper.controller import Controller
+    from whleaper.messages import Mode, decode_command, decode_state, encode_command, encode_state
+    from whleaper.model import load_whleaper
+    from whleaper.motors import clamp_command
+
+    robot = load_whleaper()
+    world, ctl = SimWorld(robot), Controller(robot)
+    world.reset(hold=True)
+    latencies, seq = [], 0
+    for k in range(ticks + 700):
+        if k == 1:
+            ctl.request_mode(Mode.STAND)
+        elif k == 500:
+            ctl.request_mode(Mode.SLIDE)
+        elif k == 550:
+            world.release()
+        t0 = time.perf_counter()
+        s = world.read()
+        seq += 1
+        state = decode_state(encode_state(seq, world.t, s.quat_wxyz, s.gyro, s.accel, s.q, s.dq, world.applied_tau,
+                                          None, world.faults()))
+        ctl.accept(state)
+        cmd = ctl.step(state)
+        c = decode_command(encode_command(seq, seq, state.t_s, cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff, cmd.enable))
+        if k >= 700:
+            latencies.append(1e6 * (time.perf_counter() - t0))
+        world.step(s, clamp_command(world.limits, c.q_des_rad, c.dq_des_rad_s, c.kp_nm_rad, c.kd_nms_rad, c.tau_ff_nm)
+                   if c.enable else None)
+    world.close()
+    return latencies
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0)
+    args = parser.parse_args()
+    progress(f"starting the stack (real time) for {args.seconds:g} s of balancing ...")
+    with Stack(timing="realtime") as stack:
+        with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
+            client.start_balancing()
+            client.wait_robot_time(1.0)
+            client.sim("stats", clear=True)
+            client.mode(stats=True, clear=True)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < args.seconds:
+                time.sleep(min(5.0, args.seconds - (time.monotonic() - t0)) if args.seconds > 0 else 0)
+                progress(f"  {time.monotonic() - t0:5.1f} s")
+            sim = client.sim("stats")
+            ctl = client.mode(stats=True)
+            fell = ctl["mode"] != "SLIDE"
+    progress("in-process loop ...")
+    local = inprocess(10_000)
+    lat = sim["latency_us"]
+    result = {
+        "seconds": args.seconds, "ticks": sim["ticks"], "answered": sim["answered"],
+        "on_time_ratio": round(sim["on_time_ratio"], 5),
+        "latency_us": {k: round(v, 1) for k, v in lat.items()},
+        "compute_us": {k: round(ctl["compute_us"][k], 1) for k in ("p50", "p99", "max")},
+        "inprocess_latency_us": percentiles(local),
+        "network_over_inprocess_p50": round(lat["p50"] / float(np.percentile(local, 50)), 2),
+        "controller_mode_at_end": ctl["mode"], "fell": fell,
+        "targets": {"on_time_ratio": ">= 0.999", "latency_us.p99": "<= 1000", "compute_us.p99": "<= 250"},
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,79 @@
+"""Kinematics RPC over zenoh: latency of each query type and queries per second, from a client
+process to the controller service (which is balancing nothing: the RPC alone).
+
+Prints one JSON line: ``latency_us`` {p50, p99, max} over all queries, ``per_query_p50_us``, and
+``queries_per_s`` (sequential calls, one in flight; and ``pipelined_queries_per_s`` with 16 in
+flight). Targets: p50 <= 500 µs, >= 1000 queries/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from common import percentiles, progress
+
+import zenoh
+
+from clients.api import StackClient
+from services.processes import Stack
+from whleaper.messages import encode_json
+
+QUERIES = {
+    "pendulum": {"q": {"left_knee": 1.2, "right_knee": 1.2}},
+    "fk": {"frames": ["left_wheel_center", "right_wheel_center"]},
+    "com": {},
+    "limits": {},
+    "gains": {"q": {"left_hip_roll": -0.1}},
+    "ik": {"pose": {"height_m": 0.45, "split_m": 0.04}},
+}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--queries", type=int, default=3000)
+    args = parser.parse_args()
+    progress(f"starting the controller; {args.queries} queries ...")
+    with Stack(simulator=False) as stack:
+        with StackClient(stack.robot_id, [stack.connect]) as client:
+            for name, body in QUERIES.items():  # warm up every path
+                client.kinematics(name, **body)
+            per, all_lat = {n: [] for n in QUERIES}, []
+            names = list(QUERIES)
+            t0 = time.perf_counter()
+            for i in range(args.queries):
+                name = names[i % len(names)]
+                t = time.perf_counter()
+                client.kinematics(name, **QUERIES[name])
+                dt = 1e6 * (time.perf_counter() - t)
+                per[name].append(dt)
+                all_lat.append(dt)
+            seq_rate = args.queries / (time.perf_counter() - t0)
+            # Pipelined: 16 queries in flight (pendulum), replies counted by callbacks.
+            querier = client.querier(client.keys.kinematics("pendulum"))
+            payload = encode_json(QUERIES["pendulum"])
+            n, done = 2000, [0]
+            t0 = time.perf_counter()
+            pending = []
+            for i in range(n):
+                pending.append(querier.get(payload=payload))
+                if len(pending) >= 16:
+                    for _ in pending.pop(0):
+                        done[0] += 1
+                        break
+            for handler in pending:
+                for _ in handler:
+                    done[0] += 1
+                    break
+            pipelined = done[0] / (time.perf_counter() - t0)
+    result = {"queries": args.queries, "latency_us": percentiles(all_lat),
+              "per_query_p50_us": {k: percentiles(v)["p50"] for k, v in per.items()},
+              "queries_per_s": round(seq_rate, 1), "pipelined_queries_per_s": round(pipelined, 1),
+              "targets": {"latency_us.p50": "<= 500", "queries_per_s": ">= 1000"}}
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
