@@ -35,7 +35,7 @@ from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
 from whleaper.teleop import parse_mode
 
-from .transport import Service, add_common_arguments, log, reply_error, reply_json
+from .transport import Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
@@ -99,6 +99,7 @@ class ControllerService(Service):
     def run(self) -> None:
         ctl = self.ctl
         self.worker.start()
+        freeze_heap()
         self.ready()
         last_state = time.monotonic()
         while not self.stop.is_set():

@@ -37,7 +37,7 @@ from whleaper.rpc import POSE_FIELDS
 from whleaper.ik import PoseCommand
 
 from .sim_world import ImuNoise, SimWorld
-from .transport import Service, add_common_arguments, log, reply_error, reply_json
+from .transport import Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
 class LatencyStats:
@@ -123,6 +123,7 @@ class Simulator(Service):
         args, world = self.args, self.world
         world.set_terrain("flat")
         world.reset(hold=True)
+        freeze_heap()
         self.ready()
         next_tick = time.perf_counter()
         last_report = time.monotonic()

@@ -15,6 +15,7 @@ thread), and sessions are closed explicitly (an unclosed session can hang the pr
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -93,6 +94,13 @@ class Service:
                 self._token.undeclare()
         finally:
             self.session.close()
+
+
+def freeze_heap() -> None:
+    """Moves everything allocated at start-up out of the garbage collector's sight: the periodic
+    full collections then scan only what the loop allocates (no multi-millisecond pauses)."""
+    gc.collect()
+    gc.freeze()
 
 
 def log(name: str, message: str) -> None:

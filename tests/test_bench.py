@@ -19,3 +19,22 @@ def test_tick_bench_prints_p50_p99_max_as_one_json_line():
     assert 0.0 < tick["p50"] <= tick["p99"] <= tick["max"]
     assert set(figures["stages_p50_us"]) == {"estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward"}
     assert figures["held_pose_tick_us"]["p50"] > 0.0
+
+
+def _bench(name: str, *args: str) -> dict:
+    run = subprocess.run([sys.executable, str(BENCH.parent / name), *args], capture_output=True, text=True,
+                         timeout=300, check=True)
+    lines = [line for line in run.stdout.splitlines() if line.strip()]
+    assert len(lines) == 1, run.stdout
+    return json.loads(lines[0])
+
+
+def test_stack_benches_print_their_figures_as_one_json_line():
+    rpc = _bench("rpc.py", "--queries", "60")
+    assert 0.0 < rpc["latency_us"]["p50"] <= rpc["latency_us"]["p99"] and rpc["queries_per_s"] > 0
+    assert set(rpc["per_query_p50_us"]) == {"pendulum", "fk", "com", "limits", "gains", "ik"}
+    lock = _bench("lockstep.py", "--seconds", "2")
+    assert lock["realtime_factor"] > 0.1 and lock["controller_mode_at_end"] == "SLIDE"
+    loop = _bench("loop.py", "--seconds", "2")
+    assert loop["ticks"] > 1000 and 0.0 <= loop["on_time_ratio"] <= 1.0 and not loop["fell"]
+    assert loop["latency_us"]["p50"] > 0 and loop["inprocess_latency_us"]["p50"] > 0
