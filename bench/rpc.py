@@ -14,8 +14,6 @@ import time
 
 from common import percentiles, progress
 
-import zenoh
-
 from clients.api import StackClient
 from services.processes import Stack
 from whleaper.messages import encode_json

@@ -25,7 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from whleaper.errors import InvalidInputError
-from whleaper.messages import TELEMETRY_FALLEN, TELEOP_VALUES, Mode, Teleop
+from whleaper.messages import TELEMETRY_FALLEN, Mode, Teleop
 from whleaper.timeline import Entry, Timeline, load_timeline
 
 from services.transport import add_common_arguments, log

@@ -27,8 +27,7 @@ import numpy as np
 import zenoh
 
 from whleaper.controller import Controller
-from whleaper.errors import WhleaperError
-from whleaper.keys import KINEMATICS_QUERIES
+from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.lqr import GainSchedule
 from whleaper.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
 from whleaper.model import load_whleaper
@@ -165,7 +164,7 @@ class ControllerService(Service):
         ctl = self.ctl
         unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear"}
         if unknown:
-            raise _bad(f"mode request: unknown field(s) {sorted(unknown)}")
+            raise InvalidInputError(f"mode request: unknown field(s) {sorted(unknown)}")
         out = {"ok": True}
         if request.get("estop"):
             ctl.emergency_stop("mode RPC")
@@ -214,11 +213,6 @@ class ControllerService(Service):
             del query  # the query completes (its final reply goes out) when released
             self.rpc_served += 1
             spin_until = time.perf_counter() + RPC_SPIN_S
-
-
-def _bad(message: str):
-    from whleaper.errors import InvalidInputError
-    return InvalidInputError(message)
 
 
 def main(argv=None) -> int:

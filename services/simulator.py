@@ -28,7 +28,7 @@ import time
 import numpy as np
 import zenoh
 
-from whleaper.errors import WhleaperError
+from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.messages import (STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, DecodeError, decode_command,
                                decode_json, encode_state)
 from whleaper.model import load_whleaper
@@ -192,7 +192,7 @@ class Simulator(Service):
             command = None
             if pose is not None:
                 if not isinstance(pose, dict) or set(pose) - set(POSE_FIELDS):
-                    raise _bad(f"pose: expected an object with fields from {sorted(POSE_FIELDS)}")
+                    raise InvalidInputError(f"pose: expected an object with fields from {sorted(POSE_FIELDS)}")
                 command = PoseCommand(**{POSE_FIELDS[k]: float(v) for k, v in pose.items()})
             out = world.reset(q=request.get("q"), pose=command, pitch_rad=request.get("pitch_rad", 0.0),
                               yaw_rad=request.get("yaw_rad", 0.0), x_m=request.get("x_m", 0.0),
@@ -222,12 +222,7 @@ class Simulator(Service):
             if request.get("clear"):
                 self.stats.clear()
             return out
-        raise _bad(f"op {op!r}: expected reset, release, push, terrain, lock, status or stats")
-
-
-def _bad(message: str):
-    from whleaper.errors import InvalidInputError
-    return InvalidInputError(message)
+        raise InvalidInputError(f"op {op!r}: expected reset, release, push, terrain, lock, status or stats")
 
 
 def main(argv=None) -> int:

@@ -1,7 +1,5 @@
 """Wire messages: round trips, strict decoding, the protocol document in sync with the layouts."""
 
-import math
-
 import numpy as np
 import pytest
 

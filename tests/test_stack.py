@@ -89,6 +89,9 @@ def test_balances_30_s_at_nominal_height(run):
     assert math.degrees(np.std(pitch)) < 0.5  # ground truth: the base does not rock
     assert drift < 0.05
     assert len(samples) > 500  # 29 s really ran
+    (first, _), (last, _) = samples[0], samples[-1]
+    rate = (last["seq"] - first["seq"]) / (last["t_s"] - first["t_s"])
+    assert rate == pytest.approx(100.0, rel=0.02)  # telemetry at 100 Hz of robot time
 
 
 def _expected_pose(timeline, t_slide: float):
@@ -177,7 +180,6 @@ def test_tracks_a_yaw_rate_of_2_rad_s(run):
 def test_squats_while_balancing(run):
     run.start_balancing()
     run.wait(0.5)
-    c = run.client
     for height in (0.36, 0.56):
         run.teleop(height_m=height)
         t_cmd = run.robot_time()
@@ -222,7 +224,6 @@ def test_recovers_from_a_10_degree_tilt(run):
 
 
 def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_replies(run, robot):
-    from whleaper.lqr import GainSchedule
     from whleaper.model import nominal_joint_positions
     from whleaper.pendulum import equivalent_pendulum
     from whleaper.ik import LegIK, PoseCommand
@@ -239,8 +240,8 @@ def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_re
     fk = c.kinematics("fk", q=q.tolist(), frames=["left_wheel_center"])
     assert fk["frames"]["left_wheel_center"]["position_m"] == pytest.approx(ep.wheel_centers[0].tolist(), abs=1e-12)
     ik = c.kinematics("ik", pose={"height_m": 0.45, "split_m": 0.05})
-    ref = LegIK(robot, posture=np.concatenate([q[l.pose_idx] for l in robot.legs.values()]) * 0 +
-                np.concatenate([nominal_joint_positions(robot)[l.pose_idx] for l in robot.legs.values()])
+    nominal = nominal_joint_positions(robot)
+    ref = LegIK(robot, posture=np.concatenate([nominal[leg.pose_idx] for leg in robot.legs.values()])
                 ).solve_pose(PoseCommand(base_height_m=0.45, leg_split_m=0.05))
     assert all(ik["reachable"].values())
     assert ik["q"][0:4] == pytest.approx(ref["left"].q.tolist(), abs=1e-6)

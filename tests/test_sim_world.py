@@ -1,0 +1,126 @@
+"""The simulated robot side in-process: IMU emulation, terrain, joint locks, the support, pushes,
+and the zenoh configuration the processes start with."""
+
+import json
+import math
+
+import numpy as np
+import pybullet
+import pytest
+
+from services.sim_world import ImuNoise, SimWorld
+from services.transport import DEFAULT_CONFIG, make_config
+
+
+@pytest.fixture
+def world(robot):
+    w = SimWorld(robot)
+    yield w
+    w.close()
+
+
+def test_imu_reads_gravity_and_the_attitude_of_a_held_tilted_robot(robot, world):
+    world.reset(hold=True, pitch_rad=0.2)
+    for _ in range(5):
+        s = world.read()
+        world.step(s, None)
+    s = world.read()
+    w, x, y, z = s.quat_wxyz
+    pitch = math.asin(2 * (w * y - z * x))
+    truth_pitch = world.truth()["base_rpy_rad"][1]
+    assert pitch == pytest.approx(truth_pitch, abs=1e-6)
+    # At rest the accelerometer reads +g along the world's up axis, seen from the tilted IMU.
+    up_in_imu = np.array([-math.sin(truth_pitch), 0.0, math.cos(truth_pitch)])
+    assert s.accel == pytest.approx(9.81 * up_in_imu, abs=0.05)
+    assert np.abs(s.gyro).max() < 1e-3
+
+
+def test_imu_bias_and_noise_are_what_was_asked(robot):
+    w = SimWorld(robot, imu_noise=ImuNoise(gyro_std_rad_s=0.01, gyro_bias_rad_s=(0.02, 0.0, -0.01)), seed=1)
+    try:
+        w.reset(hold=True)
+        gyros = []
+        for _ in range(2000):
+            s = w.read()
+            gyros.append(s.gyro)
+            w.step(s, None)
+        g = np.array(gyros)
+        assert g.mean(axis=0) == pytest.approx([0.02, 0.0, -0.01], abs=1e-3)
+        assert g.std(axis=0) == pytest.approx([0.01] * 3, rel=0.1)
+    finally:
+        w.close()
+
+
+def _ground_height(world, x):
+    hit = pybullet.rayTest([x, 0.3, 2.0], [x, 0.3, -2.0], physicsClientId=world.client)[0]
+    return hit[3][2]
+
+
+def test_terrain_slope_step_barrier_and_obstacles_are_where_asked(robot, world):
+    world.set_terrain("slope", angle_deg=10.0)
+    assert _ground_height(world, 1.0) == pytest.approx(math.tan(math.radians(10.0)), abs=1e-3)  # uphill forward
+    out = world.reset(hold=False)
+    for _ in range(200):
+        world.step(world.read(), None)
+    centres = world.truth()["wheel_centres_m"]
+    for c in centres:  # wheels resting on the slope: centre one radius from the plane
+        n = np.array([-math.sin(math.radians(10)), 0.0, math.cos(math.radians(10))])
+        assert float(n @ np.array(c)) == pytest.approx(robot.wheel_radius_m, abs=3e-3)
+    assert out["base_position_m"][2] > 0.4
+    world.set_terrain("step", height_m=0.08, distance_m=1.0)
+    assert _ground_height(world, 0.5) == pytest.approx(0.0, abs=1e-6)
+    assert _ground_height(world, 3.0) == pytest.approx(0.08, abs=1e-6)
+    world.set_terrain("barrier", height_m=0.05, distance_m=1.0, depth_m=0.05)
+    assert _ground_height(world, 1.025) == pytest.approx(0.05, abs=1e-6)
+    assert _ground_height(world, 1.2) == pytest.approx(0.0, abs=1e-6)
+    world.set_terrain("obstacles", obstacles=[{"x_m": 2.0, "y_m": 0.3, "size_m": [0.2, 0.2, 0.3]}])
+    assert _ground_height(world, 2.0) == pytest.approx(0.3, abs=1e-6)
+    assert world.terrain["obstacles"] == 1
+    from whleaper.errors import InvalidInputError
+    for bad in ({"kind": "lava"}, {"kind": "slope", "angle_deg": 45}, {"kind": "step", "height_m": -0.1},
+                {"kind": "obstacles", "obstacles": [{"x_m": 1.0}]}):
+        with pytest.raises(InvalidInputError):
+            world.set_terrain(**bad)
+
+
+def test_locked_joints_do_not_move_whatever_the_command(robot, world):
+    world.reset(hold=True)
+    pos, _ = pybullet.getBasePositionAndOrientation(world.body, physicsClientId=world.client)
+    pybullet.changeConstraint(world.hold_cid, [pos[0], pos[1], pos[2] + 0.3], maxForce=5000,
+                              physicsClientId=world.client)  # lifted: the wheels swing free
+    locked = world.lock(["hip_roll", "hip_yaw"])
+    assert locked == ["hip_roll", "hip_yaw"]
+    roll, yaw = robot.joint_index("left_hip_roll"), robot.joint_index("left_hip_yaw")
+    q_des = np.zeros(10)
+    q_des[[roll, yaw]] = -0.3, 0.08
+    command = (q_des, np.zeros(10), np.full(10, 200.0), np.full(10, 2.0), np.zeros(10))
+    for _ in range(500):
+        world.step(world.read(), command)
+    s = world.read()
+    assert abs(s.q[roll]) < 1e-3 and abs(s.q[yaw]) < 1e-3
+    assert world.faults()[roll] & 8 and not world.faults()[robot.joint_index("left_knee")] & 8
+    world.lock([])
+    for _ in range(500):
+        world.step(world.read(), command)
+    assert world.read().q[roll] < -0.2  # unlocked, the command moves it
+
+
+def test_support_holds_the_base_and_a_push_moves_it_once_released(robot, world):
+    world.reset(hold=True)
+    z0 = world.truth()["base_position_m"][2]
+    for _ in range(300):
+        world.step(world.read(), None)  # damping: the legs would fold, the support holds the base
+    assert world.truth()["base_position_m"][2] == pytest.approx(z0, abs=2e-3)
+    world.reset(hold=False)
+    world.push([128.0, 0.0, 0.0], 0.1)  # 12.8 N s on 12.8 kg
+    for _ in range(100):
+        world.step(world.read(), None)
+    assert world.truth()["base_velocity_m_s"][0] > 0.6
+
+
+def test_default_zenoh_configuration_stays_on_this_machine():
+    config = make_config(DEFAULT_CONFIG)
+    listen = json.loads(config.get_json("listen/endpoints"))
+    assert listen and all(ep.startswith("tcp/127.0.0.1:") for ep in listen)
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
