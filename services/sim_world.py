@@ -94,6 +94,7 @@ class SimWorld:
         imu = robot.imu_placement()
         self._imu_pos, self._imu_rot = imu.translation.copy(), imu.rotation.copy()
         self._imu_quat = pin.Quaternion(self._imu_rot).coeffs().tolist()  # x y z w
+        self._imu_aligned = bool(np.allclose(self._imu_rot, np.eye(3), atol=1e-12))
         self.locked: set[str] = set()
         self._locked_idx: list[int] = []
         self._lock_flags = np.zeros(robot.num_joints, bool)
@@ -245,6 +246,8 @@ class SimWorld:
         c, robot = self.client, self.robot
         self._lock_flags = np.array([name.split("_", 1)[1] in self.locked for name in robot.joint_names])
         self._locked_idx = [i for i in range(robot.num_joints) if self._lock_flags[i]]
+        self._free_idx = [i for i in range(robot.num_joints) if not self._lock_flags[i]]
+        self._free_joints = [self.idx[i] for i in self._free_idx]
         for i, j in enumerate(self.idx):
             if self._lock_flags[i]:
                 # A locked joint is held by the engine's implicit (stable) position motor, stiff as a bolt.
@@ -263,14 +266,16 @@ class SimWorld:
         lin, ang = pybullet.getBaseVelocity(self.body, physicsClientId=c)
         link_pos, link_orn = pybullet.multiplyTransforms(pos, orn, *self._inertial_to_link)
         rot = np.array(pybullet.getMatrixFromQuaternion(link_orn)).reshape(3, 3)
-        r_imu = rot @ self._imu_rot
-        w = np.asarray(ang)
-        imu_pos = np.asarray(link_pos) + rot @ self._imu_pos
-        v_imu = np.asarray(lin) + np.cross(w, imu_pos - np.asarray(pos))
+        r_imu = rot if self._imu_aligned else rot @ self._imu_rot
+        # Velocity of the IMU point: v_com + ω × (p_imu − p_com) (floats: np.cross costs ~8 µs).
+        px, py, pz = (np.asarray(link_pos) + rot @ self._imu_pos - np.asarray(pos)).tolist()
+        wx, wy, wz = ang
+        v_imu = np.array((lin[0] + wy * pz - wz * py, lin[1] + wz * px - wx * pz, lin[2] + wx * py - wy * px))
         acc = np.zeros(3) if self._imu_vel_prev is None else (v_imu - self._imu_vel_prev) / self.dt
         self._imu_vel_prev = v_imu
-        accel = r_imu.T @ (acc + np.array([0.0, 0.0, GRAVITY]))
-        gyro = r_imu.T @ w
+        acc[2] += GRAVITY
+        accel = r_imu.T @ acc
+        gyro = r_imu.T @ np.array(ang)
         quat = _quat_mul(link_orn, self._imu_quat)
         noise = self.imu_noise
         if noise.gyro_std_rad_s or any(noise.gyro_bias_rad_s):
@@ -302,9 +307,8 @@ class SimWorld:
             tau[self._locked_idx] = 0.0
         self.applied_tau = tau
         c = self.client
-        free = [i for i in range(len(self.idx)) if not self._lock_flags[i]]
-        pybullet.setJointMotorControlArray(self.body, [self.idx[i] for i in free], pybullet.TORQUE_CONTROL,
-                                           forces=tau[free].tolist(), physicsClientId=c)
+        pybullet.setJointMotorControlArray(self.body, self._free_joints, pybullet.TORQUE_CONTROL,
+                                           forces=tau[self._free_idx].tolist(), physicsClientId=c)
         if self._push is not None:
             force, until = self._push
             if self.t < until:

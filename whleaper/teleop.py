@@ -64,6 +64,7 @@ class TeleopFilter:
                        for name, lim in self.limits.fields.items()}
         self._pose: PoseCommand = self._make_pose()
         self._last_mode: dict[int, Mode] = {}
+        self._settled = False  # all values at their targets since the last message
 
     def receive(self, msg: Teleop, t_s: float) -> tuple[bool, bool, Mode]:
         """Takes one message received at robot time ``t_s``.
@@ -79,29 +80,18 @@ class TeleopFilter:
         if msg.client_id != self.holder:
             self.ignored += 0 if msg.estop else 1
             return msg.estop, False, Mode.NONE
-        self.latest, self.latest_t, self.timed_out = msg, t_s, False
+        self.latest, self.latest_t, self.timed_out, self._settled = msg, t_s, False, False
         mode = msg.mode_request if msg.mode_request != previous else Mode.NONE
         return msg.estop, msg.clear_estop, mode
 
-    def release(self) -> None:
-        """Forget the holder (e.g. a new controller session)."""
-        self.holder, self.latest, self.latest_t = 0, None, None
-
-    def reset_to(self, height_m: float | None = None) -> None:
-        """Jump (no ramp) the filtered values to the defaults: speeds zero, pose nominal."""
-        for name, lim in self.limits.fields.items():
-            self.values[name] = min(max(getattr(self.default, name), lim.lower), lim.upper)
-        if height_m is not None:
-            lim = self.limits.fields["height_m"]
-            self.values["height_m"] = min(max(height_m, lim.lower), lim.upper)
-        self._pose = self._make_pose()
-
     def update(self, t_s: float, dt: float) -> None:
         """Advances the filtered values by one tick of ``dt`` at robot time ``t_s``."""
-        if self.latest is not None and t_s - self.latest_t > self.limits.timeout_s:
-            self.timed_out = True
+        if self.latest is not None and not self.timed_out and t_s - self.latest_t > self.limits.timeout_s:
+            self.timed_out, self._settled = True, False
+        if self._settled:  # every value at its target, nothing new: nothing to do (most ticks)
+            return
         src = self.latest
-        changed_pose = False
+        changed_pose = changed = False
         for name, lim in self.limits.fields.items():
             if src is None:
                 target = self.values[name] if not name.endswith("_s") else 0.0
@@ -115,10 +105,12 @@ class TeleopFilter:
                 step = lim.rate * dt
                 v = target if abs(target - v) <= step else v + math.copysign(step, target - v)
                 self.values[name] = v
+                changed = True
                 if not name.endswith("_s"):
                     changed_pose = True
         if changed_pose:
             self._pose = self._make_pose()
+        self._settled = not changed
 
     @property
     def pose(self) -> PoseCommand:
