@@ -198,3 +198,24 @@ def test_timelines_parse_strictly():
     assert parse_mode("Slide") == Mode.SLIDE and parse_mode(3) == Mode.SLIDE
     with pytest.raises(InvalidInputError):
         parse_mode(True)
+
+
+def test_references_and_ramps_follow_robot_time_when_states_are_skipped(ctl, robot):
+    """A controller that misses states (a late answer) must not slow the commanded motion down."""
+    _tick(ctl, robot, 1)
+    ctl.request_mode(Mode.STAND)
+    ctl.request_mode(Mode.SLIDE)
+    msg = Teleop(client_id=1, speed_m_s=0.5, yaw_rate_rad_s=1.0, take_control=True)
+    t = 0.001
+    for k in range(2, 202):  # 200 states, 3 ms apart: 0.6 s of robot time
+        if k % 10 == 2:
+            ctl.on_teleop(msg)
+        t += 0.003
+        st = _state(robot, k, t)
+        assert ctl.accept(st)
+        ctl.step(st)
+    v = ctl.teleop.values
+    assert v["speed_m_s"] == pytest.approx(0.5) and v["yaw_rate_rad_s"] == pytest.approx(1.0)  # ramps done
+    # x_ref integrates the ramped speed over 0.6 s: 0.5 m/s after a 0.25 s ramp at 2 m/s².
+    expected = 0.5 * (0.6 - 0.001) - 0.5 * 0.5 * 0.25
+    assert ctl.core.x_ref == pytest.approx(expected, abs=0.01)

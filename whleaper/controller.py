@@ -179,9 +179,10 @@ class Controller:
 
     def step(self, state: State) -> MotorCommand:
         """The command answering ``state`` (already accepted)."""
+        dt = self.settings.dt if self.t_s is None else min(state.t_s - self.t_s, self.settings.max_state_gap_s)
         self.t_s, self.state_seq, self._q_last = state.t_s, state.seq, state.q_rad
         self.counters["states"] += 1
-        self.teleop.update(state.t_s, self.settings.dt)
+        self.teleop.update(state.t_s, dt)  # ramps by the robot time that passed, skipped states included
         try:
             if self.mode == Mode.SLIDE:
                 return self._slide(state)

@@ -67,6 +67,7 @@ class BalanceCore:
         ``psi_rad`` None both take the heading of the first estimate (the robot keeps its heading)."""
         self.estimator.reset(x_m, psi_rad)
         self.x_ref, self.psi_ref = x_m, psi_rad
+        self._t_ref: float | None = None  # time of the last reference update
 
     def tick(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities,
              pose: PoseCommand, speed_m_s: float = 0.0, yaw_rate_rad_s: float = 0.0) -> CoreOutput:
@@ -80,10 +81,14 @@ class BalanceCore:
         est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
         ep = est.pendulum
         gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
-        self.x_ref += speed * self.dt
+        # The references advance by the time that really passed: a tick the caller skipped (a
+        # late state) must not slow the commanded speed down.
+        elapsed = self.dt if self._t_ref is None else min(max(t_s - self._t_ref, 0.0), 50.0 * self.dt)
+        self._t_ref = t_s
+        self.x_ref += speed * elapsed
         if self.psi_ref is None:
             self.psi_ref = est.psi_rad
-        self.psi_ref += yaw_rate * self.dt
+        self.psi_ref += yaw_rate * elapsed
         k0, k1, k2, k3 = gain.k_forward.tolist()
         u_fwd = gain.torque_eq_nm - (k0 * (est.x_m - self.x_ref) + k1 * (est.x_dot_m_s - speed)
                                      + k2 * (est.theta_rad - gain.theta_eq_rad) + k3 * est.theta_dot_rad_s)
