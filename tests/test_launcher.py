@@ -37,9 +37,11 @@ def _wait_line(proc, text: str, timeout_s: float) -> list[str]:
     raise AssertionError(f"{text!r} not printed:\n{''.join(lines[-30:])}")
 
 
-def test_up_drives_the_demo_course_and_stops_every_process():
+@pytest.mark.parametrize("timing", ["lockstep", "realtime"])
+def test_up_drives_the_demo_course_and_stops_every_process(timing):
+    """The README's main job, in both timing modes (real time: what a user sees)."""
     robot_id = f"up-{uuid.uuid4().hex[:6]}"
-    proc = _whleaper("up", "--timing", "lockstep", "--port", str(free_port()), "--robot-id", robot_id)
+    proc = _whleaper("up", "--timing", timing, "--port", str(free_port()), "--robot-id", robot_id)
     try:
         out, _ = proc.communicate(timeout=180)
     finally:
