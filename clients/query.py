@@ -68,7 +68,7 @@ def _print_human(query: str, reply: dict) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Query the controller's kinematics RPC")
+    parser = argparse.ArgumentParser(prog="whleaper query", description="Query the controller's kinematics RPC")
     add_common_arguments(parser)
     parser.add_argument("query", choices=(*KINEMATICS_QUERIES, "mode"))
     parser.add_argument("mode", nargs="?", help="mode query: the mode to request")

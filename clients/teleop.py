@@ -136,7 +136,7 @@ def run_interactive(client: StackClient, source, client_id: int, rate_hz: float 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Whleaper teleop client")
+    parser = argparse.ArgumentParser(prog="whleaper teleop", description="Whleaper teleop client")
     add_common_arguments(parser)
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--script", type=Path, help="play a timeline file (TOML)")

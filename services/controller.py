@@ -216,7 +216,7 @@ class ControllerService(Service):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Whleaper controller service")
+    parser = argparse.ArgumentParser(prog="whleaper controller", description="Whleaper controller service")
     add_common_arguments(parser)
     args = parser.parse_args(argv)
     service = ControllerService(args)

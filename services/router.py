@@ -19,7 +19,7 @@ from .transport import DEFAULT_ROUTER, log
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="whleaper router", description=__doc__.splitlines()[0])
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER}: loopback only)")
     args = parser.parse_args(argv)

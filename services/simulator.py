@@ -226,7 +226,7 @@ class Simulator(Service):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Whleaper simulator process (pybullet)")
+    parser = argparse.ArgumentParser(prog="whleaper sim", description="Whleaper simulator process (pybullet)")
     add_common_arguments(parser)
     parser.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--gui", action="store_true", help="pybullet GUI instead of DIRECT")
