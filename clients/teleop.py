@@ -158,12 +158,19 @@ def main(argv=None) -> int:
         print(f"READY {NAME}", flush=True)
         if args.script is not None:
             return play(client, timeline, client_id, args.wait)
-        if args.gamepad:
-            from .gamepad import GamepadSource
-            source = GamepadSource(args.mapping)
-        else:
-            from .keyboard import KeyboardSource
-            source = KeyboardSource()
+        try:
+            if args.gamepad:
+                from .gamepad import GamepadNotFoundError, GamepadSource
+                try:
+                    source = GamepadSource(args.mapping)
+                except GamepadNotFoundError as exc:
+                    raise InvalidInputError(str(exc)) from None
+            else:
+                from .keyboard import KeyboardSource
+                source = KeyboardSource()
+        except InvalidInputError as exc:  # no gamepad, a bad mapping file: say so, no traceback
+            log(NAME, str(exc))
+            return 2
         try:
             return run_interactive(client, source, client_id)
         finally:

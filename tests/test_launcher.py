@@ -105,3 +105,11 @@ def test_query_tool_prints_the_pendulum_and_ik_and_reports_errors(controller_onl
     out = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "com", "--robot-id", "nobody", "--connect",
                           controller_only.connect, "--timeout", "1"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "no controller answered" in out.stderr
+
+
+def test_teleop_without_a_gamepad_says_what_to_check_and_exits_2():
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "teleop", "--gamepad", "--robot-id", "nobody",
+                          "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "SDL_JOYSTICK_DEVICE": "/nonexistent"})
+    assert out.returncode == 2, out.stderr
+    assert "no gamepad found" in out.stderr and "--keyboard" in out.stderr and "Traceback" not in out.stderr
