@@ -175,7 +175,8 @@ class ControllerService(Service):
             out.update(ok=ok, reason=reason)
         out.update(mode=ctl.mode.name, estop=ctl.estop, fallen=ctl.fallen, counters=dict(ctl.counters),
                    errors=dict(self.errors), dropped_states=self.dropped_states, teleop_holder=ctl.teleop.holder,
-                   teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served)
+                   teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served,
+                   zenoh=self.links())
         if request.get("stats"):
             lat = np.array(self.compute_us) if self.compute_us else np.zeros(1)
             out["compute_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),

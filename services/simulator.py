@@ -216,7 +216,7 @@ class Simulator(Service):
                     "ticks_without_command": min(self.ticks_without_command, 10 ** 6),
                     "watchdog_trips": self.watchdog_trips, "last_command_t_s": self.last_command_t, "stale_commands": self.stale_commands,
                     "decode_errors": dict(self.errors), "terrain": world.terrain, "truth": world.truth(),
-                    "applied_tau_nm": world.applied_tau.tolist()}
+                    "applied_tau_nm": world.applied_tau.tolist(), "zenoh": self.links()}
         if op == "stats":
             out = self.stats.summary()
             if request.get("clear"):

@@ -85,6 +85,12 @@ class Service:
         body = {"source": self.name, "kind": kind, "message": message, **extra}
         self._events_pub.put(encode_json(body))
 
+    def links(self) -> dict:
+        """This session's zenoh id and the peers and routers it is directly connected to."""
+        info = self.session.info
+        return {"zid": str(info.zid()), "peers": sorted(str(z) for z in info.peers_zid()),
+                "routers": sorted(str(z) for z in info.routers_zid())}
+
     def count_error(self, exc: BaseException) -> None:
         self.errors[type(exc).__name__] += 1
 
