@@ -340,6 +340,12 @@ def test_10000_bad_payloads_on_each_key_stop_no_service(run, rng):
     assert math.dist(run.truth()["wheel_centre_m"][:2], start["wheel_centre_m"][:2]) < 0.2
 
 
+def test_simulator_and_controller_are_linked_directly_not_only_through_the_router(run):
+    sim, ctl = run.client.sim("status")["zenoh"], run.client.mode()["zenoh"]
+    assert ctl["zid"] in sim["peers"] and sim["zid"] in ctl["peers"]  # gossip through the router made the link
+    assert sim["routers"] == ctl["routers"] and len(sim["routers"]) == 1
+
+
 def test_killed_controller_leaves_the_motors_damping_within_20_ms_and_a_restart_stays_in_damp(run):
     run.start_balancing()
     run.wait(0.5)
