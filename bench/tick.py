@@ -4,7 +4,9 @@ Runs BalanceCore.tick over a synthetic 10 s trajectory at 1 kHz (a squat between
 0.56 m, the body rocking +-3 deg, the pose command changing every tick so the IK works each tick)
 and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, "stages_p50_us": ...}.
 ``held_pose_tick_us`` is the same tick while the pose command is held (the converged IK is skipped).
-A second pass times each stage on its own over the same inputs (where the time goes).
+The tick is the compiled one (``whleaper.native``) where it builds, as in the controller; the same
+ticks are then timed on the Python tick (``python_tick_us``), whose stages a last pass times each on
+its own over the same inputs (where the time goes).
 
 The machine is shared and its speed drifts between runs (here by up to 1.7x), so a fixed reference
 workload (Python arithmetic, small numpy operations and one Pinocchio call, like the tick's own
@@ -87,15 +89,43 @@ def stage_times(robot, core, inputs) -> dict[str, float]:
     return {k: round(float(np.median(v)), 1) for k, v in stages.items()}
 
 
+def time_core(core, inputs, warmup: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tick times [µs] with the pose command changing every tick, then with it held (the same
+    command object every tick, so once converged the IK step is skipped)."""
+    samples = np.zeros(len(inputs) - warmup)
+    for k, (t, quat, gyro, qj, dqj, pose) in enumerate(inputs):
+        t0 = time.perf_counter_ns()
+        core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+        t1 = time.perf_counter_ns()
+        if k >= warmup:
+            samples[k - warmup] = (t1 - t0) * 1e-3
+        if k % 2000 == 0:
+            print(f"tick {k}/{len(inputs)}", file=sys.stderr)
+    held = PoseCommand(base_height_m=0.48)
+    steady = np.zeros(min(len(samples), 3000))
+    core.reset()  # the held-pose pass replays the first inputs: restart the estimator's clock
+    for k, (t, quat, gyro, qj, dqj, _) in enumerate(inputs[: steady.size]):
+        t0 = time.perf_counter_ns()
+        core.tick(t, quat, gyro, qj, dqj, held, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+        steady[k] = (time.perf_counter_ns() - t0) * 1e-3
+    return samples, steady[100:]
+
+
+def _figures(samples: np.ndarray, steady: np.ndarray) -> tuple[dict, dict]:
+    return ({"p50": round(float(np.percentile(samples, 50)), 1), "p99": round(float(np.percentile(samples, 99)), 1),
+             "max": round(float(samples.max()), 1)},
+            {"p50": round(float(np.median(steady)), 1), "p99": round(float(np.percentile(steady, 99)), 1)})
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=10_000)
     parser.add_argument("--warmup", type=int, default=500)
     args = parser.parse_args(argv)
     robot = load_whleaper()
-    core = BalanceCore(robot)
+    core = BalanceCore(robot)  # the compiled tick where it builds (what the controller runs)
+    python_core = BalanceCore(robot, schedule=core.schedule, native=False)
     inputs = list(synthetic_inputs(robot, args.ticks + args.warmup, 1e-3))
-    samples = np.zeros(args.ticks)
     ref_data, ref_q = robot.model.createData(), robot.configuration(inputs[0][3])
 
     def time_reference(n: int = 1000) -> list[float]:
@@ -107,33 +137,15 @@ def main(argv=None) -> int:
         return out
 
     reference = time_reference()
-    for k, (t, quat, gyro, qj, dqj, pose) in enumerate(inputs):
-        t0 = time.perf_counter_ns()
-        core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
-        t1 = time.perf_counter_ns()
-        if k >= args.warmup:
-            samples[k - args.warmup] = (t1 - t0) * 1e-3
-        if k % 2000 == 0:
-            print(f"tick {k}/{len(inputs)}", file=sys.stderr)
-    # Held pose: the same command object every tick, so once converged the IK step is skipped.
-    held = PoseCommand(base_height_m=0.48)
-    steady = np.zeros(min(args.ticks, 3000))
-    core.reset()  # the held-pose pass replays the first inputs: restart the estimator's clock
-    for k, (t, quat, gyro, qj, dqj, _) in enumerate(inputs[: steady.size]):
-        t0 = time.perf_counter_ns()
-        core.tick(t, quat, gyro, qj, dqj, held, speed_m_s=0.3, yaw_rate_rad_s=0.1)
-        steady[k] = (time.perf_counter_ns() - t0) * 1e-3
-    steady = steady[100:]
+    tick, held = _figures(*time_core(core, inputs, args.warmup))
+    python_tick, python_held = _figures(*time_core(python_core, inputs, args.warmup))
     reference += time_reference()
-    p50, p99 = np.percentile(samples, [50, 99])
-    print(json.dumps({"tick_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1),
-                                  "max": round(float(samples.max()), 1)}, "ticks": args.ticks,
-                      "target_p99_us": 150,
-                      "held_pose_tick_us": {"p50": round(float(np.median(steady)), 1),
-                                            "p99": round(float(np.percentile(steady, 99)), 1)},
+    print(json.dumps({"native": core._native is not None, "tick_us": tick, "ticks": args.ticks, "target_p99_us": 150,
+                      "held_pose_tick_us": held, "python_tick_us": python_tick, "python_held_pose_tick_us": python_held,
+                      "python_over_tick_p50": round(python_tick["p50"] / tick["p50"], 2),
                       "reference_p50_us": round(float(np.median(reference)), 1),
-                      "tick_over_reference_p50": round(float(p50 / np.median(reference)), 2),
-                      "stages_p50_us": stage_times(robot, core, inputs[:3000])}))
+                      "tick_over_reference_p50": round(float(tick["p50"] / np.median(reference)), 2),
+                      "python_stages_p50_us": stage_times(robot, python_core, inputs[:3000])}))
     return 0
 
 

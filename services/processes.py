@@ -131,6 +131,9 @@ class Stack:
         return child
 
     def __enter__(self) -> "Stack":
+        if self.with_controller:
+            from whleaper import native
+            native.load()  # build the compiled tick here (once), not inside the controller's start-up
         try:
             router_args = [a for ep in self.router_listen for a in ("--listen", ep)]
             self.start_child("router", "services.router", router_args).wait_ready(self.ready_timeout_s)

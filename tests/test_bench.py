@@ -17,8 +17,9 @@ def test_tick_bench_prints_p50_p99_max_as_one_json_line():
     figures = json.loads(lines[0])
     tick = figures["tick_us"]
     assert 0.0 < tick["p50"] <= tick["p99"] <= tick["max"]
-    assert set(figures["stages_p50_us"]) == {"estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward"}
-    assert figures["held_pose_tick_us"]["p50"] > 0.0
+    assert set(figures["python_stages_p50_us"]) == {"estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward"}
+    assert figures["held_pose_tick_us"]["p50"] > 0.0 and figures["python_tick_us"]["p50"] > 0.0
+    assert figures["native"]  # the compiled tick builds on this machine
 
 
 def _bench(name: str, *args: str) -> dict:

@@ -210,7 +210,8 @@ class Controller:
         pose = self.teleop.pose
         ik = core.ik
         if pose is not core._pose:
-            core._targets = leg_targets_for_pose(self.robot, pose, dict(ik.axles))
+            core._target_axles = dict(ik.axles)
+            core._targets = leg_targets_for_pose(self.robot, pose, core._target_axles)
             core._pose, core._ik_converged = pose, False
         if not core._ik_converged:
             before = ik.q

@@ -16,7 +16,7 @@ from .estimation import EstimatedState, StateEstimator
 from .feedforward import GravityFeedforward
 from .ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
 from .lqr import GainSchedule, LqrWeights, ScheduledGain
-from .model import RobotModel, check_scalar, nominal_joint_positions
+from .model import RobotModel, check_scalar, check_vector, nominal_joint_positions
 from .wip import yaw_input_gain
 
 
@@ -36,9 +36,12 @@ class BalanceCore:
     and the LQR references (position and heading integrate the commanded speeds)."""
 
     def __init__(self, robot: RobotModel, schedule: GainSchedule | None = None, dt: float = 1e-3,
-                 weights: LqrWeights | None = None, ik_iterations_per_tick: int = 1, posture=None):
+                 weights: LqrWeights | None = None, ik_iterations_per_tick: int = 1, posture=None,
+                 native: bool | None = None):
         """``posture``: joint angles the legs return to when a task leaves them free (default:
-        Whleaper's nominal pose, or the middle of each joint range on another robot)."""
+        Whleaper's nominal pose, or the middle of each joint range on another robot).
+        ``native``: run the tick compiled (:mod:`whleaper.native`, same results); None: when it
+        builds on this machine, True: always (a build error raises), False: never."""
         self.robot, self.dt = robot, dt
         weights = weights or LqrWeights()
         self.schedule = schedule if schedule is not None else GainSchedule.for_robot(robot, weights, dt)
@@ -61,6 +64,13 @@ class BalanceCore:
         self._target_axles: dict[str, np.ndarray] = {}
         self._targets: dict[str, LegTargets] = {}
         self.reset()
+        self._native = None
+        if native is None or native:
+            from . import native as compiled
+            module = compiled.load(raise_errors=bool(native))
+            if module is not None:
+                from .native.bridge import NativeTick
+                self._native = NativeTick(self, module)
 
     def reset(self, x_m: float = 0.0, psi_rad: float | None = 0.0) -> None:
         """Restarts the estimate and the references at ``x_m`` and heading ``psi_rad``; with
@@ -78,13 +88,20 @@ class BalanceCore:
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
         q_meas = robot.check_joints("joint_positions", joint_positions)
         dq_meas = robot.check_joints("joint_velocities", joint_velocities)
-        est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
-        ep = est.pendulum
-        gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
+        t_s = check_scalar("t_s", t_s)
         # The references advance by the time that really passed: a tick the caller skipped (a
         # late state) must not slow the commanded speed down.
         elapsed = self.dt if self._t_ref is None else min(max(t_s - self._t_ref, 0.0), 50.0 * self.dt)
+        if self._native is not None:
+            quat = check_vector("imu_quat_wxyz", imu_quat_wxyz, 4)
+            gyro = check_vector("gyro_rad_s", gyro_rad_s, 3)
+            out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
+            self._t_ref = t_s
+            return out
+        est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
         self._t_ref = t_s
+        ep = est.pendulum
+        gain = self.schedule.lookup(ep.l_p, ep.I_p, yaw_input_gain(ep))
         self.x_ref += speed * elapsed
         if self.psi_ref is None:
             self.psi_ref = est.psi_rad

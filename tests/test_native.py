@@ -1,0 +1,139 @@
+"""The compiled balance tick (whleaper/native) against the Python tick: same outputs to 1e-9 over a
+synthetic trajectory, the same errors, and it must build here (no skip)."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from whleaper import native
+from whleaper.core import BalanceCore
+from whleaper.errors import InvalidInputError
+from whleaper.ik import PoseCommand
+from whleaper.lqr import GainSchedule
+
+DT = 1e-3
+TOL = 1e-9  # absolute, or relative for values above 1
+
+
+def synthetic_inputs(robot, n: int, dt: float):
+    """bench/tick.py's trajectory: a squat between 0.40 m and 0.56 m, the body rocking ±3°, the
+    pose command changing every tick."""
+    for k in range(n):
+        t = k * dt
+        height = 0.48 + 0.08 * math.sin(2 * math.pi * 0.5 * t)
+        c = max(-1.0, min(1.0, (height - robot.wheel_radius_m) / 0.5))
+        knee = 2.0 * math.acos(c)
+        qj = np.zeros(robot.num_joints)
+        qj[[2, 7]] = -0.5 * knee
+        qj[[3, 8]] = knee
+        qj[[4, 9]] = 3.0 * t
+        dqj = np.zeros(robot.num_joints)
+        dqj[[4, 9]] = 3.0
+        pitch = math.radians(3.0) * math.sin(2 * math.pi * 1.3 * t)
+        quat = np.array([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+        gyro = np.array([0.0, math.radians(3.0) * 2 * math.pi * 1.3 * math.cos(2 * math.pi * 1.3 * t), 0.0])
+        pose = PoseCommand(base_height_m=height + 0.002 * math.sin(40 * t), leg_split_m=0.02 * math.sin(t))
+        yield t, quat, gyro, qj, dqj, pose
+
+
+@pytest.fixture(scope="module")
+def module():
+    return native.load(raise_errors=True)  # a failed build fails here with the compiler's message
+
+
+@pytest.fixture(scope="module")
+def schedule(robot):
+    return GainSchedule.for_robot(robot)
+
+
+def _cores(robot, schedule):
+    return BalanceCore(robot, schedule, native=False), BalanceCore(robot, schedule, native=True)
+
+
+def test_native_library_is_built_and_available(module):
+    assert module is not None and native.available()
+
+
+def test_native_model_is_the_python_model(robot, schedule, module):
+    _, core = _cores(robot, schedule)
+    info = core._native.native.model_info()
+    model = robot.model
+    assert (info["njoints"], info["nq"], info["nv"]) == (model.njoints, model.nq, model.nv)
+    assert info["frame_names"] == [f.name for f in model.frames]
+
+
+def _error(a, b) -> float:
+    a, b = np.atleast_1d(np.asarray(a, float)), np.atleast_1d(np.asarray(b, float))
+    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+
+
+def test_native_tick_equals_the_python_tick(robot, schedule, module):
+    py_core, nat_core = _cores(robot, schedule)
+    held = PoseCommand(base_height_m=0.48)
+    worst = {}
+    for k, (t, quat, gyro, qj, dqj, pose) in enumerate(synthetic_inputs(robot, 3000, DT)):
+        if k >= 2000:  # then the command is held: the IK converges and is skipped
+            pose = held
+        a = py_core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+        b = nat_core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+        sa, sb, pa, pb = a.state, b.state, a.state.pendulum, b.state.pendulum
+        pairs = {
+            "q_des": (b.q_des, a.q_des), "tau_ff": (b.tau_ff, a.tau_ff),
+            "wheel_torque": (b.wheel_torque_nm, a.wheel_torque_nm),
+            "theta": (sb.theta_rad, sa.theta_rad), "theta_dot": (sb.theta_dot_rad_s, sa.theta_dot_rad_s),
+            "x": (sb.x_m, sa.x_m), "x_dot": (sb.x_dot_m_s, sa.x_dot_m_s),
+            "psi": (sb.psi_rad, sa.psi_rad), "psi_dot": (sb.psi_dot_rad_s, sa.psi_dot_rad_s),
+            "roll_pitch_yaw": ((sb.roll_rad, sb.pitch_rad, sb.yaw_rad), (sa.roll_rad, sa.pitch_rad, sa.yaw_rad)),
+            "l_p": (pb.l_p, pa.l_p), "I_p": (pb.I_p, pa.I_p), "m_p": (pb.m_p, pa.m_p),
+            "tilt_offset": (pb.tilt_offset_rad, pa.tilt_offset_rad),
+            "k_forward": (b.gain.k_forward, a.gain.k_forward), "k_yaw": (b.gain.k_yaw, a.gain.k_yaw),
+            "gain_eq": ((b.gain.theta_eq_rad, b.gain.torque_eq_nm), (a.gain.theta_eq_rad, a.gain.torque_eq_nm)),
+            "reference": (b.reference, a.reference), "ik_q": (nat_core.ik.q, py_core.ik.q),
+        }
+        for name, (x, y) in pairs.items():
+            worst[name] = max(worst.get(name, 0.0), _error(x, y))
+        assert b.gain.in_range == a.gain.in_range
+        assert nat_core._ik_converged == py_core._ik_converged
+    print("\nworst native-vs-Python difference:", {k: f"{v:.1e}" for k, v in worst.items()})
+    assert max(worst.values()) <= TOL, worst
+    assert (nat_core.ik.solves, nat_core.ik.failures) == (py_core.ik.solves, py_core.ik.failures)
+    assert py_core._ik_converged  # the held pose was reached: the last ticks skipped the QP
+    assert (nat_core.x_ref, nat_core.psi_ref) == pytest.approx((py_core.x_ref, py_core.psi_ref), abs=TOL)
+
+
+def test_native_tick_raises_the_python_errors(robot, schedule, module):
+    quat, gyro = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+    qj, dqj = np.zeros(robot.num_joints), np.zeros(robot.num_joints)
+    messages = []
+    for core in _cores(robot, schedule):
+        core.tick(0.01, quat, gyro, qj, dqj, PoseCommand())
+        with pytest.raises(InvalidInputError, match="not after") as stale:
+            core.tick(0.005, quat, gyro, qj, dqj, PoseCommand())
+        with pytest.raises(InvalidInputError, match="not a unit quaternion") as bad_quat:
+            core.tick(0.02, 3.0 * quat, gyro, qj, dqj, PoseCommand())
+        assert isinstance(stale.value, ValueError)
+        out = core.tick(0.02, quat, gyro, qj, dqj, PoseCommand())  # the state was left as it was
+        messages.append((str(stale.value), str(bad_quat.value), out.state.x_m))
+    assert messages[0] == messages[1]
+
+
+def test_balance_core_uses_the_native_tick_when_available(robot, schedule, module):
+    assert BalanceCore(robot, schedule)._native is not None
+    assert BalanceCore(robot, schedule, native=False)._native is None
+
+
+def test_native_tick_timing(robot, schedule, module):
+    """Micro-benchmark (printed, not asserted): 5000 ticks with the pose changing every tick."""
+    inputs = list(synthetic_inputs(robot, 5500, DT))
+    report = {}
+    for name, core in zip(("python", "native"), _cores(robot, schedule)):
+        samples = []
+        for t, quat, gyro, qj, dqj, pose in inputs:
+            t0 = time.perf_counter_ns()
+            core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
+            samples.append((time.perf_counter_ns() - t0) * 1e-3)
+        p50, p99 = np.percentile(samples[500:], [50, 99])
+        report[name] = f"p50 {p50:.1f} us, p99 {p99:.1f} us"
+    print("\ntick timing over 5000 ticks:", report)
