@@ -81,7 +81,7 @@ def build(path: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        print("compiling the native balance tick (about a minute, once) …", file=sys.stderr, flush=True)
+        print("compiling the native balance tick (1–3 minutes, once) …", file=sys.stderr, flush=True)
         t0 = time.monotonic()
         proc = subprocess.run(compile_command(Path(tmp)), capture_output=True, text=True)
         if proc.returncode != 0:
