@@ -7,6 +7,7 @@ benchmark run it in-process exactly as the service does.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,9 @@ from .ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
 from .lqr import GainSchedule, LqrWeights, ScheduledGain
 from .model import RobotModel, check_scalar, check_vector, nominal_joint_positions
 from .wip import yaw_input_gain
+
+
+_sum = np.add.reduce
 
 
 @dataclass(slots=True)
@@ -79,11 +83,37 @@ class BalanceCore:
         self.x_ref, self.psi_ref = x_m, psi_rad
         self._t_ref: float | None = None  # time of the last reference update
 
+    def _fast_inputs(self, t_s, quat, gyro, q, dq, speed, yaw_rate):
+        """The inputs as floats and float arrays if they all have the right types and shapes and
+        are finite (one check for all), else None: the per-input checks then name the bad one."""
+        n = self.robot.num_joints
+        if not (type(quat) is np.ndarray and type(gyro) is np.ndarray and type(q) is np.ndarray
+                and type(dq) is np.ndarray and quat.shape == (4,) and gyro.shape == (3,) and q.shape == (n,)
+                and dq.shape == (n,) and quat.dtype == np.float64 and gyro.dtype == np.float64
+                and q.dtype == np.float64 and dq.dtype == np.float64):
+            return None
+        try:
+            t_s, speed, yaw_rate = float(t_s), float(speed), float(yaw_rate)
+        except (TypeError, ValueError):
+            return None
+        if not math.isfinite(t_s + speed + yaw_rate + _sum(quat) + _sum(gyro) + _sum(q) + _sum(dq)):
+            return None
+        return t_s, quat, gyro, q, dq, speed, yaw_rate
+
     def tick(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities,
              pose: PoseCommand, speed_m_s: float = 0.0, yaw_rate_rad_s: float = 0.0) -> CoreOutput:
         robot = self.robot
         if not isinstance(pose, PoseCommand):
             raise InvalidInputError(f"pose: expected a PoseCommand, got {type(pose).__name__}")
+        if self._native is not None:
+            fast = self._fast_inputs(t_s, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities,
+                                     speed_m_s, yaw_rate_rad_s)
+            if fast is not None:  # all well formed (else the checks below raise the typed error)
+                t_s, quat, gyro, q_meas, dq_meas, speed, yaw_rate = fast
+                elapsed = self.dt if self._t_ref is None else min(max(t_s - self._t_ref, 0.0), 50.0 * self.dt)
+                out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
+                self._t_ref = t_s
+                return out
         speed = check_scalar("speed_m_s", speed_m_s)
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
         q_meas = robot.check_joints("joint_positions", joint_positions)

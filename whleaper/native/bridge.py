@@ -84,12 +84,13 @@ class NativeTick:
         self._wheels = (core.robot.wheel_mass_kg, core.robot.wheel_spin_inertia, core.robot.wheel_radius_m)
         self._pushed_targets = None  # the core._targets object the native core holds
         self._pushed_axles = (None, None)  # the ik.axles arrays the native core holds
+        from ..core import CoreOutput  # (core imports this module: import here, not at the top)
+        self._output = CoreOutput
 
     def tick(self, core, t_s: float, quat: np.ndarray, gyro: np.ndarray, q_meas: np.ndarray, dq_meas: np.ndarray,
              pose, speed: float, yaw_rate: float, ref_dt: float):
         """One tick from checked inputs (BalanceCore.tick has checked them); the references
         advance by ``ref_dt``."""
-        from ..core import CoreOutput
         ik, est = core.ik, core.estimator
         # The pose-target logic of BalanceCore.tick.
         if pose is not core._pose or core._refresh_targets:
@@ -141,4 +142,4 @@ class NativeTick:
         state = EstimatedState(out[s["base_rotation"]].reshape(3, 3), roll, pitch, yaw, out[s["omega"]], theta,
                                theta_dot, x, x_dot, psi, psi_dot, ep)
         gain = ScheduledGain(out[s["k_forward"]], out[s["k_yaw"]], theta_eq, torque_eq, in_range == 1.0)
-        return CoreOutput(out[s["q_des"]], out[s["tau"]], (m_l, m_r), state, gain, out[s["reference"]], core._targets)
+        return self._output(out[s["q_des"]], out[s["tau"]], (m_l, m_r), state, gain, out[s["reference"]], core._targets)
