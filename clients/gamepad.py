@@ -30,6 +30,8 @@ from whleaper.teleop import TeleopLimits
 DEFAULT_MAPPING = Path(__file__).parent / "gamepad.toml"
 LIMITS = TeleopLimits().fields  # the controller's range of every teleop field
 POSE_FIELDS = {"roll": "roll_rad", "split": "split_m", "heading": "heading_rad", "twist": "twist_rad"}
+# Simulator only: take the robot off its support (after SLIDE), or put it back on (after a fall).
+SIM_BUTTONS = {"release_support": {"op": "release"}, "reset_support": {"op": "reset", "hold": True}}
 # Mode buttons in priority order: pressed in the same poll, DAMP wins.
 MODE_BUTTONS = {"damp": Mode.DAMP, "stand": Mode.STAND, "slide": Mode.SLIDE, "walk": Mode.WALK, "jump": Mode.JUMP}
 
@@ -41,7 +43,7 @@ _SCHEMA: dict[str, str | dict[str, str]] = {
                                                 "height_up_m", "height_down_m")},
     "hat": {"index": "optional_index", "x": "pose", "x_step": "number", "y": "pose", "y_step": "number"},
     "buttons": {name: "optional_index" for name in (*MODE_BUTTONS, "take_control", "reset_pose", "estop",
-                                                    "clear_estop")},
+                                                    "clear_estop", *SIM_BUTTONS)},
 }
 
 
@@ -274,6 +276,9 @@ class GamepadSource:
             fields["mode_request"] = mode
         if "take_control" in pressed:
             fields["take_control"] = True
+        for name, request in SIM_BUTTONS.items():
+            if name in pressed:
+                fields["sim"] = dict(request)
         if held["estop"]:
             self._estop = True
         elif "clear_estop" in pressed:

@@ -42,6 +42,8 @@ STEPS = {
     "c": ("split_m", -SPLIT_STEP_M, LIMITS["split_m"].lower, LIMITS["split_m"].upper),
 }
 MODES = {"1": Mode.DAMP, "2": Mode.STAND, "3": Mode.SLIDE, "4": Mode.WALK, "5": Mode.JUMP}
+# Simulator only: take the robot off its support (after SLIDE), or put it back on (after a fall).
+SIM_KEYS = {"g": {"op": "release"}, "h": {"op": "reset", "hold": True}}
 
 HELP = f"""\
 keyboard teleop:
@@ -49,7 +51,8 @@ keyboard teleop:
   a / d   yaw rate +/- {YAW_STEP_RAD_S} rad/s (a: turn left)   space: speed and yaw rate to 0
   r / f   height +/- {HEIGHT_STEP_M} m    q / e  roll +/- {ROLL_STEP_RAD} rad    z / c  split +/- {SPLIT_STEP_M} m
   1 DAMP  2 STAND  3 SLIDE  4 WALK  5 JUMP    t  take control
-  x  EMERGENCY STOP    u  clear the emergency stop    Esc / Ctrl-C  quit"""
+  x  EMERGENCY STOP    u  clear the emergency stop    Esc / Ctrl-C  quit
+  simulator: g  release the support (after 3 SLIDE)    h  back onto the support (reset)"""
 
 
 class KeyboardSource:
@@ -90,6 +93,8 @@ class KeyboardSource:
             return {"estop": False, "clear_estop": True}
         if key == "t":
             return {"take_control": True}
+        if key in SIM_KEYS:
+            return {"sim": dict(SIM_KEYS[key])}
         return {}
 
     def _pending_keys(self) -> list[str]:

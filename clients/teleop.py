@@ -124,6 +124,12 @@ def run_interactive(client: StackClient, source, client_id: int, rate_hz: float 
         fields = source.poll()
         if fields is None:
             break
+        request = fields.pop("sim", None)
+        if request is not None:  # simulator control (support), not part of the teleop message
+            try:
+                client.sim(**request)
+            except (RpcError, TimeoutError) as exc:
+                log(NAME, f"sim {request['op']}: {exc}")
         if fields:
             sender.update(**fields)
         tel = client.telemetry[-1] if client.telemetry else None

@@ -79,7 +79,8 @@ def main(argv=None) -> int:
         teleop: ChildProcess | None = None
         if not args.no_teleop:
             extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]
-            teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra)
+            interactive = args.gamepad or args.keyboard  # draws its own status line on this terminal
+            teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra, capture=not interactive)
         while True:
             dead = [n for n in stack.dead() if n != "teleop"]
             if dead:

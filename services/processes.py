@@ -41,16 +41,23 @@ def free_port() -> int:
 class ChildProcess:
     """One child process; ``ready`` is set when it prints ``READY <name>``."""
 
-    def __init__(self, name: str, module: str, args: list[str], echo: bool = False, env: dict | None = None):
+    def __init__(self, name: str, module: str, args: list[str], echo: bool = False, env: dict | None = None,
+                 capture: bool = True):
+        """``capture=False``: the child writes to this terminal itself (an interactive client
+        drawing a status line); it counts as ready at once."""
         self.name, self.echo = name, echo
         self.lines: deque[str] = deque(maxlen=5000)
         self.ready = threading.Event()
-        self.popen = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
+        pipe = subprocess.PIPE if capture else None
+        self.popen = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=pipe,
+                                      stderr=subprocess.STDOUT if capture else None, text=True, bufsize=1,
                                       env={**os.environ, **(env or {})}, cwd=Path(__file__).resolve().parents[1],
                                       preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         self._reader = threading.Thread(target=self._read, name=f"{name}-stdout", daemon=True)
-        self._reader.start()
+        if capture:
+            self._reader.start()
+        else:
+            self.ready.set()
 
     def _read(self) -> None:
         for line in self.popen.stdout:
@@ -85,7 +92,8 @@ class ChildProcess:
             except subprocess.TimeoutExpired:
                 self.popen.kill()
                 self.popen.wait()
-        self._reader.join(1.0)
+        if self._reader.is_alive():
+            self._reader.join(1.0)
         return self.popen.returncode
 
     def kill(self) -> None:
@@ -120,8 +128,8 @@ class Stack:
             out += ["--config", str(self.config)]
         return out
 
-    def start_child(self, name: str, module: str, args: list[str]) -> ChildProcess:
-        child = ChildProcess(name, module, args, self.echo)
+    def start_child(self, name: str, module: str, args: list[str], capture: bool = True) -> ChildProcess:
+        child = ChildProcess(name, module, args, self.echo, capture=capture)
         self.children[name] = child
         return child
 

@@ -219,3 +219,25 @@ def test_references_and_ramps_follow_robot_time_when_states_are_skipped(ctl, rob
     # x_ref integrates the ramped speed over 0.6 s: 0.5 m/s after a 0.25 s ramp at 2 m/s².
     expected = 0.5 * (0.6 - 0.001) - 0.5 * 0.5 * 0.25
     assert ctl.core.x_ref == pytest.approx(expected, abs=0.01)
+
+
+def test_references_follow_the_estimate_while_the_robot_is_on_its_support(ctl, robot):
+    """Held by the simulator's support, the wheels turn without moving the robot: no position or
+    heading error may build up to be caught up at release."""
+    from whleaper.messages import STATE_SUPPORTED
+    _tick(ctl, robot, 1)
+    ctl.request_mode(Mode.STAND)
+    ctl.request_mode(Mode.SLIDE)
+    for k in range(2, 400):
+        if k % 20 == 2:
+            ctl.on_teleop(Teleop(client_id=1, speed_m_s=0.5, yaw_rate_rad_s=1.0, take_control=True))
+        st = _state(robot, k, k * DT)
+        st.flags |= STATE_SUPPORTED
+        assert ctl.accept(st)
+        ctl.step(st)
+    est = ctl.last.state
+    assert ctl.core.x_ref == pytest.approx(est.x_m, abs=1e-12) and ctl.core.psi_ref == pytest.approx(est.psi_rad, abs=1e-12)
+    st = _state(robot, 400, 0.4)  # released: the references integrate the commands again
+    assert ctl.accept(st)
+    ctl.step(st)
+    assert ctl.core.x_ref > ctl.last.state.x_m

@@ -104,6 +104,14 @@ def test_take_control_is_one_shot(pad):
     assert [src.poll().get("take_control", False) for _ in range(3)] == [True, False, False]
 
 
+def test_stick_clicks_release_and_reset_the_simulators_support_once_per_press(pad):
+    js, src = pad
+    js.buttons[10] = True  # right stick click
+    assert [src.poll().get("sim") for _ in range(2)] == [{"op": "release"}, None]
+    js.buttons[10], js.buttons[9] = False, True
+    assert src.poll().get("sim") == {"op": "reset", "hold": True}
+
+
 def test_estop_latches_until_clear(pad):
     js, src = pad
     assert src.poll()["estop"] is False
@@ -243,6 +251,8 @@ def test_keyboard_commands(keys):
     assert keys.handle_key("x") == {"estop": True}
     assert keys.handle_key("u") == {"estop": False, "clear_estop": True}
     assert keys.handle_key("t") == {"take_control": True}
+    assert keys.handle_key("g") == {"sim": {"op": "release"}}  # simulator: off the support
+    assert keys.handle_key("h") == {"sim": {"op": "reset", "hold": True}}
     assert keys.handle_key("?") == {}
     assert keys.handle_key("\x03") is None
     assert keys.handle_key("\x1b") is None

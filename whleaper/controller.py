@@ -32,8 +32,8 @@ import numpy as np
 from .core import BalanceCore, CoreOutput
 from .ik import leg_targets_for_pose
 from .lqr import GainSchedule
-from .messages import (TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT, Mode, State,
-                       Teleop)
+from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
+                       Mode, State, Teleop)
 from .model import RobotModel
 from .teleop import TeleopFilter, TeleopLimits
 
@@ -232,6 +232,10 @@ class Controller:
                         self.teleop.pose, values["speed_m_s"], values["yaw_rate_rad_s"])
         self.last = out
         est = out.state
+        if state.flags & STATE_SUPPORTED:
+            # On its support (simulator) the wheels turn without moving the robot: the references
+            # follow the estimate, so that no position or heading error builds up before release.
+            core.x_ref, core.psi_ref = est.x_m, est.psi_rad
         if abs(est.theta_rad - out.gain.theta_eq_rad) > s.fall_tilt_rad or abs(est.roll_rad) > s.fall_tilt_rad:
             self.fallen = True
             self._enter(Mode.DAMP, f"fall: tilt {math.degrees(est.theta_rad):.0f}°, roll {math.degrees(est.roll_rad):.0f}°")
