@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .core import BalanceCore, CoreOutput
-from .ik import leg_targets_for_pose
 from .lqr import GainSchedule
 from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
                        Mode, State, Teleop)
@@ -207,18 +206,9 @@ class Controller:
             return self._damp(state)
         if self._stand_q is None:
             self._stand_q = q[self._leg_idx].copy()
-        pose = self.teleop.pose
-        ik = core.ik
-        if pose is not core._pose:
-            core._target_axles = dict(ik.axles)
-            core._targets = leg_targets_for_pose(self.robot, pose, core._target_axles)
-            core._pose, core._ik_converged = pose, False
-        if not core._ik_converged:
-            before = ik.q
-            moved = ik.step(core._targets) - before
-            core._ik_converged = float(moved @ moved) < ik.settings.converged_step_rad ** 2
+        target = core.step_ik(self.teleop.pose)
         step = s.stand_joint_rate * s.dt
-        self._stand_q += np.clip(ik.q - self._stand_q, -step, step)
+        self._stand_q += np.clip(target - self._stand_q, -step, step)
         q_des = q.copy()
         q_des[self._leg_idx] = self._stand_q
         tau = self._zeros.copy()

@@ -83,6 +83,32 @@ class BalanceCore:
         self.x_ref, self.psi_ref = x_m, psi_rad
         self._t_ref: float | None = None  # time of the last reference update
 
+    def update_targets(self, pose: PoseCommand) -> None:
+        """The legs' IK targets for ``pose``, remade when a new pose command arrives or when the
+        wheels' camber (which moves their contact points) has moved since they were made."""
+        if pose is not self._pose or self._refresh_targets:
+            self._target_axles = dict(self.ik.axles)  # a snapshot: the IK replaces its entries
+            self._targets = leg_targets_for_pose(self.robot, pose, self._target_axles)
+            self._pose, self._refresh_targets, self._ik_converged = pose, False, False
+
+    def step_ik(self, pose: PoseCommand) -> np.ndarray:
+        """The leg angles of this tick for ``pose``: ``ik_iterations`` QP steps towards its targets.
+        Once the IK has converged on unchanged targets another step would return the same angles:
+        it is skipped (a held pose costs no QP)."""
+        self.update_targets(pose)
+        ik = self.ik
+        if not self._ik_converged:
+            for _ in range(self.ik_iterations):
+                before = ik.q
+                moved = ik.step(self._targets) - before
+                if float(moved @ moved) < ik.settings.converged_step_rad ** 2:
+                    self._ik_converged = True
+                    break
+            used = self._target_axles
+            if max(float(np.abs(ik.axles[side] - used[side]).max()) for side in used) > 1e-6:
+                self._refresh_targets = True
+        return ik.q
+
     def _fast_inputs(self, t_s, quat, gyro, q, dq, speed, yaw_rate):
         """The inputs as floats and float arrays if they all have the right types and shapes and
         are finite (one check for all), else None: the per-input checks then name the bad one."""
@@ -142,27 +168,8 @@ class BalanceCore:
         ky0, ky1 = gain.k_yaw.tolist()
         u_yaw = -(ky0 * (est.psi_rad - self.psi_ref) + ky1 * (est.psi_dot_rad_s - yaw_rate))
         ref = np.array((self.x_ref, speed, gain.theta_eq_rad, 0.0))
-        ik = self.ik
-        if pose is not self._pose or self._refresh_targets:
-            # Targets change when a new pose command arrives, or when the wheels' camber (which
-            # moves their contact points) has moved since the targets were made.
-            self._target_axles = dict(ik.axles)  # a snapshot: the IK replaces its entries
-            self._targets = leg_targets_for_pose(robot, pose, self._target_axles)
-            self._pose, self._refresh_targets, self._ik_converged = pose, False, False
         q_des = q_meas.copy()
-        # Once the IK has converged on unchanged targets another step would return the same
-        # angles: skip it (a held pose costs no QP).
-        if not self._ik_converged:
-            for _ in range(self.ik_iterations):
-                before = ik.q
-                moved = ik.step(self._targets) - before
-                if float(moved @ moved) < ik.settings.converged_step_rad ** 2:
-                    self._ik_converged = True
-                    break
-            used = self._target_axles
-            if max(float(np.abs(ik.axles[side] - used[side]).max()) for side in used) > 1e-6:
-                self._refresh_targets = True
-        q_des[self._leg_idx] = ik.q
+        q_des[self._leg_idx] = self.step_ik(pose)
         tau, _ = self.feedforward.torques(q_meas, ep, checked=True)  # gravity at the measured pose
         # Wheel torques: M_right − M_left = u_yaw, M_right + M_left = u_fwd.
         left, right = robot.legs["left"], robot.legs["right"]

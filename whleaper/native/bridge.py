@@ -17,7 +17,6 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from ..estimation import EstimatedState
-from ..ik import leg_targets_for_pose
 from ..lqr import ScheduledGain
 from ..pendulum import EquivalentPendulum
 
@@ -92,11 +91,7 @@ class NativeTick:
         """One tick from checked inputs (BalanceCore.tick has checked them); the references
         advance by ``ref_dt``."""
         ik, est = core.ik, core.estimator
-        # The pose-target logic of BalanceCore.tick.
-        if pose is not core._pose or core._refresh_targets:
-            core._target_axles = dict(ik.axles)
-            core._targets = leg_targets_for_pose(core.robot, pose, core._target_axles)
-            core._pose, core._refresh_targets, core._ik_converged = pose, False, False
+        core.update_targets(pose)
         run_ik = not core._ik_converged
         if run_ik:
             axles = ik.axles
@@ -104,7 +99,7 @@ class NativeTick:
                 self.native.set_axles(np.array([axles["left"], axles["right"]]))  # IK stepped in Python
                 self._pushed_axles = (axles["left"], axles["right"])
             if core._targets is not self._pushed_targets:
-                used = core._target_axles or axles  # made by the controller from the current axles
+                used = core._target_axles
                 self.native.set_targets(_targets_array(core._targets), np.array([used["left"], used["right"]]))
                 self._pushed_targets = core._targets
         psi_ref, psi, t_prev = core.psi_ref, est._psi, est._t_prev
