@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections import deque
 import sys
 import threading
 import time
@@ -34,7 +35,7 @@ from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
 from whleaper.teleop import parse_mode
 
-from .transport import Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
+from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
@@ -54,7 +55,7 @@ class ControllerService(Service):
         self.kinematics = KinematicsService(load_whleaper(), schedule, self._current_gain)
         log(self.name, f"model and gain schedule ready in {time.perf_counter() - t0:.1f} s")
         self.dropped_states = 0  # states superseded before the loop took them
-        self.compute_us: list[float] = []
+        self.compute_us: deque[float] = deque(maxlen=STATS_WINDOW)
         self.command_seq = 0
         self.rpc_served = 0
         k = self.keys
@@ -182,7 +183,7 @@ class ControllerService(Service):
             out["compute_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "max": float(lat.max()), "ticks": len(self.compute_us)}
             if request.get("clear"):
-                self.compute_us = []
+                self.compute_us.clear()
         return out
 
     def _serve_kinematics(self) -> None:

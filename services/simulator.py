@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections import deque
 import sys
 import time
 
@@ -37,7 +38,7 @@ from whleaper.rpc import POSE_FIELDS
 from whleaper.ik import PoseCommand
 
 from .sim_world import ImuNoise, SimWorld
-from .transport import Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
+from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
 class LatencyStats:
@@ -47,13 +48,14 @@ class LatencyStats:
         self.clear()
 
     def clear(self):
-        self.latencies_us: list[float] = []
+        self.latencies_us: deque[float] = deque(maxlen=STATS_WINDOW)  # the latest answers
         self.ticks = 0
+        self.answered = 0
         self.on_time = 0
 
     def summary(self) -> dict:
         lat = np.array(self.latencies_us) if self.latencies_us else np.zeros(1)
-        return {"ticks": self.ticks, "answered": len(self.latencies_us), "on_time": self.on_time,
+        return {"ticks": self.ticks, "answered": self.answered, "on_time": self.on_time,
                 "on_time_ratio": self.on_time / self.ticks if self.ticks else 0.0,
                 "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                "max": float(lat.max())}}
@@ -104,6 +106,7 @@ class Simulator(Service):
                 self._answered = True
                 latency = arrival - self._published_at
                 self.stats.latencies_us.append(1e6 * latency)
+                self.stats.answered += 1
                 self.stats.on_time += latency <= self.dt
             self.command = clamp_command(self.world.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
                                          cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None

@@ -21,18 +21,20 @@ import os
 import signal
 import sys
 import threading
-import time
 from collections import Counter
 from pathlib import Path
 
 import zenoh
 
 from whleaper.keys import Keys
-from whleaper.messages import encode_json
+from whleaper.messages import encode_json, error_reply
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+#: Timing samples a service keeps for its statistics (the latest 10 min at 1 kHz): bounded, so a
+#: service that runs for days does not grow.
+STATS_WINDOW = 600_000
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -118,14 +120,4 @@ def reply_json(query: zenoh.Query, body: dict) -> None:
 
 
 def reply_error(query: zenoh.Query, exc: BaseException) -> None:
-    from whleaper.messages import error_reply
     query.reply_err(encode_json(error_reply(exc)))
-
-
-def wait_until(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(interval_s)
-    return predicate()
