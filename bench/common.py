@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -20,3 +21,17 @@ def percentiles(values) -> dict:
 
 def progress(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
+
+
+@contextmanager
+def balancing_stack(timing: str, settle_s: float):
+    """A stack (simulator and controller processes) with the robot balancing for ``settle_s`` of
+    robot time, and the simulator's latency statistics cleared: yields a telemetry client."""
+    from clients.api import StackClient
+    from services.processes import Stack
+    with Stack(timing=timing) as stack:
+        with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
+            client.start_balancing()
+            client.wait_robot_time(settle_s)
+            client.sim("stats", clear=True)
+            yield client

@@ -11,10 +11,8 @@ import argparse
 import json
 import time
 
-from common import progress
+from common import balancing_stack, progress
 
-from clients.api import StackClient
-from services.processes import Stack
 from whleaper.messages import Teleop
 
 
@@ -23,18 +21,14 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="wall-clock seconds to measure")
     args = parser.parse_args()
     progress(f"starting the stack (lockstep) for {args.seconds:g} s ...")
-    with Stack(timing="lockstep") as stack:
-        with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
-            client.start_balancing()
-            client.wait_robot_time(0.5)
-            client.sim("stats", clear=True)
-            t_robot0, t0 = client.sim("status")["t_s"], time.monotonic()
-            while time.monotonic() - t0 < args.seconds:
-                client.send_teleop(Teleop(client_id=4242, speed_m_s=0.5, take_control=True))
-                time.sleep(0.05)
-            t_robot1, t1 = client.sim("status")["t_s"], time.monotonic()
-            stats = client.sim("stats")
-            mode = client.mode()["mode"]
+    with balancing_stack("lockstep", 0.5) as client:
+        t_robot0, t0 = client.sim("status")["t_s"], time.monotonic()
+        while time.monotonic() - t0 < args.seconds:
+            client.send_teleop(Teleop(client_id=4242, speed_m_s=0.5, take_control=True))
+            time.sleep(0.05)
+        t_robot1, t1 = client.sim("status")["t_s"], time.monotonic()
+        stats = client.sim("stats")
+        mode = client.mode()["mode"]
     factor = (t_robot1 - t_robot0) / (t1 - t0)
     print(json.dumps({"wall_s": round(t1 - t0, 2), "robot_s": round(t_robot1 - t_robot0, 2),
                       "realtime_factor": round(factor, 3), "tick_us": round(1e6 / factor / 1000.0, 1),

@@ -19,10 +19,7 @@ import time
 
 import numpy as np
 
-from common import percentiles, progress
-
-from clients.api import StackClient
-from services.processes import Stack
+from common import balancing_stack, percentiles, progress
 
 
 def inprocess(ticks: int) -> list[float]:
@@ -65,19 +62,15 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     args = parser.parse_args()
     progress(f"starting the stack (real time) for {args.seconds:g} s of balancing ...")
-    with Stack(timing="realtime") as stack:
-        with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
-            client.start_balancing()
-            client.wait_robot_time(1.0)
-            client.sim("stats", clear=True)
-            client.mode(stats=True, clear=True)
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < args.seconds:
-                time.sleep(min(5.0, args.seconds - (time.monotonic() - t0)) if args.seconds > 0 else 0)
-                progress(f"  {time.monotonic() - t0:5.1f} s")
-            sim = client.sim("stats")
-            ctl = client.mode(stats=True)
-            fell = ctl["mode"] != "SLIDE"
+    with balancing_stack("realtime", 1.0) as client:
+        client.mode(stats=True, clear=True)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < args.seconds:
+            time.sleep(min(5.0, args.seconds - (time.monotonic() - t0)) if args.seconds > 0 else 0)
+            progress(f"  {time.monotonic() - t0:5.1f} s")
+        sim = client.sim("stats")
+        ctl = client.mode(stats=True)
+        fell = ctl["mode"] != "SLIDE"
     progress("in-process loop ...")
     local = inprocess(10_000)
     lat = sim["latency_us"]

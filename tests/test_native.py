@@ -1,7 +1,6 @@
 """The compiled balance tick (whleaper/native) against the Python tick: same outputs to 1e-9 over a
 synthetic trajectory, the same errors, and it must build here (no skip)."""
 
-import math
 import time
 
 import numpy as np
@@ -12,30 +11,10 @@ from whleaper.core import BalanceCore
 from whleaper.errors import InvalidInputError
 from whleaper.ik import PoseCommand
 from whleaper.lqr import GainSchedule
+from whleaper.synthetic import synthetic_inputs
 
 DT = 1e-3
 TOL = 1e-9  # absolute, or relative for values above 1
-
-
-def synthetic_inputs(robot, n: int, dt: float):
-    """bench/tick.py's trajectory: a squat between 0.40 m and 0.56 m, the body rocking ±3°, the
-    pose command changing every tick."""
-    for k in range(n):
-        t = k * dt
-        height = 0.48 + 0.08 * math.sin(2 * math.pi * 0.5 * t)
-        c = max(-1.0, min(1.0, (height - robot.wheel_radius_m) / 0.5))
-        knee = 2.0 * math.acos(c)
-        qj = np.zeros(robot.num_joints)
-        qj[[2, 7]] = -0.5 * knee
-        qj[[3, 8]] = knee
-        qj[[4, 9]] = 3.0 * t
-        dqj = np.zeros(robot.num_joints)
-        dqj[[4, 9]] = 3.0
-        pitch = math.radians(3.0) * math.sin(2 * math.pi * 1.3 * t)
-        quat = np.array([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
-        gyro = np.array([0.0, math.radians(3.0) * 2 * math.pi * 1.3 * math.cos(2 * math.pi * 1.3 * t), 0.0])
-        pose = PoseCommand(base_height_m=height + 0.002 * math.sin(40 * t), leg_split_m=0.02 * math.sin(t))
-        yield t, quat, gyro, qj, dqj, pose
 
 
 @pytest.fixture(scope="module")
