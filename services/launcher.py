@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     sim_args = ["--report-every", "5"] + (["--gui"] if args.gui else [])
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
                   config=args.config, router_listen=args.router_listen)
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
     t0 = time.monotonic()
     code = 0
     try:

@@ -79,12 +79,18 @@ class Simulator(Service):
         self.stale_commands = 0
         self.stats = LatencyStats()
         self._published_at = 0.0
-        self._answered = False
+        self._answered = False  # the command answering the current state has arrived
+        self._fresh = False  # a new valid command arrived in this tick
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
         # Channels, not callbacks: zenoh's threads fill them without the GIL and the main loop
         # polls them (a yielding spin: ~3x lower latency than a blocking wake-up on this machine).
         self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
         self.rpc = self.session.declare_queryable(self.keys.sim, zenoh.handlers.FifoChannel(64))
+
+    @property
+    def damping(self) -> bool:
+        """Whether the motors damp: the controller disabled them, or the watchdog tripped."""
+        return self.command is None or self.ticks_without_command >= self.args.watchdog_ticks
 
     def _poll_commands(self) -> None:
         """Takes every command that has arrived; adopts the newest valid one."""
@@ -133,8 +139,7 @@ class Simulator(Service):
         while not self.stop.is_set():
             self._serve_requests()
             sensors = world.read()
-            damping = self.command is None or self.ticks_without_command >= args.watchdog_ticks
-            flags = STATE_IMU_VALID | (STATE_DAMPING if damping else 0) | (STATE_SUPPORTED if world.hold_cid is not None else 0)
+            flags = STATE_IMU_VALID | (STATE_DAMPING if self.damping else 0) | (STATE_SUPPORTED if world.hold_cid is not None else 0)
             self.seq += 1
             payload = encode_state(self.seq, world.t, sensors.quat_wxyz, sensors.gyro, sensors.accel, sensors.q,
                                    sensors.dq, world.applied_tau, None, world.faults(), flags)
@@ -150,12 +155,11 @@ class Simulator(Service):
             else:
                 self._wait_answer(next_tick + self.dt - args.step_margin)
             self.ticks_without_command = 0 if self._fresh else self.ticks_without_command + 1
-            damping = self.command is None or self.ticks_without_command >= args.watchdog_ticks
             if self.ticks_without_command == args.watchdog_ticks:
                 self.watchdog_trips += 1
                 self.event("watchdog", f"no valid command for {args.watchdog_ticks} ticks: motors damping",
                            t_s=world.t, last_command_t_s=self.last_command_t)
-            world.step(sensors, None if damping else self.command)
+            world.step(sensors, None if self.damping else self.command)
             next_tick += self.dt
             if not self.lockstep:
                 while time.perf_counter() < next_tick:  # late answers still count for the latency
@@ -167,7 +171,7 @@ class Simulator(Service):
                 last_report = time.monotonic()
                 s = self.stats.summary()
                 log(self.name, f"t={world.t:.1f} s ticks={s['ticks']} on time {100 * s['on_time_ratio']:.1f}% "
-                    f"latency p50 {s['latency_us']['p50']:.0f} µs damping={damping}")
+                    f"latency p50 {s['latency_us']['p50']:.0f} µs damping={self.damping}")
 
     # --- simulator-control RPC (served between ticks, in the main thread) ---------------------
 
@@ -215,7 +219,7 @@ class Simulator(Service):
             return {"locked": world.lock(request.get("joints", []))}
         if op == "status":
             return {"t_s": world.t, "seq": self.seq, "timing": self.args.timing,
-                    "damping": self.command is None or self.ticks_without_command >= self.args.watchdog_ticks,
+                    "damping": self.damping,
                     "ticks_without_command": min(self.ticks_without_command, 10 ** 6),
                     "watchdog_trips": self.watchdog_trips, "last_command_t_s": self.last_command_t, "stale_commands": self.stale_commands,
                     "decode_errors": dict(self.errors), "terrain": world.terrain, "truth": world.truth(),
