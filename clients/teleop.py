@@ -33,6 +33,7 @@ from services.transport import add_common_arguments, log
 from .api import RpcError, StackClient
 
 NAME = "teleop"
+RESEND_S = 0.05  # scripted mode: the longest wall-clock gap between two teleop messages
 
 
 class TeleopSender:
@@ -78,10 +79,16 @@ def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float 
         log(NAME, f"no telemetry from the controller within {wait_s:.0f} s")
         return 1
     t0, done, last_seq, sent = first["t_s"], 0, -1, 0
+    last_sent = time.monotonic()
     log(NAME, f"playing '{timeline.name}' ({timeline.duration_s:.1f} s of robot time), client id {client_id}")
     while True:
         tel = client.telemetry[-1] if client.telemetry else None
         if tel is None or tel["seq"] == last_seq:
+            if tel is not None and time.monotonic() - last_sent > RESEND_S:
+                # Telemetry is late or lost: keep sending, or the controller's teleop timeout
+                # would ramp the script's speeds to zero.
+                sender.send(tel["t_s"])
+                last_sent = time.monotonic()
             time.sleep(0.002)
             continue
         last_seq = tel["seq"]
@@ -106,6 +113,7 @@ def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float 
         sent += 1
         if sent % 2 == 1:  # telemetry is 100 Hz of robot time: teleop at 50 Hz
             sender.send(tel["t_s"])
+            last_sent = time.monotonic()
         if t >= timeline.duration_s:
             sender.send(tel["t_s"])
             break
