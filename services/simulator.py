@@ -42,9 +42,16 @@ from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments,
 
 
 class LatencyStats:
-    """State→command latency of the answers, as the simulator sees them (one clock)."""
+    """State→command latency of the answers, as the simulator sees them (one clock).
 
-    def __init__(self):
+    Every answered state counts once, also when its answer arrives after the next state went out
+    (late: in the latency figures, not on time); a state never answered counts against on-time.
+    """
+
+    HISTORY = 128  # states remembered for late answers (an answer more than 100 states old is stale)
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
         self.clear()
 
     def clear(self):
@@ -52,6 +59,23 @@ class LatencyStats:
         self.ticks = 0
         self.answered = 0
         self.on_time = 0
+        self._sent_at = np.zeros(self.HISTORY)
+        self._open_seq = np.full(self.HISTORY, -1, dtype=np.int64)  # sent, not answered yet (-1: none)
+
+    def sent(self, seq: int, t: float) -> None:
+        self.ticks += 1
+        self._sent_at[seq % self.HISTORY], self._open_seq[seq % self.HISTORY] = t, seq
+
+    def answer(self, seq: int, t: float) -> None:
+        """A command answering state ``seq`` arrived at ``t`` (the first answer counts; an
+        unknown, too old or repeated seq is ignored)."""
+        slot = seq % self.HISTORY
+        if seq >= 0 and self._open_seq[slot] == seq:
+            self._open_seq[slot] = -1
+            latency = t - float(self._sent_at[slot])
+            self.latencies_us.append(1e6 * latency)
+            self.answered += 1
+            self.on_time += latency <= self.period_s
 
     def summary(self) -> dict:
         lat = np.array(self.latencies_us) if self.latencies_us else np.zeros(1)
@@ -77,7 +101,7 @@ class Simulator(Service):
         self.watchdog_trips = 0
         self.last_command_t: float | None = None  # robot time of the tick the last command arrived in
         self.stale_commands = 0
-        self.stats = LatencyStats()
+        self.stats = LatencyStats(args.dt)
         self._published_at = 0.0
         self._answered = False  # the command answering the current state has arrived
         self._fresh = False  # a new valid command arrived in this tick
@@ -105,15 +129,12 @@ class Simulator(Service):
                 self.count_error(exc)
                 continue
             seq = cmd.state_seq
+            self.stats.answer(seq, arrival)  # before the staleness check: a late answer is still an answer
             if seq <= self.applied_seq or self.seq - seq > 100 or seq > self.seq:
                 self.stale_commands += 1
                 continue
-            if seq == self.seq and not self._answered:
+            if seq == self.seq:
                 self._answered = True
-                latency = arrival - self._published_at
-                self.stats.latencies_us.append(1e6 * latency)
-                self.stats.answered += 1
-                self.stats.on_time += latency <= self.dt
             self.command = clamp_command(self.world.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
                                          cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
             self.applied_seq = seq
@@ -145,8 +166,8 @@ class Simulator(Service):
                                    sensors.dq, world.applied_tau, None, world.faults(), flags)
             self._answered, self._fresh = False, False
             self._published_at = time.perf_counter()
+            self.stats.sent(self.seq, self._published_at)
             self.state_pub.put(payload)
-            self.stats.ticks += 1
             if self.lockstep:
                 # Wait for the answer while a controller is answering; with nobody answering, keep
                 # a real-time pace (and take an answer as soon as one comes).

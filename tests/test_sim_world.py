@@ -124,3 +124,27 @@ def test_default_zenoh_configuration_stays_on_this_machine():
     assert listen and all(ep.startswith("tcp/127.0.0.1:") for ep in listen)
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_latency_stats_count_a_late_answer_as_late_and_a_missing_one_against_on_time():
+    """The loop benchmark's figures: an answer arriving after the next state went out is in the
+    latency (2.5 ms here, not on time); a state never answered lowers the on-time ratio; repeated,
+    unknown and too-old answers are ignored."""
+    from services.simulator import LatencyStats
+
+    stats = LatencyStats(1e-3)
+    stats.sent(1, 0.000)
+    stats.answer(1, 0.0004)          # on time: 0.4 ms
+    stats.answer(1, 0.0005)          # a repeat: ignored
+    stats.sent(2, 0.001)
+    stats.sent(3, 0.002)
+    stats.sent(4, 0.003)
+    stats.answer(2, 0.0035)          # late: 2.5 ms, after states 3 and 4 went out
+    stats.answer(4, 0.0033)          # on time
+    stats.answer(99, 0.004)          # never sent
+    stats.sent(4 + LatencyStats.HISTORY, 0.2)
+    stats.answer(4, 0.2001)          # its slot now holds a newer state: ignored
+    s = stats.summary()
+    assert (s["ticks"], s["answered"], s["on_time"]) == (5, 3, 2)  # state 3 and the last one unanswered
+    assert s["on_time_ratio"] == pytest.approx(2 / 5)
+    assert max(stats.latencies_us) == pytest.approx(2500.0)
