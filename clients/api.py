@@ -33,12 +33,16 @@ class RpcError(RuntimeError):
 
 class StackClient:
     def __init__(self, robot_id: str = "whleaper", connect: list[str] | None = None, config=DEFAULT_CONFIG,
-                 listen: list[str] | None = None, telemetry: bool = False, events: bool = False):
+                 listen: list[str] | None = None, telemetry: bool = False, events: bool = False,
+                 truth: bool = False):
         self.keys = Keys(robot_id)
         self.session = zenoh.open(make_config(config, connect, listen))
         self._teleop_pub = None
         self.telemetry: deque = deque(maxlen=2000)  # decoded telemetry, newest last
         self.events: deque = deque(maxlen=2000)
+        self.truth: deque = deque(maxlen=2000)  # the simulator's ground truth (sim/truth), newest last
+        #: while not None, every telemetry and truth sample is also appended here (record())
+        self.recording: tuple[list, list] | None = None
         self._subs = []
         self._queriers: dict[str, zenoh.Querier] = {}
         if telemetry:
@@ -46,6 +50,13 @@ class StackClient:
         if events:
             self._subs.append(self.session.declare_subscriber(
                 self.keys.events, lambda s: self.events.append(decode_json(s.payload.to_bytes(), "event"))))
+        if truth:
+            self._subs.append(self.session.declare_subscriber(self.keys.truth, self._on_truth))
+
+    def record(self) -> tuple[list, list]:
+        """Starts keeping every telemetry and truth sample from now on; returns the two lists."""
+        self.recording = ([], [])
+        return self.recording
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, **kwargs) -> "StackClient":
@@ -53,9 +64,21 @@ class StackClient:
 
     def _on_telemetry(self, sample) -> None:
         try:
-            self.telemetry.append(decode_telemetry(sample.payload.to_bytes()))
+            tel = decode_telemetry(sample.payload.to_bytes())
         except ValueError:
-            pass
+            return
+        self.telemetry.append(tel)
+        if self.recording is not None:
+            self.recording[0].append(tel)
+
+    def _on_truth(self, sample) -> None:
+        try:
+            truth = decode_json(sample.payload.to_bytes(), "truth")
+        except ValueError:
+            return
+        self.truth.append(truth)
+        if self.recording is not None:
+            self.recording[1].append(truth)
 
     def querier(self, key: str, timeout_s: float = 5.0) -> zenoh.Querier:
         q = self._queriers.get(key)

@@ -17,15 +17,18 @@ the controller never answered or reported a fall, 2 on a bad timeline.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import random
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from whleaper.errors import InvalidInputError
 from whleaper.messages import TELEMETRY_FALLEN, Mode, Teleop
+from whleaper.scenario import Run
 from whleaper.timeline import Entry, Timeline, load_timeline
 
 from services.transport import add_common_arguments, log
@@ -71,13 +74,43 @@ def _describe(entry: Entry) -> str:
     return ", ".join(parts)
 
 
+def _play_controller(client: StackClient, entry: Entry) -> None:
+    """The entry's requests to the controller's mode RPC (a lock, a manoeuvre), said when refused."""
+    if entry.lock is not None:
+        client.sim("lock", kinds=list(entry.lock))
+        client.mode(lock=list(entry.lock))
+    if entry.manoeuvre is not None:
+        reply = client.mode(manoeuvre=entry.manoeuvre)
+        if isinstance(entry.manoeuvre, dict):
+            log(NAME, f"manoeuvre {entry.manoeuvre['name']}: {reply.get('manoeuvre_duration_s', 0):.2f} s")
+
+
+@dataclass
+class Played:
+    """What :func:`play` returns: the exit code and, for a scenario, its figures."""
+
+    code: int
+    t0: float = 0.0
+    figures: dict = field(default_factory=dict)  # check description -> (passed, value)
+    run: Run | None = None
+
+
 def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float = 60.0, quiet: bool = False) -> int:
-    """Plays ``timeline`` against the running stack; returns the exit code."""
+    """Plays ``timeline`` against the running stack; returns the exit code (1 on a fall or a
+    failed check)."""
+    return play_recorded(client, timeline, client_id, wait_s, quiet).code
+
+
+def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_s: float = 60.0,
+                  quiet: bool = False, limits=None) -> Played:
+    """Plays ``timeline``, recording the ground truth and telemetry, and evaluates its checks.
+    ``limits``: (lower, upper) joint ranges for the joint-limit metric."""
     sender = TeleopSender(client, client_id)
     first = client.wait_telemetry(lambda tel: True, wait_s)
     if first is None:
         log(NAME, f"no telemetry from the controller within {wait_s:.0f} s")
-        return 1
+        return Played(1)
+    telemetry_log, truth_log = client.record()
     t0, done, last_seq, sent = first["t_s"], 0, -1, 0
     last_sent = time.monotonic()
     log(NAME, f"playing '{timeline.name}' ({timeline.duration_s:.1f} s of robot time), client id {client_id}")
@@ -105,11 +138,20 @@ def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float 
             if entry.clear_estop:
                 fields["clear_estop"] = True
             sender.update(**fields)
+            if entry.mode == Mode.DAMP:  # at once, before a reset or a lock in the same entry
+                try:
+                    client.mode("damp")
+                except (RpcError, TimeoutError) as exc:
+                    log(NAME, f"damp: {exc}")
             for request in entry.sim:
                 try:
                     client.sim(**request)
                 except (RpcError, TimeoutError) as exc:
                     log(NAME, f"sim {request.get('op')}: {exc}")
+            try:
+                _play_controller(client, entry)
+            except (RpcError, TimeoutError) as exc:
+                log(NAME, f"t={entry.t:6.2f} s  refused: {exc}")
         sent += 1
         if sent % 2 == 1:  # telemetry is 100 Hz of robot time: teleop at 50 Hz
             sender.send(tel["t_s"])
@@ -118,8 +160,42 @@ def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float 
             sender.send(tel["t_s"])
             break
     final = client.telemetry[-1]
+    client.recording = None
     log(NAME, f"'{timeline.name}' done at t={final['t_s'] - t0:.2f} s, mode {Mode(final['mode']).name}")
-    return 1 if final["flags"] & TELEMETRY_FALLEN else 0
+    code = 1 if final["flags"] & TELEMETRY_FALLEN else 0
+    played = Played(code, t0)
+    if timeline.checks:
+        lower, upper = limits if limits is not None else (None, None)
+        run = played.run = Run(list(truth_log), list(telemetry_log), t0, lower, upper)
+        for check in timeline.checks:
+            try:
+                ok, value = check.evaluate(run)
+            except InvalidInputError as exc:
+                ok, value = False, float("nan")
+                log(NAME, f"check {check.describe()}: {exc}")
+            played.figures[check.describe()] = (ok, value)
+            log(NAME, f"{'PASS' if ok else 'FAIL'}  {check.describe()}: {value:.4g}")
+        passed = sum(ok for ok, _ in played.figures.values())
+        log(NAME, f"'{timeline.name}': {passed} of {len(played.figures)} checks passed")
+        print(json.dumps({"scenario": timeline.name, "passed": passed == len(played.figures),
+                          "figures": {k: round(v, 5) if math.isfinite(v) else None for k, (_, v) in played.figures.items()}}),
+              flush=True)
+        if passed < len(played.figures):
+            played.code = 1
+    return played
+
+
+def write_csv(path: Path, columns: dict[str, list]) -> None:
+    """Columns of equal length to a CSV file with a header row."""
+    import csv
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = list(columns)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(names)
+        for row in zip(*(columns[n] for n in names)):
+            w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in row])
 
 
 def run_interactive(client: StackClient, source, client_id: int, rate_hz: float = 50.0) -> int:
@@ -159,6 +235,7 @@ def main(argv=None) -> int:
     parser.add_argument("--mapping", type=Path, help="gamepad axis/button mapping (TOML)")
     parser.add_argument("--client-id", type=int, default=0, help="non-zero id (default: random)")
     parser.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the controller")
+    parser.add_argument("--csv", type=Path, help="scenario: write the recorded ground truth to this CSV")
     args = parser.parse_args(argv)
     client_id = args.client_id or random.Random(os.getpid() ^ time.time_ns()).randrange(1, 2 ** 31)
     if args.script is not None:
@@ -167,11 +244,20 @@ def main(argv=None) -> int:
         except InvalidInputError as exc:
             log(NAME, str(exc))
             return 2
-    client = StackClient.from_args(args, telemetry=True)
+    client = StackClient.from_args(args, telemetry=True, truth=args.script is not None and bool(timeline.checks))
     try:
         print(f"READY {NAME}", flush=True)
         if args.script is not None:
-            return play(client, timeline, client_id, args.wait)
+            limits = None
+            if timeline.checks:
+                from whleaper.model import load_whleaper
+                robot = load_whleaper()
+                limits = (robot.lower_rad, robot.upper_rad)
+            played = play_recorded(client, timeline, client_id, args.wait, limits=limits)
+            if args.csv is not None and played.run is not None:
+                write_csv(args.csv, played.run.table())
+                log(NAME, f"wrote {args.csv}")
+            return played.code
         try:
             if args.gamepad:
                 from .gamepad import GamepadNotFoundError, GamepadSource

@@ -30,6 +30,7 @@ import zenoh
 from whleaper.controller import Controller
 from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.lqr import GainSchedule
+from whleaper.manoeuvres import make_manoeuvre
 from whleaper.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
 from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
@@ -163,10 +164,15 @@ class ControllerService(Service):
 
     def handle_mode(self, request: dict) -> dict:
         ctl = self.ctl
-        unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear"}
+        unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear", "manoeuvre", "lock"}
         if unknown:
             raise InvalidInputError(f"mode request: unknown field(s) {sorted(unknown)}")
         out = {"ok": True}
+        if "lock" in request:
+            kinds = request["lock"]
+            if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
+                raise InvalidInputError("lock: expected a list of joint kinds, e.g. [\"hip_yaw\"] ([] unlocks)")
+            ctl.lock(kinds)
         if request.get("estop"):
             ctl.emergency_stop("mode RPC")
         if request.get("clear_estop"):
@@ -174,7 +180,17 @@ class ControllerService(Service):
         if "mode" in request:
             ok, reason = ctl.request_mode(parse_mode(request["mode"]), "mode RPC")
             out.update(ok=ok, reason=reason)
-        out.update(mode=ctl.mode.name, estop=ctl.estop, fallen=ctl.fallen, counters=dict(ctl.counters),
+        if "manoeuvre" in request:
+            spec = request["manoeuvre"]
+            if spec == "stop":
+                ctl.stop_manoeuvre()
+            else:
+                if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+                    raise InvalidInputError('manoeuvre: expected {"name": …, parameters…} or "stop"')
+                params = {k: v for k, v in spec.items() if k != "name"}
+                started = ctl.start_manoeuvre(make_manoeuvre(spec["name"], **params))
+                out["manoeuvre_duration_s"] = started.duration_s
+        out.update(mode=ctl.mode.name, estop=ctl.estop, manoeuvre=ctl.manoeuvre.name, locked=list(ctl.locked), fallen=ctl.fallen, counters=dict(ctl.counters),
                    errors=dict(self.errors), dropped_states=self.dropped_states, teleop_holder=ctl.teleop.holder,
                    teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served,
                    zenoh=self.links())

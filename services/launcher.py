@@ -2,6 +2,8 @@
 
     whleaper up                                  # simulator + controller + the scripted demo course
     whleaper up --script scenarios/squat.toml    # another timeline
+    whleaper up --scenario twist --timing lockstep   # a scenario by name: runs, prints its figures, passes or fails
+    whleaper up --list                           # the scenarios there are
     whleaper up --gamepad | --keyboard           # drive it yourself
     whleaper up --no-teleop --keep               # just the stack; clients connect to tcp/127.0.0.1:7447
 
@@ -47,10 +49,20 @@ def _summary(stack: Stack) -> None:
           f"{c['p50']:.0f} µs p99 {c['p99']:.0f} µs, decode errors {mode['counters']['decode_errors']}", flush=True)
 
 
+def _first_comment(path: Path) -> str:
+    """The first comment line of a scenario file: what it does."""
+    for line in path.read_text().splitlines():
+        if line.startswith("#"):
+            return line.lstrip("# ").strip()
+    return ""
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="whleaper up", description=__doc__.splitlines()[0])
     teleop = parser.add_mutually_exclusive_group()
     teleop.add_argument("--script", type=Path, default=SCENARIOS / "course.toml", help="timeline to play (TOML)")
+    teleop.add_argument("--scenario", metavar="NAME", help="a scenario of scenarios/ by name (see --list)")
+    teleop.add_argument("--list", action="store_true", help="list the scenarios and exit")
     teleop.add_argument("--gamepad", action="store_true")
     teleop.add_argument("--keyboard", action="store_true")
     teleop.add_argument("--no-teleop", action="store_true", help="start no teleop client")
@@ -63,7 +75,18 @@ def main(argv=None) -> int:
     parser.add_argument("--config", type=Path, help="zenoh configuration of the services")
     parser.add_argument("--keep", action="store_true", help="keep the stack running after the script ends")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
+    parser.add_argument("--csv", type=Path, help="scenario: write its recorded ground truth to this CSV")
     args = parser.parse_args(argv)
+    if args.list:
+        for path in sorted(SCENARIOS.glob("*.toml")):
+            print(f"{path.stem:22s} {_first_comment(path)}")
+        return 0
+    if args.scenario is not None:
+        args.script = SCENARIOS / f"{args.scenario}.toml"
+        if not args.script.exists():
+            names = ", ".join(sorted(p.stem for p in SCENARIOS.glob("*.toml")))
+            print(f"[up] no scenario {args.scenario!r}; scenarios are {names}", file=sys.stderr)
+            return 2
     check_robot_id(args.robot_id)
     sim_args = ["--report-every", "5"] + (["--gui"] if args.gui else [])
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
@@ -79,6 +102,8 @@ def main(argv=None) -> int:
         teleop: ChildProcess | None = None
         if not args.no_teleop:
             extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]
+            if args.csv is not None and not (args.gamepad or args.keyboard):
+                extra += ["--csv", str(args.csv)]
             interactive = args.gamepad or args.keyboard  # draws its own status line on this terminal
             teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra, capture=not interactive)
         while True:

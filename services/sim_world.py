@@ -80,6 +80,8 @@ class SimWorld:
                  for j in range(pybullet.getNumJoints(self.body, physicsClientId=c))}
         self.idx = [names[n] for n in robot.joint_names]
         self.wheel_links = [names[robot.legs[s].wheel_joint] for s in ("left", "right")]
+        self._wheel_axes = [np.array(pybullet.getJointInfo(self.body, j, physicsClientId=c)[13]) for j in self.wheel_links]
+        self.obstacle_bodies: list[int] = []  # terrain boxes the robot must not touch
         # The motors are emulated here: switch off pybullet's default velocity motors.
         pybullet.setJointMotorControlArray(self.body, self.idx, pybullet.VELOCITY_CONTROL,
                                            forces=[0.0] * len(self.idx), physicsClientId=c)
@@ -159,6 +161,7 @@ class SimWorld:
                 if (size <= 0).any():
                     raise InvalidInputError(f"obstacles[{i}]: sizes must be positive")
                 self._box([x, y, 0.5 * size[2]], (0.5 * size).tolist(), (0.8, 0.3, 0.2, 1))
+        self.obstacle_bodies = list(self.terrain_bodies) if kind == "obstacles" else []
         self.terrain = {"kind": kind, "angle_deg": math.degrees(angle), "height_m": h, "distance_m": d,
                         "obstacles": len(self.terrain_bodies) if kind == "obstacles" else 0}
         return self.terrain
@@ -332,11 +335,20 @@ class SimWorld:
         centre = 0.5 * (np.array(wheels[0][0]) + np.array(wheels[1][0]))
         centre_vel = 0.5 * (np.array(wheels[0][6]) + np.array(wheels[1][6]))
         r = np.array(pybullet.getMatrixFromQuaternion(link_orn)).reshape(3, 3)
+        contacts = []  # each wheel's lowest point: centre − R · (down within the wheel plane)
+        for w, axis in zip(wheels, self._wheel_axes):
+            axle = np.array(pybullet.getMatrixFromQuaternion(w[5])).reshape(3, 3) @ axis
+            down = np.array((0.0, 0.0, -1.0)) - axle[2] * -axle
+            n = float(np.linalg.norm(down))
+            contacts.append((np.array(w[0]) + self.robot.wheel_radius_m * (down / n if n > 1e-9 else down)).tolist())
+        hit = sum(len(pybullet.getContactPoints(self.body, b, physicsClientId=c)) for b in self.obstacle_bodies)
         return {"t_s": self.t, "base_position_m": list(link_pos), "base_rpy_rad": [roll, pitch, yaw],
                 "base_velocity_m_s": list(lin), "base_angular_velocity_rad_s": list(ang),
                 "forward_speed_m_s": float(centre_vel @ r[:, 0]),
                 "wheel_centre_m": centre.tolist(), "wheel_centre_velocity_m_s": centre_vel.tolist(),
-                "wheel_centres_m": [list(wheels[0][0]), list(wheels[1][0])], "held": self.hold_cid is not None,
+                "wheel_centres_m": [list(wheels[0][0]), list(wheels[1][0])], "wheel_contacts_m": contacts,
+                "obstacle_contacts": hit, "q_rad": [s[0] for s in pybullet.getJointStates(self.body, self.idx, physicsClientId=c)],
+                "held": self.hold_cid is not None,
                 "locked": sorted(self.locked)}
 
     def close(self) -> None:

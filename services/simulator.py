@@ -15,12 +15,17 @@ Simulator-control RPC (``whleaper/<id>/rpc/sim``, JSON ``{"op": …}``): ``reset
 ``push``, ``terrain``, ``lock``, ``status``, ``stats`` (latency statistics since the last
 ``stats`` with ``"clear": true``). See docs/protocol.md.
 
+Ground truth (``whleaper/<id>/sim/truth``, JSON, 100 Hz of robot time, only while something
+subscribes): base pose and velocity, wheel centres and contact points, joint angles, contacts with
+obstacles. Scenarios and experiments measure with it.
+
     python -m services.simulator [--timing lockstep] [--gui] [--robot-id ID] [--connect …]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from collections import deque
 import sys
@@ -39,6 +44,9 @@ from whleaper.ik import PoseCommand
 
 from .sim_world import ImuNoise, SimWorld
 from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
+
+
+TRUTH_EVERY = 10  # ticks between two ground-truth messages (100 Hz), sent while someone listens
 
 
 class LatencyStats:
@@ -106,6 +114,8 @@ class Simulator(Service):
         self._answered = False  # the command answering the current state has arrived
         self._fresh = False  # a new valid command arrived in this tick
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
+        self.truth_pub = self.session.declare_publisher(self.keys.truth)
+        self._truth_wanted = False  # a subscriber of the ground truth exists (checked once a second)
         # Channels, not callbacks: zenoh's threads fill them without the GIL and the main loop
         # polls them (a yielding spin: ~3x lower latency than a blocking wake-up on this machine).
         self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
@@ -181,6 +191,11 @@ class Simulator(Service):
                 self.event("watchdog", f"no valid command for {args.watchdog_ticks} ticks: motors damping",
                            t_s=world.t, last_command_t_s=self.last_command_t)
             world.step(sensors, None if self.damping else self.command)
+            if self.seq % TRUTH_EVERY == 0:
+                if self.seq % 100 == 0:
+                    self._truth_wanted = self.truth_pub.matching_status.matching
+                if self._truth_wanted:
+                    self.truth_pub.put(json.dumps(world.truth()))
             next_tick += self.dt
             if not self.lockstep:
                 while time.perf_counter() < next_tick:  # late answers still count for the latency

@@ -6,6 +6,8 @@ import os
 
 import pytest
 
+from whleaper.teleop import TeleopLimits
+
 from clients.gamepad import GamepadNotFoundError, GamepadSource, MappingError
 from clients.keyboard import KeyboardSource
 from whleaper.messages import Mode
@@ -137,12 +139,12 @@ def test_dpad_steps_roll_and_split_once_per_press(pad):
     js.hat = (1, 0)
     for _ in range(3):  # held: one step
         assert src.poll()["roll_rad"] == pytest.approx(0.03)
-    for _ in range(20):  # presses beyond the range clamp at the controller's limit
+    for _ in range(40):  # presses beyond the range clamp at the controller's limit
         js.hat = (0, 1)
         src.poll()
         js.hat = (0, 0)
         fields = src.poll()
-    assert fields["split_m"] == pytest.approx(0.12)
+    assert fields["split_m"] == pytest.approx(TeleopLimits().fields["split_m"].upper)
     js.buttons[RB] = True
     fields = src.poll()
     assert fields["roll_rad"] == 0.0 and fields["split_m"] == 0.0

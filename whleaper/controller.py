@@ -15,6 +15,9 @@ Modes (DESIGN §3)::
 - SLIDE balances with :class:`~whleaper.core.BalanceCore` (estimate → pendulum → scheduled LQR →
   leg IK → gravity feed-forward) and drives with the teleop speeds.
 - WALK and JUMP are refused with a reason until their issues land.
+- In SLIDE a manoeuvre (:mod:`whleaper.manoeuvres`) may run: its offsets are added to the teleop
+  command, clamped to the teleop ranges; leaving SLIDE drops it. :meth:`Controller.lock` plans the
+  legs without locked joint kinds (a 6- or 8-DOF robot), and manoeuvres that need them are refused.
 - An emergency stop (any teleop client, or the mode RPC) latches DAMP; only ``clear_estop`` from
   the control holder or the mode RPC clears it, and the controller stays in DAMP.
 
@@ -30,7 +33,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .core import BalanceCore, CoreOutput
+from .errors import InvalidInputError
+from .ik import PoseCommand
 from .lqr import GainSchedule
+from .manoeuvres import Manoeuvre, ManoeuvreRunner
 from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
                        Mode, State, Teleop)
 from .model import RobotModel
@@ -101,6 +107,61 @@ class Controller:
         self._telemetry_seq = 0
         self._last_tau = np.zeros(n)
         self._q_last: np.ndarray | None = None
+        self.manoeuvre = ManoeuvreRunner()
+        self._command = dict(self.teleop.values)  # the command of the last tick, manoeuvre included
+        self._pose = self.teleop.pose
+        self._toe_limit = math.radians(5.0)
+
+    # --- configuration and manoeuvres ---------------------------------------------------------
+
+    @property
+    def locked(self) -> tuple[str, ...]:
+        return self.core.locked
+
+    def lock(self, kinds) -> tuple[str, ...]:
+        """Plans without the joint kinds ``kinds`` from now on (see :meth:`BalanceCore.lock`).
+        Only in DAMP or STAND: the legs' plan changes under a balancing robot otherwise."""
+        if self.mode == Mode.SLIDE:
+            raise InvalidInputError("lock: not while balancing (go to STAND or DAMP first)")
+        kinds = self.core.lock(kinds)
+        self._event("lock", f"joints locked: {', '.join(kinds) or 'none'}", locked=list(kinds))
+        return kinds
+
+    def start_manoeuvre(self, manoeuvre: Manoeuvre) -> Manoeuvre:
+        """Starts ``manoeuvre`` now (SLIDE only); a typed error says why it cannot run."""
+        if self.mode != Mode.SLIDE or self.t_s is None:
+            raise InvalidInputError(f"{manoeuvre.name}: manoeuvres run in SLIDE, the controller is in {self.mode.name}")
+        started = self.manoeuvre.start(manoeuvre, self.t_s, self.teleop.values, self.locked)
+        self._event("manoeuvre", f"{started.name} started ({started.duration_s:.1f} s)", name=started.name,
+                    duration_s=started.duration_s)
+        return started
+
+    def stop_manoeuvre(self) -> None:
+        if self.manoeuvre.active is not None and self.t_s is not None:
+            self.manoeuvre.stop(self.t_s, self.teleop.values)
+
+    def _command_now(self) -> tuple[dict, PoseCommand]:
+        """The command of this tick: the teleop values plus the manoeuvre's offsets, clamped."""
+        values = self.teleop.values
+        running = self.manoeuvre.name
+        offsets = self.manoeuvre.offsets(self.t_s, values)
+        if offsets is None:
+            if running:
+                self._event("manoeuvre", f"{running} finished", name=running, finished=True)
+            return values, self.teleop.pose
+        cmd = dict(values)
+        cmd["toe_rad"] = 0.0
+        fields = self.teleop.limits.fields
+        for k, v in offsets.items():
+            cmd[k] = cmd.get(k, 0.0) + v
+            lim = fields.get(k)
+            if lim is not None:
+                cmd[k] = min(max(cmd[k], lim.lower), lim.upper)
+        cmd["toe_rad"] = min(max(cmd["toe_rad"], -self._toe_limit), self._toe_limit)
+        pose = PoseCommand(base_height_m=cmd["height_m"], base_roll_rad=cmd["roll_rad"], leg_split_m=cmd["split_m"],
+                           wheel_heading_rad=cmd["heading_rad"], base_twist_rad=cmd["twist_rad"],
+                           wheel_toe_rad=cmd["toe_rad"])
+        return cmd, pose
 
     # --- requests -----------------------------------------------------------------------------
 
@@ -217,9 +278,10 @@ class Controller:
 
     def _slide(self, state: State) -> MotorCommand:
         core, s = self.core, self.settings
-        values = self.teleop.values
+        values, pose = self._command_now()
+        self._command, self._pose = values, pose
         out = core.tick(state.t_s, state.imu_quat_wxyz, state.gyro_rad_s, state.q_rad, state.dq_rad_s,
-                        self.teleop.pose, values["speed_m_s"], values["yaw_rate_rad_s"])
+                        pose, values["speed_m_s"], values["yaw_rate_rad_s"])
         self.last = out
         est = out.state
         if state.flags & STATE_SUPPORTED:
@@ -244,6 +306,11 @@ class Controller:
             self.fallen = False
         if mode == Mode.DAMP:
             self.last = None
+        if mode != Mode.SLIDE and self.manoeuvre.active is not None:
+            self._event("manoeuvre", f"{self.manoeuvre.name} dropped: leaving SLIDE", name=self.manoeuvre.name)
+            self.manoeuvre.active = None
+        if mode != Mode.SLIDE:
+            self._command, self._pose = self.teleop.values, self.teleop.pose
         self.mode = mode
         self._event("mode", f"{previous.name} → {mode.name}: {reason}", mode=mode.name, previous=previous.name)
 
@@ -274,17 +341,17 @@ class Controller:
             f[sl["lqr_state"]] = (est.x_m, est.x_dot_m_s, est.theta_rad, est.theta_dot_rad_s)
             f[sl["lqr_reference"]] = out.reference
             f[sl["yaw_state"]] = (est.psi_rad, est.psi_dot_rad_s)
-            f[sl["yaw_reference"]] = (self.core.psi_ref or 0.0, self.teleop.values["yaw_rate_rad_s"])
+            f[sl["yaw_reference"]] = (self.core.psi_ref or 0.0, self._command["yaw_rate_rad_s"])
             f[sl["pendulum"]] = (ep.m_p, ep.I_p, ep.l_p, ep.tilt_offset_rad)
             f[sl["k_forward"]] = gain.k_forward
             f[sl["k_yaw"]] = gain.k_yaw
             f[sl["wheel_torque_nm"]] = out.wheel_torque_nm
         if self._q_last is not None:
             f[sl["q_rad"]] = self._q_last
-        pose = self.teleop.pose
+        pose = self._pose if self.mode == Mode.SLIDE else self.teleop.pose
         f[sl["pose_command"]] = (pose.base_height_m, pose.base_roll_rad, pose.leg_split_m,
                                  pose.wheel_heading_rad, pose.base_twist_rad)
-        v = self.teleop.values
+        v = self._command if self.mode == Mode.SLIDE else self.teleop.values
         f[sl["speed_command"]] = (v["speed_m_s"], v["yaw_rate_rad_s"])
         f[sl["tau_cmd_nm"]] = self._last_tau
         f[sl["compute_us"]] = stats

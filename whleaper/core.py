@@ -68,13 +68,40 @@ class BalanceCore:
         self._target_axles: dict[str, np.ndarray] = {}
         self._targets: dict[str, LegTargets] = {}
         self.reset()
+        self.locked: tuple[str, ...] = ()
+        self._native_module = None
         self._native = None
         if native is None or native:
             from . import native as compiled
-            module = compiled.load(raise_errors=bool(native))
-            if module is not None:
-                from .native.bridge import NativeTick
-                self._native = NativeTick(self, module)
+            self._native_module = compiled.load(raise_errors=bool(native))
+            self._make_native()
+
+    def _make_native(self) -> None:
+        if self._native_module is not None:
+            from .native.bridge import NativeTick
+            self._native = NativeTick(self, self._native_module)
+
+    def lock(self, kinds) -> tuple[str, ...]:
+        """Plans the legs without the joint kinds ``kinds`` (``hip_roll``, ``hip_yaw``, ``hip_pitch``),
+        held at the posture's angle: the controller of a robot with fewer DOF, or of one whose
+        joints the simulator locks. ``()`` frees them all. Not for a tick: rebuilds the IK's QP."""
+        robot = self.robot
+        kinds = tuple(sorted(set(kinds)))
+        names = [robot.joint_names[k] for k in self._leg_idx]
+        leg_kinds = {name.split("_", 1)[1] for name in names}
+        unknown = [k for k in kinds if k not in leg_kinds or k == "knee"]
+        if unknown:
+            raise UnknownJointError(f"lock: {unknown} are not lockable; lockable are "
+                                    f"{sorted(leg_kinds - {'knee'})}")
+        lower, upper = self.ik._range[0].copy(), self.ik._range[1].copy()
+        for i, name in enumerate(names):
+            if name.split("_", 1)[1] in kinds:
+                lower[i] = upper[i] = self.ik.posture[i]
+        self.ik.set_bounds(lower, upper)
+        self.locked = kinds
+        self._ik_converged, self._refresh_targets = False, True
+        self._make_native()
+        return kinds
 
     def reset(self, x_m: float = 0.0, psi_rad: float | None = 0.0) -> None:
         """Restarts the estimate and the references at ``x_m`` and heading ``psi_rad``; with

@@ -113,6 +113,7 @@ class LegIK:
         self.data = robot.model.createData()
         idx = np.concatenate([leg.pose_idx for leg in self.legs])
         self.lower, self.upper = robot.lower_rad[idx], robot.upper_rad[idx]
+        self._range = (self.lower.copy(), self.upper.copy())  # the joint ranges (set_bounds stays inside)
         self.posture = self.clip(np.zeros(self.n) if posture is None else check_vector("posture", posture, self.n))
         self.q = self.posture.copy()
         self._q_pin = robot.configuration(np.zeros(robot.num_joints), checked=True)
@@ -130,6 +131,26 @@ class LegIK:
         self._ae = np.zeros((rows, self.n + 1))  # [a | e]: block-diagonal task rows, errors
         self._sqrt_angle_weight = math.sqrt(settings.angle_weight)
         self._diag_end = self.n * (self.n + 2)
+        self._make_qp()
+        self.solves = 0
+        self.failures = 0  # QP steps that did not reach the solver's tolerance
+        #: each wheel's axle (base frame) at the last linearisation with an angle target
+        self.axles: dict[str, np.ndarray] = {side: ax for side, (_, ax) in self.forward(self.q).items()}
+
+    def set_bounds(self, lower, upper) -> None:
+        """Replaces the QP's box (within the joint ranges): a joint whose lower and upper bound
+        meet is locked there, as on a robot with fewer DOF. The warm start restarts."""
+        lower = np.maximum(check_vector("lower", lower, self.n), self._range[0])
+        upper = np.minimum(check_vector("upper", upper, self.n), self._range[1])
+        if (lower > upper).any():
+            raise InvalidInputError("IK bounds: a lower bound is above its upper bound")
+        self.lower, self.upper = lower, upper
+        self.q = self.clip(self.q)
+        self.posture = self.clip(self.posture)
+        self._make_qp()  # (a second init of the same QP object keeps its old box)
+
+    def _make_qp(self) -> None:
+        """The persistent box-constrained QP over the legs' joints, boxed by ``lower``/``upper``."""
         self.qp = proxsuite.proxqp.dense.QP(self.n, 0, 0, True)
         self.qp.settings.eps_abs = 1e-10
         self.qp.settings.eps_rel = 0.0
@@ -137,10 +158,6 @@ class LegIK:
         self.qp.settings.max_iter = 200  # bounded time in the tick; a step that stops short is dropped
         self.qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         self.qp.init(np.eye(self.n), np.zeros(self.n), None, None, None, None, None, self.lower, self.upper)
-        self.solves = 0
-        self.failures = 0  # QP steps that did not reach the solver's tolerance
-        #: each wheel's axle (base frame) at the last linearisation with an angle target
-        self.axles: dict[str, np.ndarray] = {side: ax for side, (_, ax) in self.forward(self.q).items()}
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         return np.minimum(np.maximum(q, self.lower), self.upper)
@@ -277,7 +294,9 @@ class PoseCommand:
     sign (positive: left side up); ``leg_split_m``: extra lateral spread of the wheels beyond the hip
     spacing; ``wheel_heading_rad``: both wheels' heading relative to the ground frame (positive: left);
     ``base_twist_rad``: base yaw relative to the wheels, made by the hip-yaw joints (positive: base
-    turns left); ``wheel_forward_m``: wheel centres ahead of the base origin.
+    turns left); ``wheel_forward_m``: wheel centres ahead of the base origin; ``wheel_toe_rad``: each
+    wheel's heading turned outward by this much on top of ``wheel_heading_rad`` (left wheel left,
+    right wheel right; negative: toe-in), which lets the wheels roll apart or together.
     """
 
     base_height_m: float = 0.52
@@ -286,10 +305,11 @@ class PoseCommand:
     wheel_heading_rad: float = 0.0
     base_twist_rad: float = 0.0
     wheel_forward_m: float = 0.0
+    wheel_toe_rad: float = 0.0
 
     def checked(self) -> "PoseCommand":
         values = (self.base_height_m, self.base_roll_rad, self.leg_split_m, self.wheel_heading_rad,
-                  self.base_twist_rad, self.wheel_forward_m)
+                  self.base_twist_rad, self.wheel_forward_m, self.wheel_toe_rad)
         try:
             if math.isfinite(sum(values)):
                 return self
@@ -321,13 +341,14 @@ def leg_targets_for_pose(robot: RobotModel, command: PoseCommand,
     r00, r01, r02 = cz, -sz * cx, sz * sx
     r10, r11, r12 = sz, cz * cx, -cz * sx
     r20, r21, r22 = 0.0, sx, cx
-    # Heading: the ground-frame axle (−sin δ, cos δ, 0) seen from the base.
-    gx, gy = -math.sin(cmd.wheel_heading_rad), math.cos(cmd.wheel_heading_rad)
-    ax, ay = r00 * gx + r10 * gy, r01 * gx + r11 * gy
-    heading_base = math.atan2(-ax, ay)
     radius = robot.wheel_radius_m
     out = {}
     for side, sign in zip(SIDES, (1.0, -1.0)):
+        # Heading: the ground-frame axle (−sin δ, cos δ, 0) seen from the base.
+        delta = cmd.wheel_heading_rad + sign * cmd.wheel_toe_rad
+        gx, gy = -math.sin(delta), math.cos(delta)
+        ax, ay = r00 * gx + r10 * gy, r01 * gx + r11 * gy
+        heading_base = math.atan2(-ax, ay)
         ox, oy, oz = 0.0, 0.0, radius  # contact -> centre, ground frame
         if axles is not None:
             bx, by, bz = check_vector(f"axles[{side}]", axles[side], 3).tolist()

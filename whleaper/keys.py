@@ -58,6 +58,10 @@ class Keys:
         return f"{self.prefix}/rpc/mode"
 
     @property
+    def truth(self) -> str:  # simulator → observers, 100 Hz, JSON: ground truth for scenarios
+        return f"{self.prefix}/sim/truth"
+
+    @property
     def sim(self) -> str:  # simulator queryable, JSON
         return f"{self.prefix}/rpc/sim"
 

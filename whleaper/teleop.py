@@ -33,7 +33,7 @@ def _default_limits() -> dict[str, Limit]:
         "yaw_rate_rad_s": Limit(-3.0, 3.0, 8.0),
         "height_m": Limit(0.34, 0.58, 0.3),
         "roll_rad": Limit(-0.15, 0.15, 0.4),
-        "split_m": Limit(0.0, 0.12, 0.25),
+        "split_m": Limit(0.0, 0.24, 0.25),
         "heading_rad": Limit(-math.radians(5.0), math.radians(5.0), 0.5),
         "twist_rad": Limit(-math.radians(5.0), math.radians(5.0), 0.5),
         "lateral_speed_m_s": Limit(-0.3, 0.3, 0.5),

@@ -23,7 +23,11 @@ ramps)::
 
 Fields of an entry: ``t``, the teleop values (``speed_m_s``, ``yaw_rate_rad_s``, ``height_m``,
 ``roll_rad``, ``split_m``, ``heading_rad``, ``twist_rad``, ``lateral_speed_m_s``), ``mode``,
-``estop``, ``clear_estop``, ``sim`` (one request or a list), ``say``, ``end``.
+``estop``, ``clear_estop``, ``sim`` (one request or a list), ``say``, ``end``, ``manoeuvre``
+(``{name = "twist", …}`` or ``"stop"``: see :mod:`whleaper.manoeuvres`), ``lock`` (joint kinds
+locked in the simulator and the controller, ``[]`` frees them; play it in DAMP, after a reset).
+
+A scenario is a timeline with ``[[check]]`` pass criteria (:mod:`whleaper.scenario`).
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from .errors import InvalidInputError
 from .messages import TELEOP_VALUES, Mode
 from .teleop import parse_mode
 
-_ENTRY_FIELDS = {"t", "mode", "estop", "clear_estop", "sim", "say", "end", *TELEOP_VALUES}
+_ENTRY_FIELDS = {"t", "mode", "estop", "clear_estop", "sim", "say", "end", "manoeuvre", "lock", *TELEOP_VALUES}
 
 
 @dataclass(frozen=True)
@@ -50,12 +54,15 @@ class Entry:
     sim: tuple[dict, ...] = ()
     say: str = ""
     end: bool = False
+    manoeuvre: dict | str | None = None  # {"name", parameters…} or "stop" (the controller's mode RPC)
+    lock: tuple[str, ...] | None = None  # joint kinds locked in the simulator and the controller
 
 
 @dataclass(frozen=True)
 class Timeline:
     name: str
     entries: tuple[Entry, ...]
+    checks: tuple = ()  # whleaper.scenario.Check: the pass criteria of a scenario
 
     @property
     def duration_s(self) -> float:
@@ -102,10 +109,19 @@ def parse_timeline(doc: dict, name: str = "timeline") -> Timeline:
         sim = (sim,) if isinstance(sim, dict) else tuple(sim)
         if not all(isinstance(s, dict) and isinstance(s.get("op"), str) for s in sim):
             raise InvalidInputError(f"{where}: 'sim' must be a table (or list of tables) with an 'op'")
+        manoeuvre = item.get("manoeuvre")
+        if manoeuvre is not None and manoeuvre != "stop" and not (
+                isinstance(manoeuvre, dict) and isinstance(manoeuvre.get("name"), str)):
+            raise InvalidInputError(f'{where}: \'manoeuvre\' must be {{name = …, parameters…}} or "stop"')
+        lock = item.get("lock")
+        if lock is not None and not (isinstance(lock, list) and all(isinstance(k, str) for k in lock)):
+            raise InvalidInputError(f"{where}: 'lock' must be a list of joint kinds, e.g. [\"hip_yaw\"]")
         entries.append(Entry(float(t), values, parse_mode(item["mode"]) if "mode" in item else Mode.NONE,
                              bool(item["estop"]) if "estop" in item else None, bool(item.get("clear_estop", False)),
-                             sim, str(item.get("say", "")), bool(item.get("end", False))))
-    return Timeline(str(doc.get("name", name)), tuple(entries))
+                             sim, str(item.get("say", "")), bool(item.get("end", False)), manoeuvre,
+                             None if lock is None else tuple(lock)))
+    from .scenario import parse_checks
+    return Timeline(str(doc.get("name", name)), tuple(entries), parse_checks(doc, name))
 
 
 def load_timeline(path: Path | str) -> Timeline:
