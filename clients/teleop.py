@@ -185,6 +185,23 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
     return played
 
 
+def parse_locks(text: str) -> tuple[str, ...]:
+    """``"hip_roll,hip_yaw"`` → the joint kinds; ``"none"`` or ``""`` → none."""
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip() and k.strip() != "none")
+    bad = [k for k in kinds if k not in ("hip_roll", "hip_yaw", "hip_pitch")]
+    if bad:
+        raise InvalidInputError(f"--lock: {bad} are not lockable; lockable are hip_roll, hip_yaw, hip_pitch")
+    return kinds
+
+
+def with_locks(timeline: Timeline, kinds: tuple[str, ...]) -> Timeline:
+    """``timeline`` with every lock entry locking ``kinds`` instead (the DOF variants of a scenario)."""
+    if not any(e.lock is not None for e in timeline.entries):
+        raise InvalidInputError(f"'{timeline.name}' has no lock entry to replace (a scenario locks after its reset)")
+    entries = tuple(replace(e, lock=kinds) if e.lock is not None else e for e in timeline.entries)
+    return replace(timeline, entries=entries, name=f"{timeline.name} ({', '.join(kinds) or 'no'} locked)")
+
+
 def write_csv(path: Path, columns: dict[str, list]) -> None:
     """Columns of equal length to a CSV file with a header row."""
     import csv
@@ -236,11 +253,15 @@ def main(argv=None) -> int:
     parser.add_argument("--client-id", type=int, default=0, help="non-zero id (default: random)")
     parser.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the controller")
     parser.add_argument("--csv", type=Path, help="scenario: write the recorded ground truth to this CSV")
+    parser.add_argument("--lock", metavar="KINDS", help="replace the script's joint locks by these (comma-separated "
+                        "joint kinds, e.g. hip_roll,hip_yaw for a 6-DOF robot; 'none' for none)")
     args = parser.parse_args(argv)
     client_id = args.client_id or random.Random(os.getpid() ^ time.time_ns()).randrange(1, 2 ** 31)
     if args.script is not None:
         try:
             timeline = load_timeline(args.script)
+            if args.lock is not None:
+                timeline = with_locks(timeline, parse_locks(args.lock))
         except InvalidInputError as exc:
             log(NAME, str(exc))
             return 2

@@ -76,6 +76,8 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", action="store_true", help="keep the stack running after the script ends")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
     parser.add_argument("--csv", type=Path, help="scenario: write its recorded ground truth to this CSV")
+    parser.add_argument("--lock", metavar="KINDS", help="scenario: lock these joint kinds instead (e.g. hip_yaw: 8 DOF; "
+                        "hip_roll,hip_yaw: 6 DOF)")
     args = parser.parse_args(argv)
     if args.list:
         for path in sorted(SCENARIOS.glob("*.toml")):
@@ -102,8 +104,9 @@ def main(argv=None) -> int:
         teleop: ChildProcess | None = None
         if not args.no_teleop:
             extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]
-            if args.csv is not None and not (args.gamepad or args.keyboard):
-                extra += ["--csv", str(args.csv)]
+            if not (args.gamepad or args.keyboard):
+                extra += ["--csv", str(args.csv)] if args.csv is not None else []
+                extra += ["--lock", args.lock] if args.lock is not None else []
             interactive = args.gamepad or args.keyboard  # draws its own status line on this terminal
             teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra, capture=not interactive)
         while True:

@@ -25,6 +25,9 @@ from .errors import InvalidInputError
 from .messages import TELEMETRY_FALLEN
 
 
+KNEES = (3, 8)  # indices of left_knee and right_knee in the wire's joint order (DESIGN §1)
+
+
 def _unwrap_deg(angles_rad) -> np.ndarray:
     return np.degrees(np.unwrap(np.asarray(angles_rad, float)))
 
@@ -125,10 +128,12 @@ def _path_error(run, truth, tel) -> float:
 
 
 def _turn_radius(run, truth, tel) -> float:
-    p = _midpoints(truth)
-    arc = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-    turn = abs(math.radians(_yaw_rel(truth)[-1]))
-    return arc / turn if turn > 1e-6 else math.inf
+    """Median of |forward speed / yaw rate| over the samples that turn (|yaw rate| > 0.05 rad/s)."""
+    w = np.array([s["base_angular_velocity_rad_s"] for s in truth])
+    rate = _yaw_frame_rates(truth, w)[:, 2]
+    speed = np.array([s["forward_speed_m_s"] for s in truth])
+    turning = np.abs(rate) > 0.05
+    return float(np.median(np.abs(speed[turning] / rate[turning]))) if turning.any() else math.inf
 
 
 def _joint_excess(run, truth, tel) -> float:
@@ -141,7 +146,14 @@ def _joint_excess(run, truth, tel) -> float:
 
 
 def _fell(run, truth, tel) -> float:
-    return float(any(s["flags"] & TELEMETRY_FALLEN for s in tel))
+    """1 if the fall flag rose in the window (a flag still set from an earlier run is not a fall)."""
+    seen_up = False
+    for s in tel:
+        if not s["flags"] & TELEMETRY_FALLEN:
+            seen_up = True
+        elif seen_up:
+            return 1.0
+    return 0.0
 
 
 METRICS = {
@@ -167,7 +179,7 @@ METRICS = {
     "max_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].max()), "largest x of the wheel midpoint [m]"),
     "max_abs_y_m": (lambda r, t, _: float(np.abs(_midpoints(t)[:, 1]).max()), "largest |y| of the wheel midpoint [m]"),
     "path_error_m": (_path_error, "final wheel midpoint from the commanded path's end [m]"),
-    "turn_radius_m": (_turn_radius, "midpoint path length over the heading change [m]"),
+    "turn_radius_m": (_turn_radius, "turning radius: median |forward speed / yaw rate| while turning [m]"),
     "obstacle_contacts": (lambda r, t, _: max(s["obstacle_contacts"] for s in t), "most contact points with obstacles"),
     "joint_limit_excess_rad": (_joint_excess, "largest excursion of a joint beyond its range [rad]"),
     "roll_rms_deg": (lambda r, t, _: _rms_dev(np.degrees([s["base_rpy_rad"][0] for s in t])),
@@ -176,6 +188,10 @@ METRICS = {
                       "RMS base pitch about its mean [°]"),
     "roll_rate_rms_deg_s": (lambda r, t, _: _rate_rms(t, 0), "RMS base roll rate [°/s]"),
     "pitch_rate_rms_deg_s": (lambda r, t, _: _rate_rms(t, 1), "RMS base pitch rate [°/s]"),
+    "base_z_min_m": (lambda r, t, _: min(s["base_position_m"][2] for s in t), "lowest base origin (hips) above z = 0 [m]"),
+    "base_z_max_m": (lambda r, t, _: max(s["base_position_m"][2] for s in t), "highest base origin (hips) above z = 0 [m]"),
+    "knee_difference_deg": (lambda r, t, _: float(np.degrees(max(abs(s["q_rad"][KNEES[0]] - s["q_rad"][KNEES[1]]) for s in t))),
+                            "largest difference between the two knee angles [°]"),
     "min_wheel_height_m": (lambda r, t, _: min(min(c[2] for c in s["wheel_contacts_m"]) for s in t),
                            "lowest wheel contact point height [m]"),
 }

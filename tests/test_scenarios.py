@@ -1,0 +1,96 @@
+"""The manoeuvres of the paper, run as scenarios over the real processes (simulator and controller
+over zenoh, lockstep so the runs are deterministic), each judged by its own pass checks on the
+simulator's ground truth; and the locked-joint variants, which must fail where the paper says a
+robot with fewer hip DOF cannot do the manoeuvre."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.processes import Stack
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+@pytest.fixture(scope="module")
+def stack():
+    with Stack(timing="lockstep") as s:
+        yield s
+
+
+def run_scenario(stack, name: str, *extra: str, timeout_s: float = 240.0) -> tuple[int, dict, str]:
+    """Plays scenarios/NAME.toml through the scripted teleop client; returns its exit code, the
+    figures it printed ({check: value}) and its output."""
+    out = subprocess.run([sys.executable, "-m", "clients.teleop", *stack.common(), "--script",
+                          str(SCENARIOS / f"{name}.toml"), *extra], capture_output=True, text=True, timeout=timeout_s)
+    text = out.stdout + out.stderr
+    lines = [line for line in out.stdout.splitlines() if line.startswith('{"scenario"')]
+    assert lines, f"no figures printed:\n{text[-3000:]}"
+    return out.returncode, json.loads(lines[-1])["figures"], text
+
+
+def figure(figures: dict, metric: str) -> float:
+    (value,) = [v for k, v in figures.items() if k.split(" ")[0] == metric]
+    return value
+
+
+def test_twist_yaws_the_base_4_degrees_each_way_and_back_within_a_second_on_the_hips(stack):
+    code, fig, out = run_scenario(stack, "twist")
+    assert code == 0, out
+    assert figure(fig, "yaw_max_deg") >= 4.0 and figure(fig, "yaw_min_deg") <= -4.0
+    assert abs(figure(fig, "yaw_end_deg")) <= 1.0 and figure(fig, "wheel_travel_m") < 0.05
+
+
+def test_twist_with_hip_yaw_locked_is_refused_and_the_base_does_not_yaw(stack):
+    code, fig, out = run_scenario(stack, "twist", "--lock", "hip_yaw")
+    assert code == 1 and "twist needs hip_yaw, which this robot has locked" in out, out
+    assert figure(fig, "fell") == 0.0 and figure(fig, "yaw_max_deg") < 1.0
+
+
+def test_obstacle_avoidance_spreads_the_wheels_either_side_of_the_box_and_closes_them(stack):
+    code, fig, out = run_scenario(stack, "obstacle_avoidance")
+    assert code == 0, out
+    assert figure(fig, "track_gain_m") >= 0.15 and abs(figure(fig, "track_end_gain_m")) <= 0.02
+    assert figure(fig, "obstacle_contacts") == 0 and figure(fig, "max_x_m") > 3.5  # past the box at 2.6 m
+    assert figure(fig, "joint_limit_excess_rad") <= 0.002
+
+
+def test_obstacle_avoidance_with_hip_roll_locked_runs_into_the_box(stack):
+    code, fig, out = run_scenario(stack, "obstacle_avoidance", "--lock", "hip_roll")
+    assert code == 1 and "obstacle_avoidance needs hip_roll" in out, out
+    assert figure(fig, "track_gain_m") < 0.02 and figure(fig, "obstacle_contacts") > 0
+    assert figure(fig, "max_x_m") < 3.0  # it did not get past
+
+
+def test_skate_turn_turns_90_degrees_at_half_a_metre_per_second_inside_a_metre(stack):
+    code, fig, out = run_scenario(stack, "skate_turn")
+    assert code == 0, out
+    assert 85.0 <= figure(fig, "yaw_end_deg") <= 95.0 and figure(fig, "turn_radius_m") < 1.0
+
+
+def test_knee_swing_alternates_the_knees_for_5_s_while_sliding(stack):
+    code, fig, out = run_scenario(stack, "knee_swing")
+    assert code == 0, out
+    assert figure(fig, "knee_difference_deg") >= 5.0 and figure(fig, "distance_m") >= 1.5
+
+
+def test_s_path_of_two_1_m_arcs_ends_within_15_cm_of_the_script(stack):
+    code, fig, out = run_scenario(stack, "s_path")
+    assert code == 0, out
+    assert figure(fig, "path_error_m") <= 0.15 and 80.0 <= figure(fig, "yaw_max_deg") <= 100.0
+
+
+def test_squat_at_1_m_s_goes_down_to_036_and_up_to_056_without_a_fall(stack):
+    code, fig, out = run_scenario(stack, "squat")
+    assert code == 0, out
+    assert figure(fig, "base_z_min_m") <= 0.38 and figure(fig, "base_z_max_m") >= 0.54
+
+
+def test_every_scenario_file_parses_and_has_checks():
+    from whleaper.timeline import load_timeline
+    for path in SCENARIOS.glob("*.toml"):
+        timeline = load_timeline(path)
+        assert path.stem == "course" or timeline.checks, path
