@@ -2,7 +2,7 @@
 
 - ``whleaper up`` (the default): the whole stack in simulation, driving the demo course
   (``services.launcher``); ``whleaper sim``, ``controller``, ``router``, ``teleop``, ``query``
-  run one process each (``--help`` on each).
+  run one process each (``--help`` on each); ``whleaper experiment`` runs the DOF experiments.
 - ``whleaper pendulum``: loads the model and prints, at a few poses, the equivalent pendulum and
   the LQR gains the controller would use there.
 - ``whleaper urdf``: regenerates the URDF from the parameter file.
@@ -96,6 +96,7 @@ PROCESSES = {
     "router": ("services.router", "the stack's zenoh router"),
     "teleop": ("clients.teleop", "teleop client: --script FILE, --gamepad or --keyboard"),
     "query": ("clients.query", "query the kinematics RPC (pendulum, ik, fk, com, limits, gains, mode)"),
+    "experiment": ("clients.experiment", "the paper's DOF experiments (twist, base stability): CSVs and PNGs"),
 }
 
 

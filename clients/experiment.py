@@ -1,0 +1,216 @@
+"""``whleaper experiment``: the paper's DOF comparison (§IV-B), over the real processes.
+
+    whleaper experiment                       # both experiments, CSVs and PNGs into experiments/
+    whleaper experiment --only twist --out DIR
+
+- **twist** (10 and 8 DOF): the same twist command, a ±4.5° base-yaw cycle in 0.9 s, in place.
+  The 10-DOF robot makes it with its hip-yaw joints; with hip yaw locked (8 DOF) the twist is
+  refused by the controller, and the 8-DOF robot does what it can: the same yaw profile by wheel
+  differential. Figures: yaw reached each way, yaw back at the end, tracking error against the
+  commanded profile, smoothness (RMS yaw jerk, and per degree of yaw range), wheel travel.
+- **stability** (6, 8 and 10 DOF): RMS of base roll and pitch (about their means) and of their
+  rates while sliding at 0.5 m/s over the obstacle course of ``scenarios/obstacle_avoidance.toml``:
+  10 DOF spreads its legs with hip roll and toes the wheels with hip yaw; 8 DOF (hip yaw locked)
+  spreads them with the wheels dragged sideways; 6 DOF (hip roll and yaw locked) cannot spread them
+  and steers around the box (``scenarios/obstacle_detour.toml``).
+
+Each run is a scenario played by the scripted teleop client code against a lockstep stack (so
+runs are repeatable); each writes its ground-truth CSV, each experiment a figures CSV and a PNG.
+The walking variant of the stability experiment (``--gait walk``) needs the walking policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from whleaper.errors import InvalidInputError
+from whleaper.manoeuvres import twist_profile
+from whleaper.model import load_whleaper
+from whleaper.scenario import Run
+from whleaper.timeline import Timeline, load_timeline
+
+from services.processes import Stack
+from services.transport import log
+
+from .api import StackClient
+from .teleop import play_recorded, with_locks, write_csv
+
+NAME = "experiment"
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+TWIST_START_S = 3.0  # when twist.toml starts its twist
+STABILITY_WINDOW_S = (2.3, 12.5)  # the obstacle course: spreading/steering begins → stop
+
+
+def _with_manoeuvre(timeline: Timeline, **params) -> Timeline:
+    entries = tuple(replace(e, manoeuvre={**e.manoeuvre, **params}) if isinstance(e.manoeuvre, dict) else e
+                    for e in timeline.entries)
+    return replace(timeline, entries=entries)
+
+
+def twist_runs() -> dict[str, Timeline]:
+    twist = load_timeline(SCENARIOS / "twist.toml")
+    return {"10 DOF": twist, "8 DOF": _with_manoeuvre(with_locks(twist, ("hip_yaw",)), by="wheels")}
+
+
+def stability_runs(gait: str = "slide") -> dict[str, Timeline]:
+    """The stability course per DOF for ``gait`` (``slide``; ``walk`` comes with the walking policy)."""
+    if gait == "walk":
+        raise InvalidInputError("the walking variant of the stability experiment needs the walking policy "
+                                "(WALK mode), which this controller does not have yet")
+    if gait != "slide":
+        raise InvalidInputError(f"gait {gait!r}: expected slide or walk")
+    course = load_timeline(SCENARIOS / "obstacle_avoidance.toml")
+    return {"10 DOF": course, "8 DOF": _with_manoeuvre(with_locks(course, ("hip_yaw",)), toe=False),
+            "6 DOF": load_timeline(SCENARIOS / "obstacle_detour.toml")}
+
+
+def _play(client: StackClient, timeline: Timeline, limits) -> Run:
+    played = play_recorded(client, timeline, client_id=7, limits=limits)
+    if played.run is None:
+        raise RuntimeError(f"'{timeline.name}': nothing recorded (exit {played.code})")
+    return played.run
+
+
+def twist_figures(run: Run, amplitude_deg: float = 4.5, period_s: float = 0.9) -> dict[str, float]:
+    t0, t1 = TWIST_START_S, TWIST_START_S + 1.0
+    table = run.table()
+    t = np.array(table["t_s"])
+    yaw = np.array(table["yaw_deg"])
+    yaw = yaw - yaw[np.searchsorted(t, t0)]
+    within = (t >= t0) & (t <= t0 + period_s + 0.3)
+    commanded = np.array([amplitude_deg * twist_profile((x - t0) / period_s)[0] for x in t[within]])
+    reached = t[(t >= t0) & (np.abs(yaw) >= 4.0)]
+    return {"yaw_max_deg": run.metric("yaw_max_deg", t0, t1), "yaw_min_deg": run.metric("yaw_min_deg", t0, t1),
+            "yaw_end_deg": run.metric("yaw_end_deg", t0, t1),
+            "time_to_4deg_s": float(reached[0] - t0) if len(reached) else math.nan,
+            "tracking_rms_deg": float(np.sqrt(np.mean((yaw[within] - commanded) ** 2))),
+            "yaw_jerk_rms_deg_s3": run.metric("yaw_jerk_rms_deg_s3", t0, t1),
+            "jerk_per_degree_s3": run.metric("yaw_jerk_rms_deg_s3", t0, t1) / max(
+                run.metric("yaw_max_deg", t0, t1) - run.metric("yaw_min_deg", t0, t1), 1e-6),
+            "wheel_travel_m": run.metric("wheel_travel_m", t0, t0 + 2.0), "fell": run.metric("fell")}
+
+
+def stability_figures(run: Run) -> dict[str, float]:
+    a, b = STABILITY_WINDOW_S
+    return {name: run.metric(name, a, b) for name in
+            ("roll_rms_deg", "pitch_rms_deg", "roll_rate_rms_deg_s", "pitch_rate_rms_deg_s", "obstacle_contacts",
+             "max_x_m", "fell")}
+
+
+def _write_figures(path: Path, figures: dict[str, dict[str, float]]) -> None:
+    names = list(next(iter(figures.values())))
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["configuration", *names])
+        for config, row in figures.items():
+            w.writerow([config, *(f"{row[n]:.6g}" for n in names)])
+
+
+def _plot_twist(path: Path, runs: dict[str, Run], figures) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
+    for config, run in runs.items():
+        tab = run.table()
+        t = np.array(tab["t_s"]) - TWIST_START_S
+        keep = (t >= -0.3) & (t <= 1.7)
+        yaw = np.array(tab["yaw_deg"])
+        yaw -= yaw[np.searchsorted(t, 0.0)]
+        ax.plot(t[keep], yaw[keep], label=f"{config} (tracking RMS {figures[config]['tracking_rms_deg']:.2f}°)")
+        bx.plot(t[keep], np.array(tab["yaw_rate_deg_s"])[keep], label=config)
+    u = np.linspace(-0.3, 1.7, 400)
+    ax.plot(u, [4.5 * twist_profile(x / 0.9)[0] for x in u], "k--", lw=1, label="commanded")
+    ax.set(xlabel="time from the twist command [s]", ylabel="base yaw [°]", title="Twist: base yaw")
+    bx.set(xlabel="time from the twist command [s]", ylabel="base yaw rate [°/s]", title="Twist: yaw rate")
+    for a in (ax, bx):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_stability(path: Path, runs: dict[str, Run], figures) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2))
+    names = ("roll_rms_deg", "pitch_rms_deg", "roll_rate_rms_deg_s", "pitch_rate_rms_deg_s")
+    labels = ("roll [°]", "pitch [°]", "roll rate [°/s]", "pitch rate [°/s]")
+    configs = list(runs)
+    width = 0.8 / len(configs)
+    for i, config in enumerate(configs):
+        ax.bar(np.arange(len(names)) + i * width, [figures[config][n] for n in names], width, label=config)
+    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, labels)
+    ax.set(ylabel="RMS", title="Base stability over the obstacle course (sliding, 0.5 m/s)")
+    ax.legend()
+    ax.grid(alpha=0.3, axis="y")
+    a, b = STABILITY_WINDOW_S
+    for config, run in runs.items():
+        tab = run.table()
+        t = np.array(tab["t_s"])
+        keep = (t >= a) & (t <= b)
+        bx.plot(t[keep], np.array(tab["roll_deg"])[keep], label=f"{config} roll")
+    bx.set(xlabel="time [s]", ylabel="base roll [°]", title="Base roll over the course")
+    bx.grid(alpha=0.3)
+    bx.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_experiments(out: Path, only: str | None = None, gait: str = "slide", timing: str = "lockstep") -> dict:
+    """Runs the experiments into ``out``; returns {experiment: {configuration: figures}}."""
+    out.mkdir(parents=True, exist_ok=True)
+    plans = {}
+    if only in (None, "twist"):
+        plans["twist"] = (twist_runs(), twist_figures, _plot_twist)
+    if only in (None, "stability"):
+        plans["stability"] = (stability_runs(gait), stability_figures, _plot_stability)
+    robot = load_whleaper()
+    limits = (robot.lower_rad, robot.upper_rad)
+    results = {}
+    with Stack(timing=timing) as stack, StackClient(stack.robot_id, [stack.connect], telemetry=True,
+                                                     truth=True) as client:
+        for name, (timelines, figures_of, plot) in plans.items():
+            runs, figures = {}, {}
+            for config, timeline in timelines.items():
+                log(NAME, f"{name}: {config} ({timeline.name})")
+                run = runs[config] = _play(client, timeline, limits)
+                figures[config] = figures_of(run)
+                slug = config.replace(" ", "").lower()
+                write_csv(out / f"{name}_{slug}.csv", run.table())
+                log(NAME, f"{name} {config}: " + ", ".join(f"{k} {v:.3g}" for k, v in figures[config].items()))
+            _write_figures(out / f"{name}_figures.csv", figures)
+            plot(out / f"{name}.png", runs, figures)
+            log(NAME, f"wrote {out / f'{name}_figures.csv'} and {out / f'{name}.png'}")
+            results[name] = figures
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="whleaper experiment", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("experiments"), help="directory for the CSVs and PNGs")
+    parser.add_argument("--only", choices=("twist", "stability"))
+    parser.add_argument("--gait", choices=("slide", "walk"), default="slide", help="stability experiment's gait")
+    args = parser.parse_args(argv)
+    try:
+        results = run_experiments(args.out, args.only, args.gait)
+    except InvalidInputError as exc:
+        log(NAME, str(exc))
+        return 2
+    import json
+    print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
