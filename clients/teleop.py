@@ -79,6 +79,8 @@ def _play_controller(client: StackClient, entry: Entry) -> None:
     if entry.lock is not None:
         client.sim("lock", kinds=list(entry.lock))
         client.mode(lock=list(entry.lock))
+    if entry.controller is not None:
+        client.mode(**entry.controller)
     if entry.manoeuvre is not None:
         reply = client.mode(manoeuvre=entry.manoeuvre)
         if isinstance(entry.manoeuvre, dict):

@@ -18,6 +18,7 @@ and dropped; the service keeps running. It starts in DAMP, whatever it was doing
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from collections import deque
 import sys
@@ -164,7 +165,7 @@ class ControllerService(Service):
 
     def handle_mode(self, request: dict) -> dict:
         ctl = self.ctl
-        unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear", "manoeuvre", "lock"}
+        unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear", "manoeuvre", "lock", "slope_deg"}
         if unknown:
             raise InvalidInputError(f"mode request: unknown field(s) {sorted(unknown)}")
         out = {"ok": True}
@@ -180,6 +181,8 @@ class ControllerService(Service):
         if "mode" in request:
             ok, reason = ctl.request_mode(parse_mode(request["mode"]), "mode RPC")
             out.update(ok=ok, reason=reason)
+        if "slope_deg" in request:
+            ctl.set_slope(request["slope_deg"])
         if "manoeuvre" in request:
             spec = request["manoeuvre"]
             if spec == "stop":
@@ -190,7 +193,8 @@ class ControllerService(Service):
                 params = {k: v for k, v in spec.items() if k != "name"}
                 started = ctl.start_manoeuvre(make_manoeuvre(spec["name"], **params))
                 out["manoeuvre_duration_s"] = started.duration_s
-        out.update(mode=ctl.mode.name, estop=ctl.estop, manoeuvre=ctl.manoeuvre.name, locked=list(ctl.locked), fallen=ctl.fallen, counters=dict(ctl.counters),
+        out.update(mode=ctl.mode.name, estop=ctl.estop, manoeuvre=ctl.manoeuvre.name, locked=list(ctl.locked),
+                   slope_deg=math.degrees(ctl.core.slope_rad), fallen=ctl.fallen, counters=dict(ctl.counters),
                    errors=dict(self.errors), dropped_states=self.dropped_states, teleop_holder=ctl.teleop.holder,
                    teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served,
                    zenoh=self.links())

@@ -139,6 +139,26 @@ def test_controller_runs_manoeuvres_only_in_slide_and_plans_without_locked_joint
     assert np.abs(q[leg_yaw]).min() > math.radians(3.0)  # free again: the twist uses it
 
 
+def test_on_a_slope_the_wheels_add_the_torque_that_holds_the_robot_and_the_pendulum_leans_uphill(robot):
+    from whleaper import wip
+    from whleaper.core import BalanceCore
+    q = nominal_joint_positions(robot)
+    level, slope = BalanceCore(robot), BalanceCore(robot)
+    slope.set_slope(math.radians(15.0))
+    with pytest.raises(InvalidInputError, match="30"):
+        slope.set_slope(math.radians(40.0))
+    for core in (level, slope):
+        for k in range(3):
+            out = core.tick(k * DT, np.array([1.0, 0, 0, 0]), np.zeros(3), q, np.zeros(10), PoseCommand())
+        core.out = out
+    p = wip.WipParameters.from_pendulum(level.out.state.pendulum)
+    x_eq, torque = wip.equilibrium(p, math.radians(15.0))
+    assert torque == pytest.approx((p.m_w + p.m_p) * 9.81 * math.sin(math.radians(15.0)) * p.R)
+    assert slope.out.gain.theta_eq_rad == pytest.approx(x_eq[2]) and x_eq[2] > 0.05  # leans uphill
+    extra = sum(slope.out.wheel_torque_nm) - sum(level.out.wheel_torque_nm)
+    assert extra == pytest.approx(torque + level.out.gain.k_forward[2] * x_eq[2], rel=1e-6)
+
+
 def _truth(t, x=0.0, yaw=0.0, track=0.24):
     return {"t_s": t, "base_position_m": [x, 0, 0.5], "base_rpy_rad": [0, 0, yaw], "base_angular_velocity_rad_s": [0, 0, 0],
             "forward_speed_m_s": 0.0, "wheel_centre_m": [x, 0, 0.09],
@@ -146,8 +166,9 @@ def _truth(t, x=0.0, yaw=0.0, track=0.24):
             "wheel_contacts_m": [[x, 0.5 * track, 0], [x, -0.5 * track, 0]], "obstacle_contacts": 0, "q_rad": [0.0] * 10}
 
 
-def _tel(t, fallen=False, speed=0.0, yaw_rate=0.0):
-    return {"t_s": t, "flags": TELEMETRY_FALLEN if fallen else 0, "speed_command": np.array([speed, yaw_rate])}
+def _tel(t, fallen=False, speed=0.0, yaw_rate=0.0, mode=Mode.SLIDE):
+    return {"t_s": t, "flags": TELEMETRY_FALLEN if fallen else 0, "speed_command": np.array([speed, yaw_rate]),
+            "mode": mode}
 
 
 def test_scenario_metrics_measure_the_recorded_run():
@@ -164,6 +185,7 @@ def test_scenario_metrics_measure_the_recorded_run():
     # A fall flag still set from an earlier run is no fall; one that rises is.
     assert Run(truth, [_tel(10.0, fallen=True), _tel(10.5)], 10.0).metric("fell") == 0.0
     assert Run(truth, [_tel(10.0), _tel(10.5, fallen=True)], 10.0).metric("fell") == 1.0
+    assert Run(truth, [_tel(10.0), _tel(10.5, mode=Mode.DAMP)], 10.0).metric("fell") == 1.0  # a tick error
     ok, value = Check("drift_m", max=0.4).evaluate(run)
     assert not ok and value == pytest.approx(0.5)
     with pytest.raises(InvalidInputError, match="metric"):

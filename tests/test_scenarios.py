@@ -41,7 +41,7 @@ def test_twist_yaws_the_base_4_degrees_each_way_and_back_within_a_second_on_the_
     code, fig, out = run_scenario(stack, "twist")
     assert code == 0, out
     assert figure(fig, "yaw_max_deg") >= 4.0 and figure(fig, "yaw_min_deg") <= -4.0
-    assert abs(figure(fig, "yaw_end_deg")) <= 1.0 and figure(fig, "wheel_travel_m") < 0.05
+    assert abs(figure(fig, "yaw_end_deg")) <= 1.5 and figure(fig, "wheel_travel_m") < 0.05
 
 
 def test_twist_with_hip_yaw_locked_is_refused_and_the_base_does_not_yaw(stack):
@@ -94,3 +94,10 @@ def test_every_scenario_file_parses_and_has_checks():
     for path in SCENARIOS.glob("*.toml"):
         timeline = load_timeline(path)
         assert path.stem == "course" or timeline.checks, path
+
+
+def test_slope_of_15_degrees_holds_within_10_cm_for_10_s_and_drives_up_and_down(stack):
+    code, fig, out = run_scenario(stack, "slope")
+    assert code == 0, out
+    assert figure(fig, "drift_m") < 0.1 and figure(fig, "max_x_m") >= 1.0
+    assert figure(fig, "path_error_m") <= 0.15

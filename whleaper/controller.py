@@ -127,6 +127,13 @@ class Controller:
         self._event("lock", f"joints locked: {', '.join(kinds) or 'none'}", locked=list(kinds))
         return kinds
 
+    def set_slope(self, slope_deg: float) -> float:
+        """The ground slope along the heading the robot balances on (uphill forward positive) [°];
+        any mode (a robot may be put down on a slope)."""
+        slope = math.degrees(self.core.set_slope(math.radians(slope_deg)))
+        self._event("slope", f"balancing for a {slope:.1f}° slope", slope_deg=slope)
+        return slope
+
     def start_manoeuvre(self, manoeuvre: Manoeuvre) -> Manoeuvre:
         """Starts ``manoeuvre`` now (SLIDE only); a typed error says why it cannot run."""
         if self.mode != Mode.SLIDE or self.t_s is None:

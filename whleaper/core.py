@@ -18,6 +18,7 @@ from .feedforward import GravityFeedforward
 from .ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
 from .lqr import GainSchedule, LqrWeights, ScheduledGain
 from .model import RobotModel, check_scalar, check_vector, nominal_joint_positions
+from . import wip
 from .wip import yaw_input_gain
 
 
@@ -68,6 +69,7 @@ class BalanceCore:
         self._target_axles: dict[str, np.ndarray] = {}
         self._targets: dict[str, LegTargets] = {}
         self.reset()
+        self.slope_rad = 0.0  # ground slope along the heading (uphill forward positive), see set_slope
         self.locked: tuple[str, ...] = ()
         self._native_module = None
         self._native = None
@@ -80,6 +82,36 @@ class BalanceCore:
         if self._native_module is not None:
             from .native.bridge import NativeTick
             self._native = NativeTick(self, self._native_module)
+
+    def set_slope(self, slope_rad: float) -> float:
+        """The ground's slope along the robot's heading (positive: uphill forward). Each tick then
+        balances about the slope's equilibrium: the pendulum leans uphill by ``θ_eq`` and the
+        wheels add the torque that holds the robot against gravity along the slope (equation 5 at
+        ``q̈ = 0``); the gains stay those of level ground (they change little within 30°)."""
+        slope = check_scalar("slope_rad", slope_rad)
+        if abs(slope) > math.radians(30.0):
+            raise InvalidInputError("slope_rad: beyond 30° is out of the robot's range")
+        self.slope_rad = slope
+        return slope
+
+    def _on_slope(self, out: CoreOutput) -> CoreOutput:
+        """``out`` moved to the slope's equilibrium: ``u = τ_eq(α) − K (x − x_ref)`` with
+        ``θ − θ_eq(α)``, i.e. the level-ground torque plus ``τ_eq(α) + k_θ θ_eq(α)``."""
+        robot, gain = self.robot, out.gain
+        x_eq, torque_eq = wip.equilibrium(wip.WipParameters.from_pendulum(out.state.pendulum), self.slope_rad)
+        theta_eq = float(x_eq[2])
+        extra = torque_eq + float(gain.k_forward[2]) * theta_eq
+        left, right = robot.legs["left"], robot.legs["right"]
+        lim_l, lim_r = robot.effort_nm[left.wheel_idx], robot.effort_nm[right.wheel_idx]
+        m_l = min(max(out.wheel_torque_nm[0] + 0.5 * extra, -lim_l), lim_l)
+        m_r = min(max(out.wheel_torque_nm[1] + 0.5 * extra, -lim_r), lim_r)
+        out.tau_ff[left.wheel_idx] = left.wheel_forward_sign * m_l
+        out.tau_ff[right.wheel_idx] = right.wheel_forward_sign * m_r
+        out.wheel_torque_nm = (m_l, m_r)
+        out.gain = ScheduledGain(gain.k_forward, gain.k_yaw, theta_eq, torque_eq, gain.in_range)
+        out.reference = out.reference.copy()
+        out.reference[2] = theta_eq
+        return out
 
     def lock(self, kinds) -> tuple[str, ...]:
         """Plans the legs without the joint kinds ``kinds`` (``hip_roll``, ``hip_yaw``, ``hip_pitch``),
@@ -166,7 +198,7 @@ class BalanceCore:
                 elapsed = self.dt if self._t_ref is None else min(max(t_s - self._t_ref, 0.0), 50.0 * self.dt)
                 out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
                 self._t_ref = t_s
-                return out
+                return out if self.slope_rad == 0.0 else self._on_slope(out)
         speed = check_scalar("speed_m_s", speed_m_s)
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
         q_meas = robot.check_joints("joint_positions", joint_positions)
@@ -180,7 +212,7 @@ class BalanceCore:
             gyro = check_vector("gyro_rad_s", gyro_rad_s, 3)
             out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
             self._t_ref = t_s
-            return out
+            return out if self.slope_rad == 0.0 else self._on_slope(out)
         est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
         self._t_ref = t_s
         ep = est.pendulum
@@ -207,4 +239,5 @@ class BalanceCore:
         tau[left.wheel_idx] = left.wheel_forward_sign * m_l
         tau[right.wheel_idx] = right.wheel_forward_sign * m_r
         tau = np.minimum(np.maximum(tau, self._neg_effort), robot.effort_nm)
-        return CoreOutput(q_des, tau, (m_l, m_r), est, gain, ref, self._targets)
+        out = CoreOutput(q_des, tau, (m_l, m_r), est, gain, ref, self._targets)
+        return out if self.slope_rad == 0.0 else self._on_slope(out)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InvalidInputError
-from .messages import TELEMETRY_FALLEN
+from .messages import TELEMETRY_FALLEN, Mode
 
 
 KNEES = (3, 8)  # indices of left_knee and right_knee in the wire's joint order (DESIGN §1)
@@ -146,18 +146,19 @@ def _joint_excess(run, truth, tel) -> float:
 
 
 def _fell(run, truth, tel) -> float:
-    """1 if the fall flag rose in the window (a flag still set from an earlier run is not a fall)."""
+    """1 if balance was lost in the window: the fall flag rose (a flag still set from an earlier
+    run is not a fall), or the controller left SLIDE for DAMP (a tick error, a lost state)."""
     seen_up = False
-    for s in tel:
-        if not s["flags"] & TELEMETRY_FALLEN:
+    for a, b in zip(tel, tel[1:]):
+        if not a["flags"] & TELEMETRY_FALLEN:
             seen_up = True
-        elif seen_up:
+        if (seen_up and b["flags"] & TELEMETRY_FALLEN) or (a["mode"] == Mode.SLIDE and b["mode"] == Mode.DAMP):
             return 1.0
     return 0.0
 
 
 METRICS = {
-    "fell": (_fell, "1 if the controller reported a fall, else 0"),
+    "fell": (_fell, "1 if balance was lost (a fall, or SLIDE left for DAMP), else 0"),
     "yaw_max_deg": (lambda r, t, _: _yaw_rel(t).max(), "largest base yaw from the window's start [°]"),
     "yaw_min_deg": (lambda r, t, _: _yaw_rel(t).min(), "smallest base yaw from the window's start [°]"),
     "yaw_end_deg": (lambda r, t, _: _yaw_rel(t)[-1], "base yaw at the window's end from its start [°]"),

@@ -25,7 +25,8 @@ Fields of an entry: ``t``, the teleop values (``speed_m_s``, ``yaw_rate_rad_s``,
 ``roll_rad``, ``split_m``, ``heading_rad``, ``twist_rad``, ``lateral_speed_m_s``), ``mode``,
 ``estop``, ``clear_estop``, ``sim`` (one request or a list), ``say``, ``end``, ``manoeuvre``
 (``{name = "twist", …}`` or ``"stop"``: see :mod:`whleaper.manoeuvres`), ``lock`` (joint kinds
-locked in the simulator and the controller, ``[]`` frees them; play it in DAMP, after a reset).
+locked in the simulator and the controller, ``[]`` frees them; play it in DAMP, after a reset),
+``controller`` (other fields of the controller's mode RPC, e.g. ``{slope_deg = 15}``).
 
 A scenario is a timeline with ``[[check]]`` pass criteria (:mod:`whleaper.scenario`).
 """
@@ -41,7 +42,7 @@ from .errors import InvalidInputError
 from .messages import TELEOP_VALUES, Mode
 from .teleop import parse_mode
 
-_ENTRY_FIELDS = {"t", "mode", "estop", "clear_estop", "sim", "say", "end", "manoeuvre", "lock", *TELEOP_VALUES}
+_ENTRY_FIELDS = {"t", "mode", "estop", "clear_estop", "sim", "say", "end", "manoeuvre", "lock", "controller", *TELEOP_VALUES}
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class Entry:
     end: bool = False
     manoeuvre: dict | str | None = None  # {"name", parameters…} or "stop" (the controller's mode RPC)
     lock: tuple[str, ...] | None = None  # joint kinds locked in the simulator and the controller
+    controller: dict | None = None  # any other mode-RPC fields, e.g. {"slope_deg": 15}
 
 
 @dataclass(frozen=True)
@@ -116,10 +118,13 @@ def parse_timeline(doc: dict, name: str = "timeline") -> Timeline:
         lock = item.get("lock")
         if lock is not None and not (isinstance(lock, list) and all(isinstance(k, str) for k in lock)):
             raise InvalidInputError(f"{where}: 'lock' must be a list of joint kinds, e.g. [\"hip_yaw\"]")
+        controller = item.get("controller")
+        if controller is not None and not isinstance(controller, dict):
+            raise InvalidInputError(f"{where}: 'controller' must be a table of mode-RPC fields, e.g. {{slope_deg = 15}}")
         entries.append(Entry(float(t), values, parse_mode(item["mode"]) if "mode" in item else Mode.NONE,
                              bool(item["estop"]) if "estop" in item else None, bool(item.get("clear_estop", False)),
                              sim, str(item.get("say", "")), bool(item.get("end", False)), manoeuvre,
-                             None if lock is None else tuple(lock)))
+                             None if lock is None else tuple(lock), controller))
     from .scenario import parse_checks
     return Timeline(str(doc.get("name", name)), tuple(entries), parse_checks(doc, name))
 
