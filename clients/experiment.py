@@ -3,7 +3,7 @@
     whleaper experiment                       # both experiments, CSVs and PNGs into experiments/
     whleaper experiment --only twist --out DIR
 
-- **twist** (10 and 8 DOF): the same twist command, a ±5° base-yaw cycle in 0.9 s, in place.
+- **twist** (10 and 8 DOF): the same twist command, a ±4.5° base-yaw cycle in 0.9 s, in place.
   The 10-DOF robot makes it with its hip-yaw joints; with hip yaw locked (8 DOF) the twist is
   refused by the controller, and the 8-DOF robot does what it can: the same yaw profile by wheel
   differential. Figures: yaw reached each way, yaw back at the end, tracking error against the
@@ -78,7 +78,7 @@ def _play(client: StackClient, timeline: Timeline, limits) -> Run:
     return played.run
 
 
-def twist_figures(run: Run, amplitude_deg: float = 5.0, period_s: float = 0.9) -> dict[str, float]:
+def twist_figures(run: Run, amplitude_deg: float = 4.5, period_s: float = 0.9) -> dict[str, float]:
     t0, t1 = TWIST_START_S, TWIST_START_S + 1.0
     table = run.table()
     t = np.array(table["t_s"])
@@ -127,7 +127,7 @@ def _plot_twist(path: Path, runs: dict[str, Run], figures) -> None:
         ax.plot(t[keep], yaw[keep], label=f"{config} (tracking RMS {figures[config]['tracking_rms_deg']:.2f}°)")
         bx.plot(t[keep], np.array(tab["yaw_rate_deg_s"])[keep], label=config)
     u = np.linspace(-0.3, 1.7, 400)
-    ax.plot(u, [5.0 * twist_profile(x / 0.9)[0] for x in u], "k--", lw=1, label="commanded")
+    ax.plot(u, [4.5 * twist_profile(x / 0.9)[0] for x in u], "k--", lw=1, label="commanded")
     ax.set(xlabel="time from the twist command [s]", ylabel="base yaw [°]", title="Twist: base yaw")
     bx.set(xlabel="time from the twist command [s]", ylabel="base yaw rate [°/s]", title="Twist: yaw rate")
     for a in (ax, bx):

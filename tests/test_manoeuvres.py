@@ -159,6 +159,30 @@ def test_on_a_slope_the_wheels_add_the_torque_that_holds_the_robot_and_the_pendu
     assert extra == pytest.approx(torque + level.out.gain.k_forward[2] * x_eq[2], rel=1e-6)
 
 
+def test_a_twist_on_the_hips_feeds_its_reaction_forward_to_the_wheels(robot):
+    """The base's angular acceleration on the hip-yaw joints reacts on the legs; the wheels' torque
+    difference cancels it: (M_r − M_l) d / (2R) = I ψ̈, I the base and hip-roll links' yaw inertia."""
+    from whleaper.controller import _twist_inertia
+    ctl = Controller(robot)
+    k = 0
+    for k in range(1, 4):
+        st = _state(robot, k, k * DT)
+        ctl.accept(st)
+        ctl.step(st)
+        if k == 1:
+            assert ctl.request_mode(Mode.STAND)[0] and ctl.request_mode(Mode.SLIDE)[0]
+    twist = ctl.start_manoeuvre(Twist(4.5, 0.9))
+    assert 0.08 < _twist_inertia(robot) < 0.1  # base 0.071 + two hip-roll links at 0.12 m
+    for k in range(4, 54):  # 50 ms in: the base accelerating
+        st = _state(robot, k, k * DT)
+        ctl.accept(st)
+        ctl.step(st)
+    acc = twist.offsets(ctl.t_s - ctl.manoeuvre.t0, ctl.teleop.values)["twist_acc_rad_s2"]
+    assert acc > 1.0
+    track = abs(float(robot.hip_centers["left"][1] - robot.hip_centers["right"][1]))
+    assert ctl.core.yaw_torque_ff_nm == pytest.approx(_twist_inertia(robot) * acc * 2 * robot.wheel_radius_m / track)
+
+
 def _truth(t, x=0.0, yaw=0.0, track=0.24):
     return {"t_s": t, "base_position_m": [x, 0, 0.5], "base_rpy_rad": [0, 0, yaw], "base_angular_velocity_rad_s": [0, 0, 0],
             "forward_speed_m_s": 0.0, "wheel_centre_m": [x, 0, 0.09],
@@ -185,7 +209,8 @@ def test_scenario_metrics_measure_the_recorded_run():
     # A fall flag still set from an earlier run is no fall; one that rises is.
     assert Run(truth, [_tel(10.0, fallen=True), _tel(10.5)], 10.0).metric("fell") == 0.0
     assert Run(truth, [_tel(10.0), _tel(10.5, fallen=True)], 10.0).metric("fell") == 1.0
-    assert Run(truth, [_tel(10.0), _tel(10.5, mode=Mode.DAMP)], 10.0).metric("fell") == 1.0  # a tick error
+    assert Run(truth, [_tel(9.9, mode=Mode.STAND), _tel(10.0), _tel(10.5, mode=Mode.DAMP)], 9.9).metric("fell") == 1.0
+    assert Run(truth, [_tel(10.0), _tel(10.5, mode=Mode.DAMP)], 10.0).metric("fell") == 0.0  # an earlier run's SLIDE
     ok, value = Check("drift_m", max=0.4).evaluate(run)
     assert not ok and value == pytest.approx(0.5)
     with pytest.raises(InvalidInputError, match="metric"):

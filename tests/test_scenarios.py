@@ -41,7 +41,7 @@ def test_twist_yaws_the_base_4_degrees_each_way_and_back_within_a_second_on_the_
     code, fig, out = run_scenario(stack, "twist")
     assert code == 0, out
     assert figure(fig, "yaw_max_deg") >= 4.0 and figure(fig, "yaw_min_deg") <= -4.0
-    assert abs(figure(fig, "yaw_end_deg")) <= 1.5 and figure(fig, "wheel_travel_m") < 0.05
+    assert abs(figure(fig, "yaw_end_deg")) <= 1.0 and figure(fig, "wheel_travel_m") < 0.05
 
 
 def test_twist_with_hip_yaw_locked_is_refused_and_the_base_does_not_yaw(stack):

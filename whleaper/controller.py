@@ -111,6 +111,9 @@ class Controller:
         self._command = dict(self.teleop.values)  # the command of the last tick, manoeuvre included
         self._pose = self.teleop.pose
         self._toe_limit = math.radians(5.0)
+        self._twist_inertia = _twist_inertia(robot)
+        hips = robot.hip_centers
+        self._track = abs(float(hips["left"][1] - hips["right"][1]))  # [kg m²] what the hip-yaw joints turn in a twist
 
     # --- configuration and manoeuvres ---------------------------------------------------------
 
@@ -287,6 +290,10 @@ class Controller:
         core, s = self.core, self.settings
         values, pose = self._command_now()
         self._command, self._pose = values, pose
+        # A twist's reaction on the legs turns the wheels the other way: the wheels' torque
+        # difference cancels it, (M_r − M_l) d / (2R) = I_twist ψ̈_twist.
+        acc = values.get("twist_acc_rad_s2", 0.0)
+        core.yaw_torque_ff_nm = self._twist_inertia * acc * 2.0 * self.robot.wheel_radius_m / self._track if acc else 0.0
         out = core.tick(state.t_s, state.imu_quat_wxyz, state.gyro_rad_s, state.q_rad, state.dq_rad_s,
                         pose, values["speed_m_s"], values["yaw_rate_rad_s"])
         self.last = out
@@ -369,6 +376,23 @@ class Controller:
         return TELEMETRY.pack(flags, self._telemetry_seq, self.t_s or 0.0, f, (
             int(self.mode), self.teleop.holder, self.state_seq & 0xFFFFFFFF, c["states"] & 0xFFFFFFFF,
             c["decode_errors"] & 0xFFFFFFFF, c["stale_states"], c["tick_errors"], c["overruns"]))
+
+def _twist_inertia(robot: RobotModel) -> float:
+    """Yaw inertia about the base's vertical axis of the bodies the hip-yaw joints turn against
+    the legs: the base and the hip-roll links (at the neutral pose)."""
+    import pinocchio as pin
+    model = robot.model
+    data = model.createData()
+    pin.forwardKinematics(model, data, pin.neutral(model))
+    total = 0.0
+    for j in range(1, model.njoints):
+        name = model.names[j]
+        if j == 1 or name.endswith("hip_roll"):
+            inertia = data.oMi[j].act(model.inertias[j])
+            c = inertia.lever
+            total += float(inertia.inertia[2, 2]) + inertia.mass * float(c[0] ** 2 + c[1] ** 2)
+    return total
+
 
 def _roll_pitch(quat_wxyz: np.ndarray) -> tuple[float, float]:
     w, x, y, z = quat_wxyz.tolist()

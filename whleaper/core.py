@@ -70,6 +70,7 @@ class BalanceCore:
         self._targets: dict[str, LegTargets] = {}
         self.reset()
         self.slope_rad = 0.0  # ground slope along the heading (uphill forward positive), see set_slope
+        self.yaw_torque_ff_nm = 0.0  # extra M_right − M_left this tick (the controller's feed-forwards)
         self.locked: tuple[str, ...] = ()
         self._native_module = None
         self._native = None
@@ -94,23 +95,27 @@ class BalanceCore:
         self.slope_rad = slope
         return slope
 
-    def _on_slope(self, out: CoreOutput) -> CoreOutput:
-        """``out`` moved to the slope's equilibrium: ``u = τ_eq(α) − K (x − x_ref)`` with
-        ``θ − θ_eq(α)``, i.e. the level-ground torque plus ``τ_eq(α) + k_θ θ_eq(α)``."""
+    def _adjust(self, out: CoreOutput) -> CoreOutput:
+        """``out`` moved to the slope's equilibrium, ``u = τ_eq(α) − K (x − x_ref)`` with
+        ``θ − θ_eq(α)`` (the level-ground torque plus ``τ_eq(α) + k_θ θ_eq(α)``), and the yaw
+        feed-forward ``yaw_torque_ff_nm`` added to the torque difference."""
         robot, gain = self.robot, out.gain
-        x_eq, torque_eq = wip.equilibrium(wip.WipParameters.from_pendulum(out.state.pendulum), self.slope_rad)
-        theta_eq = float(x_eq[2])
-        extra = torque_eq + float(gain.k_forward[2]) * theta_eq
+        extra = 0.0
+        if self.slope_rad != 0.0:
+            x_eq, torque_eq = wip.equilibrium(wip.WipParameters.from_pendulum(out.state.pendulum), self.slope_rad)
+            theta_eq = float(x_eq[2])
+            extra = torque_eq + float(gain.k_forward[2]) * theta_eq
+            out.gain = ScheduledGain(gain.k_forward, gain.k_yaw, theta_eq, torque_eq, gain.in_range)
+            out.reference = out.reference.copy()
+            out.reference[2] = theta_eq
+        diff = self.yaw_torque_ff_nm
         left, right = robot.legs["left"], robot.legs["right"]
         lim_l, lim_r = robot.effort_nm[left.wheel_idx], robot.effort_nm[right.wheel_idx]
-        m_l = min(max(out.wheel_torque_nm[0] + 0.5 * extra, -lim_l), lim_l)
-        m_r = min(max(out.wheel_torque_nm[1] + 0.5 * extra, -lim_r), lim_r)
+        m_l = min(max(out.wheel_torque_nm[0] + 0.5 * (extra - diff), -lim_l), lim_l)
+        m_r = min(max(out.wheel_torque_nm[1] + 0.5 * (extra + diff), -lim_r), lim_r)
         out.tau_ff[left.wheel_idx] = left.wheel_forward_sign * m_l
         out.tau_ff[right.wheel_idx] = right.wheel_forward_sign * m_r
         out.wheel_torque_nm = (m_l, m_r)
-        out.gain = ScheduledGain(gain.k_forward, gain.k_yaw, theta_eq, torque_eq, gain.in_range)
-        out.reference = out.reference.copy()
-        out.reference[2] = theta_eq
         return out
 
     def lock(self, kinds) -> tuple[str, ...]:
@@ -198,7 +203,7 @@ class BalanceCore:
                 elapsed = self.dt if self._t_ref is None else min(max(t_s - self._t_ref, 0.0), 50.0 * self.dt)
                 out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
                 self._t_ref = t_s
-                return out if self.slope_rad == 0.0 else self._on_slope(out)
+                return out if self.slope_rad == 0.0 and self.yaw_torque_ff_nm == 0.0 else self._adjust(out)
         speed = check_scalar("speed_m_s", speed_m_s)
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
         q_meas = robot.check_joints("joint_positions", joint_positions)
@@ -212,7 +217,7 @@ class BalanceCore:
             gyro = check_vector("gyro_rad_s", gyro_rad_s, 3)
             out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
             self._t_ref = t_s
-            return out if self.slope_rad == 0.0 else self._on_slope(out)
+            return out if self.slope_rad == 0.0 and self.yaw_torque_ff_nm == 0.0 else self._adjust(out)
         est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
         self._t_ref = t_s
         ep = est.pendulum
@@ -240,4 +245,4 @@ class BalanceCore:
         tau[right.wheel_idx] = right.wheel_forward_sign * m_r
         tau = np.minimum(np.maximum(tau, self._neg_effort), robot.effort_nm)
         out = CoreOutput(q_des, tau, (m_l, m_r), est, gain, ref, self._targets)
-        return out if self.slope_rad == 0.0 else self._on_slope(out)
+        return out if self.slope_rad == 0.0 and self.yaw_torque_ff_nm == 0.0 else self._adjust(out)

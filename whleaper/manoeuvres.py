@@ -9,7 +9,8 @@ its hard joint bounds) makes the pose, the LQR balances and steers.
 
 The command fields (teleop names): ``speed_m_s``, ``yaw_rate_rad_s``, ``height_m``, ``roll_rad``,
 ``split_m``, ``heading_rad``, ``twist_rad``, and ``toe_rad`` (each wheel's heading turned outward,
-a manoeuvre-only field: the operator has no axis for it).
+a manoeuvre-only field: the operator has no axis for it), and ``twist_acc_rad_s2`` (the base's
+commanded angular acceleration on its hips, for the controller's reaction feed-forward).
 
 =====================  ===============================================================  ==========
 name                   what it does                                                     needs
@@ -40,7 +41,8 @@ from typing import ClassVar, Mapping
 from .errors import InvalidInputError
 
 BLEND_S = 0.3  # [s] offsets of a manoeuvre stopped early fade out over this long
-FIELDS = ("speed_m_s", "yaw_rate_rad_s", "height_m", "roll_rad", "split_m", "heading_rad", "twist_rad", "toe_rad")
+FIELDS = ("speed_m_s", "yaw_rate_rad_s", "height_m", "roll_rad", "split_m", "heading_rad", "twist_rad", "toe_rad",
+          "twist_acc_rad_s2")
 
 
 def smoothstep(u: float) -> float:
@@ -133,7 +135,11 @@ class Twist(Manoeuvre):
         value, rate = twist_profile(t / self.period_s)
         a = math.radians(self.amplitude_deg)
         if self.by == "hips":
-            return {"twist_rad": a * value}
+            h = 1e-3
+            acc = (twist_profile(t / self.period_s + h)[0] - 2.0 * value + twist_profile(t / self.period_s - h)[0]) / h ** 2
+            # The base's angular acceleration on the hips: its reaction turns the wheels the other
+            # way, which the controller cancels with a wheel-torque feed-forward.
+            return {"twist_rad": a * value, "twist_acc_rad_s2": a * acc / self.period_s ** 2}
         return {"yaw_rate_rad_s": a * rate / self.period_s}  # the heading reference follows a * value
 
 

@@ -147,12 +147,15 @@ def _joint_excess(run, truth, tel) -> float:
 
 def _fell(run, truth, tel) -> float:
     """1 if balance was lost in the window: the fall flag rose (a flag still set from an earlier
-    run is not a fall), or the controller left SLIDE for DAMP (a tick error, a lost state)."""
-    seen_up = False
+    run is not a fall), or the controller, having entered SLIDE in the window, left it for DAMP
+    (a tick error, a lost state; a script asking for DAMP after balancing would count too)."""
+    seen_up = entered = False
     for a, b in zip(tel, tel[1:]):
         if not a["flags"] & TELEMETRY_FALLEN:
             seen_up = True
-        if (seen_up and b["flags"] & TELEMETRY_FALLEN) or (a["mode"] == Mode.SLIDE and b["mode"] == Mode.DAMP):
+        if b["mode"] == Mode.SLIDE and a["mode"] != Mode.SLIDE:
+            entered = True
+        if (seen_up and b["flags"] & TELEMETRY_FALLEN) or (entered and a["mode"] == Mode.SLIDE and b["mode"] == Mode.DAMP):
             return 1.0
     return 0.0
 
