@@ -42,6 +42,9 @@ STEPS = {
     "c": ("split_m", -SPLIT_STEP_M, LIMITS["split_m"].lower, LIMITS["split_m"].upper),
 }
 MODES = {"1": Mode.DAMP, "2": Mode.STAND, "3": Mode.SLIDE, "4": Mode.WALK, "5": Mode.JUMP}
+# Manoeuvres (in SLIDE; whleaper/manoeuvres.py), started through the controller's mode RPC.
+MANOEUVRE_KEYS = {"6": {"name": "twist"}, "7": {"name": "obstacle_avoidance"}, "8": {"name": "skate_turn"},
+                  "9": {"name": "knee_swing"}, "0": {"name": "squat"}, "m": "stop"}
 # Simulator only: take the robot off its support (after SLIDE), or put it back on (after a fall).
 SIM_KEYS = {"g": {"op": "release"}, "h": {"op": "reset", "hold": True}}
 
@@ -51,6 +54,7 @@ keyboard teleop:
   a / d   yaw rate +/- {YAW_STEP_RAD_S} rad/s (a: turn left)   space: speed and yaw rate to 0
   r / f   height +/- {HEIGHT_STEP_M} m    q / e  roll +/- {ROLL_STEP_RAD} rad    z / c  split +/- {SPLIT_STEP_M} m
   1 DAMP  2 STAND  3 SLIDE  4 WALK  5 JUMP    t  take control
+  manoeuvres (in SLIDE): 6 twist  7 obstacle avoidance  8 skate turn (needs speed)  9 knee swing  0 squat  m stop
   x  EMERGENCY STOP    u  clear the emergency stop    Esc / Ctrl-C  quit
   simulator: g  release the support (after 3 SLIDE)    h  back onto the support (reset)"""
 
@@ -95,6 +99,9 @@ class KeyboardSource:
             return {"take_control": True}
         if key in SIM_KEYS:
             return {"sim": dict(SIM_KEYS[key])}
+        if key in MANOEUVRE_KEYS:
+            spec = MANOEUVRE_KEYS[key]
+            return {"manoeuvre": dict(spec) if isinstance(spec, dict) else spec}
         return {}
 
     def _pending_keys(self) -> list[str]:

@@ -233,6 +233,12 @@ def run_interactive(client: StackClient, source, client_id: int, rate_hz: float 
                 client.sim(**request)
             except (RpcError, TimeoutError) as exc:
                 log(NAME, f"sim {request['op']}: {exc}")
+        manoeuvre = fields.pop("manoeuvre", None)
+        if manoeuvre is not None:  # started or stopped through the controller's mode RPC
+            try:
+                client.mode(manoeuvre=manoeuvre)
+            except (RpcError, TimeoutError) as exc:
+                log(NAME, f"manoeuvre: {exc}")
         if fields:
             sender.update(**fields)
         tel = client.telemetry[-1] if client.telemetry else None

@@ -255,6 +255,8 @@ def test_keyboard_commands(keys):
     assert keys.handle_key("t") == {"take_control": True}
     assert keys.handle_key("g") == {"sim": {"op": "release"}}  # simulator: off the support
     assert keys.handle_key("h") == {"sim": {"op": "reset", "hold": True}}
+    assert keys.handle_key("6") == {"manoeuvre": {"name": "twist"}}  # through the mode RPC
+    assert keys.handle_key("m") == {"manoeuvre": "stop"}
     assert keys.handle_key("?") == {}
     assert keys.handle_key("\x03") is None
     assert keys.handle_key("\x1b") is None
