@@ -204,6 +204,13 @@ def with_locks(timeline: Timeline, kinds: tuple[str, ...]) -> Timeline:
     return replace(timeline, entries=entries, name=f"{timeline.name} ({', '.join(kinds) or 'no'} locked)")
 
 
+def with_seed(timeline: Timeline, seed: int) -> Timeline:
+    """``timeline`` with ``seed`` in every simulator reset (a seeded run of a scenario)."""
+    entries = tuple(replace(e, sim=tuple({**r, "seed": seed} if r.get("op") == "reset" else r for r in e.sim))
+                    for e in timeline.entries)
+    return replace(timeline, entries=entries, name=f"{timeline.name} (seed {seed})")
+
+
 def write_csv(path: Path, columns: dict[str, list]) -> None:
     """Columns of equal length to a CSV file with a header row."""
     import csv
@@ -261,6 +268,7 @@ def main(argv=None) -> int:
     parser.add_argument("--client-id", type=int, default=0, help="non-zero id (default: random)")
     parser.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the controller")
     parser.add_argument("--csv", type=Path, help="scenario: write the recorded ground truth to this CSV")
+    parser.add_argument("--seed", type=int, help="scenario: seed the simulator's sensor noise at each reset")
     parser.add_argument("--lock", metavar="KINDS", help="replace the script's joint locks by these (comma-separated "
                         "joint kinds, e.g. hip_roll,hip_yaw for a 6-DOF robot; 'none' for none)")
     args = parser.parse_args(argv)
@@ -270,6 +278,8 @@ def main(argv=None) -> int:
             timeline = load_timeline(args.script)
             if args.lock is not None:
                 timeline = with_locks(timeline, parse_locks(args.lock))
+            if args.seed is not None:
+                timeline = with_seed(timeline, args.seed)
         except InvalidInputError as exc:
             log(NAME, str(exc))
             return 2

@@ -231,6 +231,11 @@ class Simulator(Service):
         world = self.world
         op = request.get("op")
         if op == "reset":
+            if "seed" in request:  # the sensor noise's random sequence restarts from this seed
+                seed = request["seed"]
+                if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                    raise InvalidInputError("seed: expected an integer >= 0")
+                world.rng = np.random.default_rng(seed)
             pose = request.get("pose")
             command = None
             if pose is not None:

@@ -46,9 +46,10 @@ def test_starts_in_damp_with_the_motors_disabled_and_needs_a_state_to_stand(ctl,
 def test_mode_machine_orders_and_refusals(ctl, robot):
     _tick(ctl, robot, 1)
     assert ctl.request_mode(Mode.SLIDE) == (False, "SLIDE is entered from STAND, not from DAMP")
-    for mode in (Mode.WALK, Mode.JUMP):
+    for mode in (Mode.WALK, Mode.JUMP):  # no walking policy; a jump starts from SLIDE
         ok, reason = ctl.request_mode(mode)
         assert not ok and mode.name in reason
+    assert "from SLIDE" in ctl.request_mode(Mode.JUMP)[1]
     assert ctl.request_mode(Mode.STAND)[0] and ctl.mode == Mode.STAND
     cmd = _tick(ctl, robot, 2)
     assert cmd.enable and cmd.kp[robot.joint_index("left_knee")] > 0 and cmd.kp[robot.joint_index("left_wheel")] == 0

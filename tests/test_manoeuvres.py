@@ -217,3 +217,36 @@ def test_scenario_metrics_measure_the_recorded_run():
         parse_checks({"check": [{"metric": "speed_of_light", "max": 1}]})
     with pytest.raises(InvalidInputError, match="min, max"):
         parse_checks({"check": [{"metric": "fell"}]})
+
+
+def test_jump_phases_follow_time_leg_length_and_the_touchdown_jolt(robot):
+    from whleaper.jump import Jump, JumpPhase, JumpPoses, JumpSettings
+    s = JumpSettings()
+    poses = JumpPoses(robot, s)
+    lengths = {k: float(poses.leg_lengths(q).mean()) for k, q in poses.q.items()}
+    assert lengths["tuck"] < lengths["crouch"] < lengths["landing"] < lengths["takeoff"] < lengths["extended"]
+    for q in poses.q.values():  # every pose inside the joint ranges
+        assert (q >= robot.lower_rad - 1e-9).all() and (q <= robot.upper_rad + 1e-9).all()
+    wheels = [robot.legs[side].wheel_idx for side in robot.legs]
+    still, rest, free_fall = np.zeros(10), np.array([0.0, 0.0, 9.81]), np.array([0.0, 0.0, 0.3])
+    jump = Jump(poses, 10.0, 0.52)
+    assert jump.crouch_height(10.0) == pytest.approx(0.52) and jump.crouch_height(10.0 + s.crouch_s) == pytest.approx(0.38)
+    assert jump.advance(10.2, poses.q["crouch"], still, rest, wheels) is None and jump.phase == JumpPhase.CROUCH
+    jump.advance(10.0 + s.crouch_s + 1e-6, poses.q["crouch"], still, rest, wheels)
+    assert jump.phase == JumpPhase.PUSH
+    jump.advance(10.5, poses.q["crouch"], still, rest, wheels)  # legs still short: pushing
+    assert jump.phase == JumpPhase.PUSH
+    jump.advance(10.55, poses.q["extended"], still, rest, wheels)  # extended: take-off
+    assert jump.phase == JumpPhase.FLIGHT and jump.takeoff_t == 10.55
+    assert jump.flight_pose() is poses.q["tuck"]
+    # A jolt while the legs still tuck is their own motion, not the ground.
+    assert jump.advance(10.6, poses.q["tuck"], still, 3 * rest, wheels) is None
+    assert jump.advance(10.55 + s.tuck_s + s.reach_s + 0.01, poses.q["landing"], still, free_fall, wheels) is None
+    assert jump.flight_pose() is poses.q["landing"]
+    t = 10.55 + s.tuck_s + s.reach_s + 0.05
+    assert jump.advance(t, poses.q["landing"], still, 2 * rest, wheels) == "touchdown" and jump.phase == JumpPhase.LAND
+    assert jump.land_height(t, 0.52) == pytest.approx(s.landing_height_m)
+    assert jump.advance(t + s.land_s, poses.q["landing"], still, rest, wheels) == "landed"
+    never = Jump(poses, 0.0, 0.52)
+    never.phase, never.phase_t0 = JumpPhase.FLIGHT, 0.0
+    assert never.advance(s.flight_max_s, poses.q["landing"], still, free_fall, wheels) == "timeout"

@@ -89,11 +89,18 @@ def test_squat_at_1_m_s_goes_down_to_036_and_up_to_056_without_a_fall(stack):
     assert figure(fig, "base_z_min_m") <= 0.38 and figure(fig, "base_z_max_m") >= 0.54
 
 
-def test_every_scenario_file_parses_and_has_checks():
+def test_every_scenario_file_parses_has_checks_and_sets_up_what_an_earlier_run_may_have_changed():
+    """Scenarios share a stack (here and in the experiments): each resets the terrain, the robot,
+    the joint locks and the controller's slope in its first entry."""
     from whleaper.timeline import load_timeline
     for path in SCENARIOS.glob("*.toml"):
         timeline = load_timeline(path)
-        assert path.stem == "course" or timeline.checks, path
+        if path.stem == "course":
+            continue
+        first = timeline.entries[0]
+        assert timeline.checks and first.t == 0.0, path
+        assert {r["op"] for r in first.sim} >= {"terrain", "reset"}, path
+        assert first.lock is not None and "slope_deg" in (first.controller or {}), path
 
 
 def test_slope_of_15_degrees_holds_within_10_cm_for_10_s_and_drives_up_and_down(stack):
@@ -101,3 +108,20 @@ def test_slope_of_15_degrees_holds_within_10_cm_for_10_s_and_drives_up_and_down(
     assert code == 0, out
     assert figure(fig, "drift_m") < 0.1 and figure(fig, "max_x_m") >= 1.0
     assert figure(fig, "path_error_m") <= 0.15
+
+
+def test_jump_in_place_clears_the_ground_by_15_cm_lands_and_balances_again(stack):
+    code, fig, out = run_scenario(stack, "jump")
+    assert code == 0, out
+    assert figure(fig, "wheel_clearance_m") >= 0.15 and figure(fig, "drift_m") < 0.5
+
+
+def test_crossing_a_010_m_barrier_at_half_a_metre_per_second_succeeds_in_9_of_10_seeded_runs():
+    """Ten runs with IMU noise (gyro 0.005 rad/s, accelerometer 0.05 m/s² std), each seeded."""
+    passed, figures = 0, []
+    with Stack(timing="lockstep", sim_args=["--gyro-noise", "0.005", "--accel-noise", "0.05"]) as noisy:
+        for seed in range(10):
+            code, fig, out = run_scenario(noisy, "barrier", "--seed", str(seed))
+            passed += code == 0
+            figures.append((seed, code, fig))
+    assert passed >= 9, figures

@@ -267,12 +267,11 @@ def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_re
     assert c.kinematics("com")["mass_kg"] == pytest.approx(robot.total_mass_kg)
 
 
-def test_mode_rpc_refuses_walk_and_jump_with_a_reason(run):
+def test_mode_rpc_refuses_walk_with_a_reason(run):
     run.start_balancing()
-    for mode in ("walk", "jump"):
-        reply = run.client.mode(mode)
-        assert not reply["ok"] and mode.upper() in reply["reason"]
-        assert reply["mode"] == "SLIDE"
+    reply = run.client.mode("walk")
+    assert not reply["ok"] and "WALK" in reply["reason"] and "walking policy" in reply["reason"]
+    assert reply["mode"] == "SLIDE"
     with pytest.raises(RpcError) as info:
         run.client.mode("fly")
     assert info.value.type == "InvalidInputError"

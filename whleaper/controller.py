@@ -14,7 +14,8 @@ Modes (DESIGN §3)::
   itself: STAND is for a robot on its support (the simulator's ``hold``), or a short transient.
 - SLIDE balances with :class:`~whleaper.core.BalanceCore` (estimate → pendulum → scheduled LQR →
   leg IK → gravity feed-forward) and drives with the teleop speeds.
-- WALK and JUMP are refused with a reason until their issues land.
+- JUMP (from SLIDE only, :mod:`whleaper.jump`): crouch, push at full torque, tuck and reach down in
+  flight, land, back to SLIDE. WALK is refused with a reason until the walking policy lands.
 - In SLIDE a manoeuvre (:mod:`whleaper.manoeuvres`) may run: its offsets are added to the teleop
   command, clamped to the teleop ranges; leaving SLIDE drops it. :meth:`Controller.lock` plans the
   legs without locked joint kinds (a 6- or 8-DOF robot), and manoeuvres that need them are refused.
@@ -35,6 +36,7 @@ import numpy as np
 from .core import BalanceCore, CoreOutput
 from .errors import InvalidInputError
 from .ik import PoseCommand
+from .jump import Jump, JumpPhase, JumpPoses, JumpSettings
 from .lqr import GainSchedule
 from .manoeuvres import Manoeuvre, ManoeuvreRunner
 from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
@@ -62,6 +64,7 @@ class ControllerSettings:
     max_state_gap_s: float = 0.05  # robot-time gap between states that invalidates the estimate
     telemetry_period_s: float = 0.01
     limits: TeleopLimits = field(default_factory=TeleopLimits)
+    jump: JumpSettings = field(default_factory=JumpSettings)
 
 
 @dataclass(slots=True)
@@ -111,6 +114,11 @@ class Controller:
         self._command = dict(self.teleop.values)  # the command of the last tick, manoeuvre included
         self._pose = self.teleop.pose
         self._toe_limit = math.radians(5.0)
+        self._jump_poses = JumpPoses(robot, s.jump)
+        self.jump: Jump | None = None
+        self.jumps = 0  # landed jumps
+        self._pitch_knee = np.array([k in ("hip_pitch", "knee") for k in kinds])
+        self._knee = np.array([k == "knee" for k in kinds])
         self._twist_inertia = _twist_inertia(robot)
         hips = robot.hip_centers
         self._track = abs(float(hips["left"][1] - hips["right"][1]))  # [kg m²] what the hip-yaw joints turn in a twist
@@ -190,7 +198,13 @@ class Controller:
         if mode == Mode.WALK:
             return False, "WALK needs the walking policy, which this controller does not have yet"
         if mode == Mode.JUMP:
-            return False, "JUMP is not implemented in this controller yet"
+            if self.mode != Mode.SLIDE:
+                return False, f"JUMP starts from SLIDE, not from {self.mode.name}"
+            self.jump = Jump(self._jump_poses, self.t_s, self._command["height_m"])
+            if self._q_last is not None and self.last is not None:
+                self.jump.pitch_ref = self.last.state.pitch_rad
+            self._enter(Mode.JUMP, f"requested by {source}")
+            return True, "JUMP"
         if self.t_s is None:
             return False, f"no state received yet: {mode.name} needs the robot's state"
         if mode == Mode.STAND:
@@ -256,6 +270,8 @@ class Controller:
         try:
             if self.mode == Mode.SLIDE:
                 return self._slide(state)
+            if self.mode == Mode.JUMP:
+                return self._jump(state)
             if self.mode == Mode.STAND:
                 return self._stand(state)
         except Exception as exc:  # noqa: BLE001 - any failure in a tick is answered by damping
@@ -309,6 +325,73 @@ class Controller:
         self._last_tau = out.tau_ff
         return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
 
+    def _jump(self, state: State) -> MotorCommand:
+        jump, s = self.jump, self.settings
+        roll, pitch = _roll_pitch(state.imu_quat_wxyz)
+        if abs(roll) > s.fall_tilt_rad or abs(pitch) > 1.0:
+            self.fallen = True
+            self._enter(Mode.DAMP, f"fall in JUMP ({jump.phase.name}): roll {math.degrees(roll):.0f}°, "
+                        f"pitch {math.degrees(pitch):.0f}°")
+            return self._damp(state)
+        outcome = jump.advance(state.t_s, state.q_rad, state.dq_rad_s, state.accel_m_s2, self._wheel_idx)
+        if outcome == "touchdown":
+            self.core.reset(0.0, None)  # the estimate restarts on the ground (odometry meant nothing in the air)
+            flight = state.t_s - jump.takeoff_t if jump.takeoff_t is not None else 0.0
+            self._event("jump", f"touchdown after {flight:.2f} s of flight", flight_s=flight)
+        elif outcome == "landed":
+            self.jumps += 1
+            self._enter(Mode.SLIDE, "landed")
+            return self._slide(state)
+        if outcome == "timeout":
+            self._enter(Mode.DAMP, f"jump: no touchdown {s.jump.flight_max_s:.1f} s after take-off")
+            return self._damp(state)
+        core, values = self.core, self.teleop.values
+        if jump.phase == JumpPhase.FLIGHT:
+            # Legs tucked, then reaching down; the wheels' torque holds the base's pitch: forward
+            # torque spins them forward and turns the base nose up.
+            q_des = state.q_rad.copy()
+            q_des[self._leg_idx] = jump.flight_pose()[self._leg_idx]
+            kp = np.where(self._pitch_knee, s.jump.flight_kp, self._kp)
+            kd = np.where(self._pitch_knee, s.jump.flight_kd, self._kd)
+            kd[self._wheel_idx] = 0.0
+            w = state.gyro_rad_s  # base rates in the IMU (base) frame: y is pitch
+            u = s.jump.pitch_kp * (pitch - jump.pitch_ref) + s.jump.pitch_kd * float(w[1])
+            tau = self._zeros.copy()
+            for leg, k in zip(self.robot.legs.values(), self._wheel_idx):
+                tau[k] = leg.wheel_forward_sign * min(max(0.5 * u, -self.robot.effort_nm[k]), self.robot.effort_nm[k])
+            self._last_tau = tau
+            return MotorCommand(True, q_des, self._zeros, kp, kd, tau)
+        base = self.teleop.pose
+        if jump.phase == JumpPhase.CROUCH:
+            height = jump.crouch_height(state.t_s)
+        elif jump.phase == JumpPhase.LAND:
+            height = jump.land_height(state.t_s, base.base_height_m)
+        else:
+            height = s.jump.extended_height_m
+        pose = PoseCommand(height, base.base_roll_rad, base.leg_split_m, base.wheel_heading_rad, base.base_twist_rad)
+        self._pose = pose
+        out = core.tick(state.t_s, state.imu_quat_wxyz, state.gyro_rad_s, state.q_rad, state.dq_rad_s,
+                        pose, values["speed_m_s"], values["yaw_rate_rad_s"])
+        self.last = out
+        if jump.phase == JumpPhase.CROUCH:
+            self._last_tau = out.tau_ff
+            return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
+        if jump.phase == JumpPhase.LAND:
+            self._last_tau = out.tau_ff
+            return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide * s.jump.land_kd_scale, out.tau_ff)
+        # PUSH: the knees extend with gains that saturate their motors (full torque), the hips
+        # follow at their usual gains (keeping the wheels under the base). The wheels roll free:
+        # the estimate is not to be trusted while the legs shoot out, and a wheel torque now would
+        # be a horizontal push and a pitching moment the flight could not undo.
+        q_des = out.q_des.copy()
+        q_des[self._leg_idx] = self._jump_poses.q["extended"][self._leg_idx]
+        kp = np.where(self._knee, s.jump.push_kp, self._kp)
+        kd = np.where(self._knee, s.jump.push_kd, self._kd_slide)
+        tau = out.tau_ff.copy()
+        tau[self._wheel_idx] = 0.0
+        self._last_tau = tau
+        return MotorCommand(True, q_des, self._zeros, kp, kd, tau)
+
     # --- mode changes, events, telemetry ------------------------------------------------------
 
     def _enter(self, mode: Mode, reason: str) -> None:
@@ -318,9 +401,11 @@ class Controller:
         if mode == Mode.SLIDE:
             self.core.reset(0.0, None)  # position and heading references from the first estimate
             self.fallen = False
+        if mode != Mode.JUMP:
+            self.jump = None
         if mode == Mode.DAMP:
             self.last = None
-        if mode != Mode.SLIDE and self.manoeuvre.active is not None:
+        if mode not in (Mode.SLIDE,) and self.manoeuvre.active is not None:
             self._event("manoeuvre", f"{self.manoeuvre.name} dropped: leaving SLIDE", name=self.manoeuvre.name)
             self.manoeuvre.active = None
         if mode != Mode.SLIDE:

@@ -77,6 +77,7 @@ class Run:
         for side, k in (("left", 0), ("right", 1)):
             cols[f"{side}_wheel_x_m"] = [s["wheel_centres_m"][k][0] for s in self.truth]
             cols[f"{side}_wheel_y_m"] = [s["wheel_centres_m"][k][1] for s in self.truth]
+            cols[f"{side}_wheel_z_m"] = [s["wheel_centres_m"][k][2] for s in self.truth]
         cols["obstacle_contacts"] = [s["obstacle_contacts"] for s in self.truth]
         return cols
 
@@ -147,7 +148,7 @@ def _joint_excess(run, truth, tel) -> float:
 
 def _fell(run, truth, tel) -> float:
     """1 if balance was lost in the window: the fall flag rose (a flag still set from an earlier
-    run is not a fall), or the controller, having entered SLIDE in the window, left it for DAMP
+    run is not a fall), or the controller, having entered SLIDE in the window, left SLIDE or JUMP for DAMP
     (a tick error, a lost state; a script asking for DAMP after balancing would count too)."""
     seen_up = entered = False
     for a, b in zip(tel, tel[1:]):
@@ -155,7 +156,8 @@ def _fell(run, truth, tel) -> float:
             seen_up = True
         if b["mode"] == Mode.SLIDE and a["mode"] != Mode.SLIDE:
             entered = True
-        if (seen_up and b["flags"] & TELEMETRY_FALLEN) or (entered and a["mode"] == Mode.SLIDE and b["mode"] == Mode.DAMP):
+        if (seen_up and b["flags"] & TELEMETRY_FALLEN) or (
+                entered and a["mode"] in (Mode.SLIDE, Mode.JUMP) and b["mode"] == Mode.DAMP):
             return 1.0
     return 0.0
 
@@ -196,6 +198,8 @@ METRICS = {
     "base_z_max_m": (lambda r, t, _: max(s["base_position_m"][2] for s in t), "highest base origin (hips) above z = 0 [m]"),
     "knee_difference_deg": (lambda r, t, _: float(np.degrees(max(abs(s["q_rad"][KNEES[0]] - s["q_rad"][KNEES[1]]) for s in t))),
                             "largest difference between the two knee angles [°]"),
+    "wheel_clearance_m": (lambda r, t, _: max(min(c[2] for c in s["wheel_contacts_m"]) for s in t),
+                          "highest both wheels' lowest points got above z = 0 together (flat ground) [m]"),
     "min_wheel_height_m": (lambda r, t, _: min(min(c[2] for c in s["wheel_contacts_m"]) for s in t),
                            "lowest wheel contact point height [m]"),
 }
