@@ -1,0 +1,1 @@
+"""Device emulators that speak the real byte protocols, for testing the bridge without a robot."""

@@ -1,0 +1,104 @@
+"""The IMU driver: a MicroStrain 3DM-GX5 on a serial port, through ``whleaper.mip``.
+
+    imu = MipImu("/dev/ttyACM0")   # DeviceNotFoundError if there is no such port
+    imu.configure()                # idle, select accel/gyro/quaternion/timestamp at 1 kHz, stream
+    while …:
+        imu.poll()                 # non-blocking: reads what arrived, keeps the newest sample
+        imu.latest, imu.age_s()    # the newest sample and how long ago it came
+
+Bad bytes never raise: the parser skips and counts them (:attr:`counters`). A device that does not
+answer a configuration command raises :class:`ImuNotRespondingError`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import serial
+
+from whleaper import mip
+from whleaper.errors import WhleaperError
+
+from . import DeviceNotFoundError
+
+#: The data fields streamed, each at the base rate (decimation 1: 1 kHz on a GX5-AHRS).
+STREAM_FIELDS = [(mip.SENSOR_ACCEL, 1), (mip.SENSOR_GYRO, 1), (mip.SENSOR_QUATERNION, 1), (mip.SENSOR_TIMESTAMP, 1)]
+
+
+class ImuNotRespondingError(WhleaperError):
+    """The IMU did not acknowledge a command in time."""
+
+
+class MipImu:
+    def __init__(self, port: str, baudrate: int = 921600):
+        try:
+            self.serial = serial.Serial(port, baudrate, timeout=0)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceNotFoundError(f"IMU port {port}: {exc}") from None
+        self.port = port
+        self.parser = mip.MipParser()
+        self.latest: mip.ImuSample | None = None
+        self.latest_t: float | None = None  # monotonic time the newest sample arrived
+        self.samples = 0
+        self.field_errors = 0  # checksum-valid packets with a field of the wrong size
+        self._acks: list[tuple[int, int, int]] = []
+
+    @property
+    def counters(self) -> dict[str, int]:
+        c = self.parser.counters
+        return {"samples": self.samples, "garbage_bytes": c.garbage_bytes, "checksum_errors": c.checksum_errors,
+                "truncated": c.truncated, "malformed": c.malformed + self.field_errors, "overflow_bytes": c.overflow_bytes}
+
+    def close(self) -> None:
+        self.serial.close()
+
+    def poll(self) -> int:
+        """Reads what has arrived; returns the number of new data samples."""
+        try:
+            data = self.serial.read(self.serial.in_waiting or 1)
+        except (serial.SerialException, OSError):
+            return 0
+        new = 0
+        for packet in self.parser.feed(data):
+            if packet.descriptor_set in (mip.SENSOR_DATA, mip.FILTER_DATA):
+                try:
+                    self.latest = mip.imu_sample(packet)
+                except mip.MipError:
+                    self.field_errors += 1
+                    continue
+                self.latest_t = time.monotonic()
+                self.samples += 1
+                new += 1
+            else:
+                reply = mip.ack(packet)
+                if reply is not None:
+                    self._acks.append((packet.descriptor_set, *reply))
+        return new
+
+    def age_s(self) -> float:
+        """Seconds since the newest sample (inf before the first)."""
+        return float("inf") if self.latest_t is None else time.monotonic() - self.latest_t
+
+    def command(self, frame: bytes, timeout_s: float = 0.5) -> None:
+        """Sends a command frame and waits for its acknowledgement."""
+        descriptor_set, command = frame[2], frame[5]
+        self._acks.clear()
+        self.serial.write(frame)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.poll()
+            for s, c, err in self._acks:
+                if s == descriptor_set and c == command:
+                    if err:
+                        raise ImuNotRespondingError(f"IMU refused command 0x{descriptor_set:02X}/0x{command:02X}: error {err}")
+                    return
+            time.sleep(0.001)
+        raise ImuNotRespondingError(f"IMU on {self.port}: no answer to command 0x{descriptor_set:02X}/0x{command:02X} "
+                                    f"within {timeout_s:.1f} s")
+
+    def configure(self) -> None:
+        """Idle, the data fields at the base rate, the sensor stream enabled, resume."""
+        self.command(mip.set_idle())
+        self.command(mip.message_format(mip.SENSOR_DATA, STREAM_FIELDS))
+        self.command(mip.enable_stream(mip.SENSOR_DATA))
+        self.command(mip.resume())

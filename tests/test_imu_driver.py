@@ -1,0 +1,79 @@
+"""The IMU driver against the emulator on a pseudo-terminal (real MIP bytes both ways): it
+configures the device, receives the 1 kHz stream, survives garbage, dropped packets and 1 MB of
+random bytes, notices a stall, and a missing port is a typed error."""
+
+import time
+
+import numpy as np
+import pytest
+
+from services.emulators.imu import ImuEmulator
+from services.hardware.imu import DeviceNotFoundError, MipImu
+
+
+def _poll_for(imu, seconds):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        imu.poll()
+        time.sleep(0.0005)
+
+
+def test_configures_and_receives_the_1khz_stream():
+    with ImuEmulator(gyro_noise=0.0) as emu:
+        emu.gyro, emu.accel = (0.1, -0.2, 0.3), (0.5, 0.0, 9.7)
+        imu = MipImu(emu.path)
+        try:
+            imu.configure()
+            assert emu.streaming and emu.commands == 4
+            n0 = imu.samples
+            _poll_for(imu, 1.0)
+            rate = imu.samples - n0
+            assert rate >= 900, rate  # 1 kHz, allowing for this shared machine's scheduling
+            s = imu.latest
+            assert s.gyro_rad_s == pytest.approx((0.1, -0.2, 0.3), abs=1e-6)
+            assert s.accel_m_s2 == pytest.approx((0.5, 0.0, 9.7), abs=1e-5)
+            assert imu.counters["checksum_errors"] == 0 and imu.age_s() < 0.05
+        finally:
+            imu.close()
+
+
+def test_garbage_drops_and_random_bytes_are_counted_and_the_stream_goes_on():
+    with ImuEmulator(garbage_probability=0.05, drop_probability=0.02, seed=4) as emu:
+        imu = MipImu(emu.path)
+        try:
+            imu.configure()
+            _poll_for(imu, 0.5)
+            rng = np.random.default_rng(0)
+            injected = 0
+            for _ in range(1024):  # 1 MB of random bytes into the stream
+                injected += emu.inject(rng.integers(0, 256, 1024, dtype=np.uint8).tobytes())
+                imu.poll()
+            assert injected == 1024 * 1024
+            n0 = imu.samples
+            _poll_for(imu, 0.5)
+            assert imu.samples - n0 >= 400  # good packets still parse after the junk
+            assert imu.counters["garbage_bytes"] > 0.9 * injected and emu.dropped > 0
+        finally:
+            imu.close()
+
+
+def test_a_stall_shows_as_the_sample_age():
+    with ImuEmulator() as emu:
+        imu = MipImu(emu.path)
+        try:
+            imu.configure()
+            _poll_for(imu, 0.2)
+            assert imu.age_s() < 0.05
+            emu.stall()
+            _poll_for(imu, 0.1)
+            assert imu.age_s() >= 0.08
+            emu.stall(False)
+            _poll_for(imu, 0.1)
+            assert imu.age_s() < 0.05
+        finally:
+            imu.close()
+
+
+def test_a_missing_port_is_a_typed_error():
+    with pytest.raises(DeviceNotFoundError, match="no-such-port"):
+        MipImu("/dev/no-such-port")
