@@ -6,6 +6,7 @@
     whleaper query fk --frames imu left_wheel_center
     whleaper query com | limits | gains [--json]
     whleaper query mode [stand|slide|damp]         # the mode RPC (status without an argument)
+    whleaper query bridge [enable|disable|estop|clear_estop|clear_faults|stats]   # the hardware bridge
 
 Angles in radians. ``--q`` takes all 10 joint angles in wire order as a JSON list. Exits 0 on a
 reply, 1 on an error reply (printed with its type), 2 when no controller answers.
@@ -70,8 +71,8 @@ def _print_human(query: str, reply: dict) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="whleaper query", description="Query the controller's kinematics RPC")
     add_common_arguments(parser)
-    parser.add_argument("query", choices=(*KINEMATICS_QUERIES, "mode"))
-    parser.add_argument("mode", nargs="?", help="mode query: the mode to request")
+    parser.add_argument("query", choices=(*KINEMATICS_QUERIES, "mode", "bridge"))
+    parser.add_argument("mode", nargs="?", help="mode query: the mode to request; bridge query: the op (default status)")
     parser.add_argument("--q", help="10 joint angles [rad] as a JSON list, wire order")
     parser.add_argument("--joint", action="append", metavar="NAME=RAD", help="one joint angle (others nominal)")
     parser.add_argument("--frames", nargs="+", help="fk: frame names")
@@ -94,15 +95,17 @@ def main(argv=None) -> int:
         try:
             if args.query == "mode":
                 reply = client.call(client.keys.mode, {"mode": args.mode} if args.mode else {}, args.timeout)
+            elif args.query == "bridge":
+                reply = client.call(client.keys.bridge, {"op": args.mode or "status"}, args.timeout)
             else:
                 reply = client.call(client.keys.kinematics(args.query), body, args.timeout)
         except RpcError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
         except TimeoutError as exc:
-            print(f"no controller answered: {exc}", file=sys.stderr)
+            print(f"no {'bridge' if args.query == 'bridge' else 'controller'} answered: {exc}", file=sys.stderr)
             return 2
-    if args.json or args.query == "mode":
+    if args.json or args.query in ("mode", "bridge"):
         print(json.dumps(reply, indent=None if args.json else 2))
     else:
         _print_human(args.query, reply)

@@ -42,14 +42,17 @@ class ChildProcess:
     """One child process; ``ready`` is set when it prints ``READY <name>``."""
 
     def __init__(self, name: str, module: str, args: list[str], echo: bool = False, env: dict | None = None,
-                 capture: bool = True):
+                 capture: bool = True, stdin: bool = False):
         """``capture=False``: the child writes to this terminal itself (an interactive client
-        drawing a status line); it counts as ready at once."""
+        drawing a status line); it counts as ready at once. ``stdin``: a pipe to the child's
+        standard input (:meth:`send_line`)."""
         self.name, self.echo = name, echo
         self.lines: deque[str] = deque(maxlen=5000)
         self.ready = threading.Event()
+        self.ready_line = ""
         pipe = subprocess.PIPE if capture else None
         self.popen = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=pipe,
+                                      stdin=subprocess.PIPE if stdin else None,
                                       stderr=subprocess.STDOUT if capture else None, text=True, bufsize=1,
                                       env={**os.environ, **(env or {})}, cwd=Path(__file__).resolve().parents[1],
                                       preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
@@ -62,7 +65,8 @@ class ChildProcess:
     def _read(self) -> None:
         for line in self.popen.stdout:
             line = line.rstrip("\n")
-            if line == f"READY {self.name}":
+            if line == f"READY {self.name}" or line.startswith(f"READY {self.name} "):
+                self.ready_line = line
                 self.ready.set()
                 continue
             if "leaked" in line or "nanobind" in line or line.startswith(" - ") or "pybullet build time" in line:
@@ -71,7 +75,13 @@ class ChildProcess:
             if self.echo:
                 print(line if line.startswith("[") else f"[{self.name}] {line}", flush=True)
 
-    def wait_ready(self, timeout_s: float) -> None:
+    def send_line(self, line: str) -> None:
+        """One line to the child's standard input (started with ``stdin=True``)."""
+        self.popen.stdin.write(line + "\n")
+        self.popen.stdin.flush()
+
+    def wait_ready(self, timeout_s: float) -> str:
+        """Waits for the child's ``READY`` line and returns it."""
         deadline = time.monotonic() + timeout_s
         while not self.ready.wait(0.05):
             if self.popen.poll() is not None:
@@ -79,6 +89,7 @@ class ChildProcess:
                                    + "\n".join(list(self.lines)[-20:]))
             if time.monotonic() > deadline:
                 raise TimeoutError(f"{self.name} not ready within {timeout_s:.0f} s:\n" + "\n".join(list(self.lines)[-20:]))
+        return self.ready_line
 
     @property
     def alive(self) -> bool:
@@ -103,7 +114,8 @@ class ChildProcess:
 
 
 class Stack:
-    """Router + simulator + controller as separate processes, on a free port with a unique robot id.
+    """Router + simulator (or the hardware bridge on emulated devices, ``robot_side="emulated-hardware"``)
+    + controller as separate processes, on a free port with a unique robot id.
 
     ``with Stack(timing="lockstep") as stack:`` — ``stack.connect`` is the router endpoint for
     clients, ``stack.robot_id`` the key space."""
@@ -111,7 +123,10 @@ class Stack:
     def __init__(self, timing: str = "lockstep", robot_id: str | None = None, port: int | None = None,
                  sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
                  controller: bool = True, simulator: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
-                 router_listen: list[str] | None = None):
+                 router_listen: list[str] | None = None, robot_side: str = "simulator", bridge_args: list[str] = ()):
+        if robot_side not in ("simulator", "emulated-hardware"):
+            raise ValueError(f"robot_side {robot_side!r}: expected simulator or emulated-hardware")
+        self.robot_side, self.bridge_args = robot_side, list(bridge_args)
         self.timing, self.echo, self.ready_timeout_s = timing, echo, ready_timeout_s
         self.robot_id = robot_id or f"test-{uuid.uuid4().hex[:8]}"
         self.port = port or free_port()
@@ -145,8 +160,12 @@ class Stack:
         try:
             router_args = [a for ep in self.router_listen for a in ("--listen", ep)]
             self.start_child("router", "services.router", router_args).wait_ready(self.ready_timeout_s)
-            sim = self.start_child("simulator", "services.simulator",
-                                   self.common() + ["--timing", self.timing] + self.sim_args) if self.with_simulator else None
+            if not self.with_simulator:
+                sim = None
+            elif self.robot_side == "simulator":
+                sim = self.start_child("simulator", "services.simulator", self.common() + ["--timing", self.timing] + self.sim_args)
+            else:  # the hardware bridge on emulated devices (real byte protocols)
+                sim = self.start_child("bridge", "services.bridge", self.common() + ["--emulate"] + self.bridge_args)
             ctl = self.start_child("controller", "services.controller", self.common() + self.controller_args) \
                 if self.with_controller else None
             if sim is not None:

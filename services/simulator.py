@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from collections import deque
 import sys
 import time
 
@@ -43,54 +42,10 @@ from whleaper.rpc import POSE_FIELDS
 from whleaper.ik import PoseCommand
 
 from .sim_world import ImuNoise, SimWorld
-from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
+from .transport import LatencyStats, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
 TRUTH_EVERY = 10  # ticks between two ground-truth messages (100 Hz), sent while someone listens
-
-
-class LatencyStats:
-    """State→command latency of the answers, as the simulator sees them (one clock).
-
-    Every answered state counts once, also when its answer arrives after the next state went out
-    (late: in the latency figures, not on time); a state never answered counts against on-time.
-    """
-
-    HISTORY = 128  # states remembered for late answers (an answer more than 100 states old is stale)
-
-    def __init__(self, period_s: float):
-        self.period_s = period_s
-        self.clear()
-
-    def clear(self):
-        self.latencies_us: deque[float] = deque(maxlen=STATS_WINDOW)  # the latest answers
-        self.ticks = 0
-        self.answered = 0
-        self.on_time = 0
-        self._sent_at = np.zeros(self.HISTORY)
-        self._open_seq = np.full(self.HISTORY, -1, dtype=np.int64)  # sent, not answered yet (-1: none)
-
-    def sent(self, seq: int, t: float) -> None:
-        self.ticks += 1
-        self._sent_at[seq % self.HISTORY], self._open_seq[seq % self.HISTORY] = t, seq
-
-    def answer(self, seq: int, t: float) -> None:
-        """A command answering state ``seq`` arrived at ``t`` (the first answer counts; an
-        unknown, too old or repeated seq is ignored)."""
-        slot = seq % self.HISTORY
-        if seq >= 0 and self._open_seq[slot] == seq:
-            self._open_seq[slot] = -1
-            latency = t - float(self._sent_at[slot])
-            self.latencies_us.append(1e6 * latency)
-            self.answered += 1
-            self.on_time += latency <= self.period_s
-
-    def summary(self) -> dict:
-        lat = np.array(self.latencies_us) if self.latencies_us else np.zeros(1)
-        return {"ticks": self.ticks, "answered": self.answered, "on_time": self.on_time,
-                "on_time_ratio": self.on_time / self.ticks if self.ticks else 0.0,
-                "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                               "max": float(lat.max())}}
 
 
 class Simulator(Service):

@@ -115,3 +115,25 @@ def test_teleop_without_a_gamepad_says_what_to_check_and_exits_2():
                          env={**os.environ, "SDL_JOYSTICK_DEVICE": "/nonexistent"})
     assert out.returncode == 2, out.stderr
     assert "no gamepad found" in out.stderr and "--keyboard" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_up_runs_the_stack_on_the_emulated_hardware_and_the_motors_wait_for_an_explicit_enable():
+    robot_id, port = f"hw-{uuid.uuid4().hex[:6]}", free_port()
+    proc = _whleaper("up", "--robot", "emulated-hardware", "--port", str(port), "--robot-id", robot_id)
+    try:
+        lines = _wait_line(proc, "stack live", 120)
+        assert any("hardware bridge (emulated devices)" in line for line in lines)
+        common = ["--robot-id", robot_id, "--connect", f"tcp/127.0.0.1:{port}"]
+        status = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "bridge", *common],
+                                capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0 and json.loads(status.stdout)["enabled"] is False, status.stderr
+        enable = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "bridge", "enable", *common],
+                                capture_output=True, text=True, timeout=60)
+        assert enable.returncode == 0 and json.loads(enable.stdout)["enabled"] is True, enable.stderr
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, out
+        assert "motors out of motor mode" in out
+    finally:
+        proc.kill()
+    assert _pids(robot_id) == []

@@ -86,3 +86,26 @@ def test_a_bad_motors_file_names_the_entry(tmp_path):
     bad.write_text("[models.x]\nposition_rad = 1\n")
     with pytest.raises(InvalidInputError, match="model 'x'"):
         mit_can.load_motor_models(bad)
+
+
+def test_the_table_codec_makes_the_same_frames_as_the_per_motor_one():
+    models = [MODELS[m] for m in ("hip_18nm", "knee_50nm", "wheel_18nm", "hip_18nm")]
+    table = mit_can.RangeTable(models)
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        x = [rng.uniform(-1.3, 1.3, 4) * [m._span(f)[1] for m in models] for f in FIELDS]
+        frames = table.encode_commands(*x)
+        assert frames == [mit_can.encode_command(m, *(float(v[i]) for v in x)) for i, m in enumerate(models)]
+        back = table.decode_commands(frames)
+        for i, m in enumerate(models):
+            assert back[i] == pytest.approx(mit_can.decode_command(m, frames[i]))
+        replies = table.encode_replies([1, 2, 3, 4], x[0], x[1], x[4], [30, 40, 50, 200], [0, 1, 2, 0])
+        decoded = table.decode_replies(replies[::-1], [3, 2, 1, 0])  # any order, each with its row
+        for (mid, q, dq, tau, temp, faults), i in zip(decoded, [3, 2, 1, 0]):
+            rep = mit_can.decode_reply(models[i], replies[i])
+            assert (mid, temp, faults) == (rep.motor_id, rep.temperature_c, rep.faults)
+            assert (q, dq, tau) == pytest.approx((rep.position_rad, rep.velocity_rad_s, rep.torque_nm))
+        assert replies == [mit_can.encode_reply(m, i + 1, float(x[0][i]), float(x[1][i]), float(x[4][i]),
+                                                [30, 40, 50, 200][i], [0, 1, 2, 0][i]) for i, m in enumerate(models)]
+    with pytest.raises(NonFiniteInputError):
+        table.encode_commands([np.nan] * 4, [0] * 4, [0] * 4, [0] * 4, [0] * 4)

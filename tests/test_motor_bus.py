@@ -1,4 +1,5 @@
-"""The motor bus against emulated motors on python-can's virtual bus (real MIT frames both ways):
+"""The motor bus against emulated motors on an in-process bus and on python-can's virtual bus (real
+MIT frames both ways):
 motor mode, 1 kHz commands that all reach their motors, replies that carry the emulators' values,
 a silent motor and an over-temperature fault noticed, a missing interface a typed error."""
 
@@ -17,11 +18,12 @@ JOINTS = {"left_hip_pitch": (3, MODELS["hip_18nm"]), "left_knee": (4, MODELS["kn
           "left_wheel": (5, MODELS["wheel_18nm"])}
 
 
-@pytest.fixture
-def rig():
+@pytest.fixture(params=["loopback", "virtual"])
+def rig(request):
+    """The same driver on the in-process loopback bus and on python-can's virtual bus."""
     channel = f"test-{uuid.uuid4().hex[:8]}"
-    emu = MotorEmulator(channel, {i: m for i, m in JOINTS.values()}).start()
-    bus = CanMotorBus(JOINTS, channel)
+    emu = MotorEmulator(channel, {i: m for i, m in JOINTS.values()}, interface=request.param).start()
+    bus = CanMotorBus(JOINTS, channel, interface=request.param)
     yield emu, bus
     bus.close()
     emu.close()

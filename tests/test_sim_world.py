@@ -130,7 +130,7 @@ def test_latency_stats_count_a_late_answer_as_late_and_a_missing_one_against_on_
     """The loop benchmark's figures: an answer arriving after the next state went out is in the
     latency (2.5 ms here, not on time); a state never answered lowers the on-time ratio; repeated,
     unknown and too-old answers are ignored."""
-    from services.simulator import LatencyStats
+    from services.transport import LatencyStats
 
     stats = LatencyStats(1e-3)
     stats.sent(1, 0.000)

@@ -62,6 +62,10 @@ class Keys:
         return f"{self.prefix}/sim/truth"
 
     @property
+    def bridge(self) -> str:  # hardware bridge queryable, JSON
+        return f"{self.prefix}/rpc/bridge"
+
+    @property
     def sim(self) -> str:  # simulator queryable, JSON
         return f"{self.prefix}/rpc/sim"
 

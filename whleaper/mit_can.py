@@ -23,6 +23,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .errors import InvalidInputError, NonFiniteInputError
 
 ENTER_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFC,))
@@ -104,6 +106,65 @@ def decode_command(r: MotorRange, data: bytes) -> tuple[float, float, float, flo
     t = ((data[6] & 0xF) << 8) | data[7]
     return (from_uint(p, *r._span("position")), from_uint(v, *r._span("velocity")), from_uint(k, *r._span("kp")),
             from_uint(d, *r._span("kd")), from_uint(t, *r._span("torque")))
+
+
+class RangeTable:
+    """The ranges of several motors side by side: encodes or decodes all their frames at once
+    with numpy (one call per tick for the whole robot instead of one per motor)."""
+
+    _BITS = np.array((16, 12, 12, 12, 12))
+
+    def __init__(self, models):
+        self.models = tuple(models)
+        spans = np.array([[m._span(f)[:2] for f in ("position", "velocity", "kp", "kd", "torque")] for m in self.models])
+        self.lo, self.hi = spans[:, :, 0], spans[:, :, 1]  # (n, 5)
+        self.top = (1 << self._BITS) - 1  # (5,)
+        self.scale = self.top / (self.hi - self.lo)
+
+    def encode_commands(self, position, velocity, kp, kd, torque) -> list[bytes]:
+        """One 8-byte command frame per motor (same clamps and rounding as :func:`encode_command`)."""
+        x = np.stack((position, velocity, kp, kd, torque), axis=1).astype(float)
+        if not np.isfinite(x).all():
+            raise NonFiniteInputError("CAN commands: a value is not finite")
+        u = np.rint((np.clip(x, self.lo, self.hi) - self.lo) * self.scale).astype(np.uint64)
+        words = (u[:, 0] << 48) | (u[:, 1] << 36) | (u[:, 2] << 24) | (u[:, 3] << 12) | u[:, 4]
+        raw = words.astype(">u8").tobytes()
+        return [raw[8 * i:8 * i + 8] for i in range(len(self.models))]
+
+    def decode_commands(self, frames, rows=None) -> np.ndarray:
+        """``(n, 5)`` position, velocity, kp, kd, torque of command frames, frame ``i`` with motor
+        ``rows[i]``'s ranges (default: one frame per motor, in order)."""
+        words = np.frombuffer(b"".join(frames), dtype=">u8").astype(np.uint64)
+        u = np.stack(((words >> 48) & 0xFFFF, (words >> 36) & 0xFFF, (words >> 24) & 0xFFF, (words >> 12) & 0xFFF,
+                      words & 0xFFF), axis=1).astype(float)
+        rows = slice(None) if rows is None else np.asarray(rows, int)
+        return self.lo[rows] + u / self.scale[rows]
+
+    def decode_replies(self, frames, rows) -> np.ndarray:
+        """8-byte reply frames, each decoded with motor ``rows[i]``'s ranges: ``(n, 6)`` motor id,
+        position, velocity, torque, temperature [°C], faults."""
+        words = np.frombuffer(b"".join(frames), dtype=">u8").astype(np.uint64)
+        rows = np.asarray(rows, int)
+        lo, scale = self.lo[rows][:, [0, 1, 4]], self.scale[rows][:, [0, 1, 4]]
+        u = np.stack(((words >> 40) & 0xFFFF, (words >> 28) & 0xFFF, (words >> 16) & 0xFFF), axis=1).astype(float)
+        out = np.empty((len(words), 6))
+        out[:, 0] = (words >> 56) & 0xFF
+        out[:, 1:4] = lo + u / scale
+        out[:, 4] = ((words >> 8) & 0xFF).astype(float) - TEMPERATURE_OFFSET_C
+        out[:, 5] = words & 0xFF
+        return out
+
+    def encode_replies(self, motor_ids, position, velocity, torque, temperature_c, faults, rows=None) -> list[bytes]:
+        """Reply frames, ``i`` with motor ``rows[i]``'s ranges (default: one per motor, in order)."""
+        fields = np.stack((position, velocity, torque), axis=1).astype(float)
+        rows = slice(None) if rows is None else np.asarray(rows, int)
+        lo, hi, scale = self.lo[rows][:, [0, 1, 4]], self.hi[rows][:, [0, 1, 4]], self.scale[rows][:, [0, 1, 4]]
+        u = np.rint((np.clip(np.nan_to_num(fields), lo, hi) - lo) * scale).astype(np.uint64)
+        temp = np.clip(np.rint(np.asarray(temperature_c, float) + TEMPERATURE_OFFSET_C), 0, 255).astype(np.uint64)
+        words = ((np.asarray(motor_ids, np.uint64) & 0xFF) << 56) | (u[:, 0] << 40) | (u[:, 1] << 28) | (u[:, 2] << 16) \
+            | (temp << 8) | (np.asarray(faults, np.uint64) & 0xFF)
+        raw = words.astype(">u8").tobytes()
+        return [raw[8 * i:8 * i + 8] for i in range(len(words))]
 
 
 @dataclass(frozen=True)

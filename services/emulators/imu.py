@@ -4,7 +4,8 @@ packets at 1000 Hz, with faults to inject (noise, garbage bytes, dropped packets
     python -m services.emulators.imu [--rate 1000] [--gyro-noise 0.002] [--garbage 0.01]
 
 prints ``READY imu-emulator <pty path>``; the bridge opens that path as it would the device.
-In tests, :class:`ImuEmulator` runs as a thread.
+Faults are injected through its standard input, one command a line: ``stall``, ``resume``,
+``garbage N`` (N random bytes into the stream). In tests, :class:`ImuEmulator` runs as a thread.
 """
 
 from __future__ import annotations
@@ -143,6 +144,24 @@ class ImuEmulator:
             self.sent += 1
 
 
+def _commands(emulator: ImuEmulator) -> None:
+    """Fault commands from standard input (``stall``, ``resume``, ``garbage N``)."""
+    rng = np.random.default_rng(0)
+    for line in sys.stdin:
+        words = line.split()
+        if words == ["stall"]:
+            emulator.stall(True)
+        elif words == ["resume"]:
+            emulator.stall(False)
+        elif len(words) == 2 and words[0] == "garbage" and words[1].isdigit():
+            left = int(words[1])
+            while left > 0:
+                n = min(left, 4096)
+                emulator.inject(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
+                left -= n
+        print(f"ok {line.strip()}", flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.emulators.imu", description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0)
@@ -152,6 +171,7 @@ def main(argv=None) -> int:
     parser.add_argument("--drop", type=float, default=0.0, help="probability of dropping a packet")
     args = parser.parse_args(argv)
     emulator = ImuEmulator(args.rate, args.gyro_noise, args.accel_noise, args.garbage, args.drop)
+    threading.Thread(target=_commands, args=(emulator,), name="imu-emulator-stdin", daemon=True).start()
     print(f"READY imu-emulator {emulator.path}", flush=True)
     try:
         emulator.run()

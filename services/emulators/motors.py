@@ -4,13 +4,14 @@ A motor in motor mode applies ``tau = kp (q_des − q) + kd (dq_des − dq) + ta
 model's peak torque) to a simple rotor (inertia, viscous friction) between two commands, heats up
 with the torque squared and cools towards ambient, and replies to every frame with its position,
 velocity, torque, temperature and fault flags. Faults to inject: a motor that stops replying, a
-fault flag, a temperature. Runs on python-can's virtual bus (tests) or a real interface.
+fault flag, a temperature. Runs on python-can's in-process loopback bus (tests, the bridge's ``--emulate``), python-can's virtual bus, or a real interface.
 
     with MotorEmulator("whleaper-can", {1: models["hip_18nm"], 2: …}) as emu: …
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ from whleaper import mit_can
 from whleaper.mit_can import MotorRange
 
 MASTER_ID = 0  # replies go to the master's id, the motor's own id in their first byte
-OVER_TEMPERATURE_C = 90.0
+OVER_TEMPERATURE_C = 90.0  # the emulated motor's own protection: it latches a fault flag and stops
 
 
 @dataclass
@@ -63,9 +64,21 @@ class EmulatedMotor:
 
 
 class MotorEmulator:
-    def __init__(self, channel: str, motors: dict[int, MotorRange], interface: str = "virtual"):
-        self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+    def __init__(self, channel: str, motors: dict[int, MotorRange], interface: str = "loopback", bus=None):
+        """``interface``: ``loopback`` (in-process, :mod:`services.emulators.canbus`), or any
+        python-can interface (``virtual``, ``socketcan`` on a real or vcan interface); or an open
+        ``bus`` (a :class:`~services.emulators.canbus.UdpCanBus` to another process)."""
+        if bus is not None:
+            self.bus = bus
+        elif interface == "loopback":
+            from .canbus import LoopbackBus
+            self.bus = LoopbackBus(channel)
+        else:
+            self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         self.motors = {i: EmulatedMotor(i, model) for i, model in motors.items()}
+        self._order = list(self.motors.values())
+        self._row = {m.motor_id: k for k, m in enumerate(self._order)}
+        self.table = mit_can.RangeTable([m.model for m in self._order])
         self.frames = 0
         self.bad_frames = 0
         self._stop = threading.Event()
@@ -93,31 +106,106 @@ class MotorEmulator:
             msg = self.bus.recv(0.01)
             if msg is None:
                 continue
+            # Every frame that has arrived, then every reply: one wake-up per burst of commands
+            # (a thread of the bridge's process competes for its interpreter lock).
+            batch = [msg]
+            while True:
+                more = self.bus.recv(0.0)
+                if more is None:
+                    break
+                batch.append(more)
+            self._handle_batch(batch, time.monotonic())
+
+    def _handle_batch(self, batch: list, now: float) -> None:
+        """Applies a burst of frames, then sends every reply (decoded and encoded all at once)."""
+        frames, rows, answering = [], [], []
+        for msg in batch:
             self.frames += 1
             motor = self.motors.get(msg.arbitration_id)
             if motor is None:
                 continue  # another device's frame
             data = bytes(msg.data)
-            now = time.monotonic()
             motor.advance(now)
             special = mit_can.SPECIAL.get(data)
-            if special == "enter":
+            if special == "enter":  # (re)entering motor mode clears a fault whose cause is gone
                 motor.enabled = True
+                if motor.temperature_c < OVER_TEMPERATURE_C - 10.0:
+                    motor.faults &= ~mit_can.FAULT_OVER_TEMPERATURE
             elif special == "exit":
                 motor.enabled = False
             elif special == "zero":
                 motor.q = 0.0
+            elif len(data) == 8:
+                frames.append(data)
+                rows.append(self._row[motor.motor_id])
             else:
-                try:
-                    motor.last = mit_can.decode_command(motor.model, data)
-                except ValueError:
-                    self.bad_frames += 1
-                    continue
-                motor.commands += 1
+                self.bad_frames += 1
+                continue
             if motor.replying:
-                reply = mit_can.encode_reply(motor.model, motor.motor_id, motor.q, motor.dq, motor.tau,
-                                             motor.temperature_c, motor.faults)
-                try:
-                    self.bus.send(can.Message(arbitration_id=MASTER_ID, data=reply, is_extended_id=False))
-                except can.CanError:
-                    pass
+                answering.append(motor)
+        if frames:
+            for values, row in zip(self.table.decode_commands(frames, rows).tolist(), rows):
+                motor = self._order[row]
+                motor.last = tuple(values)
+                motor.commands += 1
+        if not answering:
+            return
+        replies = self.table.encode_replies([m.motor_id for m in answering], [m.q for m in answering],
+                                            [m.dq for m in answering], [m.tau for m in answering],
+                                            [m.temperature_c for m in answering], [m.faults for m in answering],
+                                            [self._row[m.motor_id] for m in answering])
+        for data in replies:
+            try:
+                self.bus.send(can.Message(arbitration_id=MASTER_ID, data=data, is_extended_id=False))
+            except can.CanError:
+                pass
+
+
+def _commands(emulator: MotorEmulator) -> None:
+    """Commands from standard input: ``silent ID 1|0``, ``temperature ID °C``, ``fault ID FLAGS``,
+    ``stats`` (answers ``stats FRAMES COMMANDS``: frames received, command frames applied)."""
+    for line in sys.stdin:
+        words = line.split()
+        if words == ["stats"]:
+            print(f"stats {emulator.frames} {sum(m.commands for m in emulator.motors.values())}", flush=True)
+            continue
+        try:
+            motor = emulator.motors[int(words[1])]
+            if words[0] == "silent":
+                motor.replying = words[2] != "1"
+            elif words[0] == "temperature":
+                motor.temperature_c = float(words[2])
+            elif words[0] == "fault":
+                motor.faults = int(words[2], 0)
+        except (IndexError, KeyError, ValueError):
+            print(f"bad command {line.strip()!r}", flush=True)
+            continue
+        print(f"ok {line.strip()}", flush=True)
+
+
+def main(argv=None) -> int:
+    """The motors of a hardware file, emulated in a process of their own on a UDP CAN wire."""
+    import argparse
+    from whleaper.hardware_config import HARDWARE_FILE, load_hardware_config
+    from whleaper.model import load_whleaper
+    from .canbus import UdpCanBus
+    parser = argparse.ArgumentParser(prog="python -m services.emulators.motors", description=main.__doc__)
+    parser.add_argument("--config-file", default=str(HARDWARE_FILE))
+    parser.add_argument("--peer", type=int, required=True, help="the bridge's UDP port")
+    args = parser.parse_args(argv)
+    hw = load_hardware_config(load_whleaper().joint_names, args.config_file)
+    bus = UdpCanBus("emulated-can", 0, args.peer)
+    emulator = MotorEmulator("emulated-can", dict(zip(hw.can_ids, hw.models)), bus=bus)
+    threading.Thread(target=_commands, args=(emulator,), name="motor-emulator-stdin", daemon=True).start()
+    print(f"READY motor-emulator {bus.port}", flush=True)
+    try:
+        emulator.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

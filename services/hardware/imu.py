@@ -12,6 +12,7 @@ answer a configuration command raises :class:`ImuNotRespondingError`.
 
 from __future__ import annotations
 
+import os
 import time
 
 import serial
@@ -36,6 +37,8 @@ class MipImu:
         except (serial.SerialException, OSError) as exc:
             raise DeviceNotFoundError(f"IMU port {port}: {exc}") from None
         self.port = port
+        self._fd = self.serial.fileno()
+        os.set_blocking(self._fd, False)
         self.parser = mip.MipParser()
         self.latest: mip.ImuSample | None = None
         self.latest_t: float | None = None  # monotonic time the newest sample arrived
@@ -54,9 +57,11 @@ class MipImu:
 
     def poll(self) -> int:
         """Reads what has arrived; returns the number of new data samples."""
-        try:
-            data = self.serial.read(self.serial.in_waiting or 1)
-        except (serial.SerialException, OSError):
+        try:  # the port's file descriptor, non-blocking: one system call (pyserial's read is several)
+            data = os.read(self._fd, 65536)
+        except BlockingIOError:
+            return 0
+        except OSError:
             return 0
         new = 0
         for packet in self.parser.feed(data):

@@ -15,6 +15,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 import can
 
 from whleaper import mit_can
@@ -30,6 +32,8 @@ class MotorTimeoutError(WhleaperError):
 
 @dataclass
 class MotorStatus:
+    """One motor's latest reply (a copy: :class:`CanMotorBus` keeps them as arrays)."""
+
     position_rad: float = 0.0
     velocity_rad_s: float = 0.0
     torque_nm: float = 0.0
@@ -41,34 +45,66 @@ class MotorStatus:
 
 
 class CanMotorBus:
-    def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str, interface: str = "virtual",
-                 reply_timeout_s: float = 0.01):
+    def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str, interface: str = "socketcan",
+                 reply_timeout_s: float = 0.01, bus=None):
+        """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
+        in-process emulated motors (:mod:`services.emulators.canbus`); or an open ``bus``."""
         try:
-            self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+            if bus is not None:
+                self.bus = bus
+            elif interface == "loopback":
+                from services.emulators.canbus import LoopbackBus
+                self.bus = LoopbackBus(channel)
+            else:
+                self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         except (can.CanError, OSError, ValueError) as exc:
             raise DeviceNotFoundError(f"CAN {interface} {channel}: {exc}") from None
         self.motors = dict(motors)
-        self.by_id = {can_id: joint for joint, (can_id, _) in self.motors.items()}
-        self.status = {joint: MotorStatus() for joint in self.motors}
+        self.joints = list(self.motors)
+        self._ids = [can_id for can_id, _ in self.motors.values()]
+        self._row_of_id = {can_id: i for i, can_id in enumerate(self._ids)}
+        self.table = mit_can.RangeTable([model for _, model in self.motors.values()])
+        n = len(self.joints)
+        #: the latest reply of each motor, in the order the motors were given
+        self.position = np.zeros(n)
+        self.velocity = np.zeros(n)
+        self.torque = np.zeros(n)
+        self.temperature = np.full(n, np.nan)
+        self.faults = np.zeros(n, dtype=np.int64)
+        self.last_reply_t = np.full(n, -np.inf)
+        self.last_sent_t = np.full(n, -np.inf)
+        self._unanswered_since = np.full(n, np.inf)  # the first command sent after the last reply
+        self.replies = np.zeros(n, dtype=np.int64)
         self.reply_timeout_s = reply_timeout_s
         self.sent = 0
         self.send_errors = 0
         self.bad_replies = 0
 
+    @property
+    def status(self) -> dict[str, MotorStatus]:
+        def t(v):
+            return None if not np.isfinite(v) else float(v)
+        return {j: MotorStatus(float(self.position[i]), float(self.velocity[i]), float(self.torque[i]),
+                               float(self.temperature[i]), int(self.faults[i]), t(self.last_reply_t[i]),
+                               t(self.last_sent_t[i]), int(self.replies[i])) for i, j in enumerate(self.joints)}
+
     def close(self) -> None:
         self.bus.shutdown()
 
-    def _send(self, can_id: int, data: bytes) -> None:
+    def _send(self, row: int, data: bytes, now: float) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            self.bus.send(can.Message(arbitration_id=self._ids[row], data=data, is_extended_id=False))
             self.sent += 1
         except can.CanError:
             self.send_errors += 1
-        self.status[self.by_id[can_id]].last_sent_t = time.monotonic()
+        self.last_sent_t[row] = now
+        if self._unanswered_since[row] == np.inf:
+            self._unanswered_since[row] = now
 
     def special(self, frame: bytes, joints=None) -> None:
-        for joint in joints or self.motors:
-            self._send(self.motors[joint][0], frame)
+        now = time.monotonic()
+        for joint in joints or self.joints:
+            self._send(self.joints.index(joint), frame, now)
 
     def enable(self, timeout_s: float = 0.2) -> None:
         """Enter motor mode on every motor and wait for each one's reply."""
@@ -76,10 +112,10 @@ class CanMotorBus:
         self.special(mit_can.ENTER_MOTOR_MODE)
         while time.monotonic() - t0 < timeout_s:
             self.poll()
-            if all(s.last_reply_t is not None and s.last_reply_t >= t0 for s in self.status.values()):
+            if (self.last_reply_t >= t0).all():
                 return
             time.sleep(0.001)
-        silent = [j for j, s in self.status.items() if s.last_reply_t is None or s.last_reply_t < t0]
+        silent = [j for i, j in enumerate(self.joints) if self.last_reply_t[i] < t0]
         raise MotorTimeoutError(f"no reply to 'enter motor mode' from {', '.join(silent)}")
 
     def disable(self) -> None:
@@ -87,42 +123,44 @@ class CanMotorBus:
 
     def send(self, commands: dict[str, tuple[float, float, float, float, float]]) -> None:
         """One impedance command ``(q, dq, kp, kd, tau)`` per joint named."""
+        now = time.monotonic()
         for joint, (q, dq, kp, kd, tau) in commands.items():
-            can_id, model = self.motors[joint]
-            self._send(can_id, mit_can.encode_command(model, q, dq, kp, kd, tau))
+            row = self.joints.index(joint)
+            self._send(row, mit_can.encode_command(self.table.models[row], q, dq, kp, kd, tau), now)
+
+    def send_all(self, q, dq, kp, kd, tau) -> None:
+        """One command per motor, arrays in the order the motors were given (one encoding call)."""
+        now = time.monotonic()
+        for row, frame in enumerate(self.table.encode_commands(q, dq, kp, kd, tau)):
+            self._send(row, frame, now)
 
     def poll(self) -> int:
         """Takes every reply that has arrived; returns how many."""
-        n = 0
+        frames, rows = [], []
         while True:
             msg = self.bus.recv(0.0)
             if msg is None:
-                return n
+                break
             data = bytes(msg.data)
-            joint = self.by_id.get(data[0]) if data else None
-            if joint is None:
+            row = self._row_of_id.get(data[0]) if len(data) == 8 else None
+            if row is None:
                 self.bad_replies += 1
                 continue
-            try:
-                rep = mit_can.decode_reply(self.motors[joint][1], data)
-            except ValueError:
-                self.bad_replies += 1
-                continue
-            s = self.status[joint]
-            s.position_rad, s.velocity_rad_s, s.torque_nm = rep.position_rad, rep.velocity_rad_s, rep.torque_nm
-            s.temperature_c, s.faults = rep.temperature_c, rep.faults
-            s.last_reply_t = time.monotonic()
-            s.replies += 1
-            n += 1
+            frames.append(data)
+            rows.append(row)
+        if not frames:
+            return 0
+        decoded = self.table.decode_replies(frames, rows)
+        idx = np.asarray(rows)  # a motor replying twice: the later reply wins (assignment order)
+        self.position[idx], self.velocity[idx], self.torque[idx] = decoded[:, 1], decoded[:, 2], decoded[:, 3]
+        self.temperature[idx], self.faults[idx] = decoded[:, 4], decoded[:, 5].astype(np.int64)
+        self.last_reply_t[idx] = time.monotonic()
+        self._unanswered_since[idx] = np.inf
+        np.add.at(self.replies, idx, 1)
+        return len(frames)
 
     def silent(self) -> list[str]:
         """The joints whose motor has not answered what was sent to it more than
         ``reply_timeout_s`` ago (a bus with nothing sent has no silent motor)."""
-        out = []
-        for joint, s in self.status.items():
-            if s.last_sent_t is None:
-                continue
-            last = s.last_reply_t if s.last_reply_t is not None else -float("inf")
-            if s.last_sent_t - last > self.reply_timeout_s:
-                out.append(joint)
-        return out
+        late = time.monotonic() - self._unanswered_since > self.reply_timeout_s
+        return [self.joints[i] for i in np.flatnonzero(late)] if late.any() else []

@@ -1,0 +1,356 @@
+"""The hardware bridge: the robot side of the stack on the real machine (DESIGN §5).
+
+It speaks the simulator's messages, so the controller cannot tell them apart: every millisecond it
+reads the IMU (MIP over serial) and the motors (impedance CAN), publishes a state, takes the
+controller's answer and sends each motor its command, clamped to the joint's limits.
+
+Safety, in this order, every tick:
+
+- it starts with the motors out of motor mode; ``{"op": "enable"}`` on ``rpc/bridge`` enters motor
+  mode, ``disable`` (and shutting down) leaves it;
+- damping (kp = 0, kd > 0, tau = 0) whenever there is no valid command for ``watchdog_ticks``
+  ticks, the command has ``enable`` cleared, an emergency stop is latched, or a fault is latched;
+- faults: the IMU silent for ``imu.timeout_s``, a motor silent for ``can.reply_timeout_s``, a motor
+  reporting a fault flag or hotter than ``safety.over_temperature_c``. Each raises an event and
+  latches damping until ``{"op": "clear_faults"}`` finds it gone. Per-joint fault bits go up in the
+  state (motor flags; 0x80: silent; 0x40: over temperature) and the IMU-valid flag drops with the IMU.
+
+    python -m services.bridge [--config-file robots/hardware.toml] [--emulate] [--robot-id ID]
+
+``--emulate`` starts the IMU emulator (a process on a pseudo-terminal) and the motor emulators (a
+process on a CAN wire over loopback UDP), both speaking the real byte protocols, and adds the
+``emulate`` RPC op to inject their faults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from whleaper import mit_can
+from whleaper.errors import InvalidInputError, WhleaperError
+from whleaper.hardware_config import HARDWARE_FILE, load_hardware_config
+from whleaper.messages import (STATE_DAMPING, STATE_ESTOP, STATE_IMU_VALID, DecodeError, decode_command, decode_json,
+                               encode_state)
+from whleaper.model import load_whleaper
+from whleaper.motors import CommandLimits, clamp_command
+
+from .hardware.imu import MipImu
+from .hardware.motors import CanMotorBus
+from .transport import STATS_WINDOW, LatencyStats, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
+
+FAULT_SILENT = 0x80
+FAULT_HOT = 0x40
+
+
+class Bridge(Service):
+    def __init__(self, args: argparse.Namespace):
+        super().__init__("bridge", args)
+        self.robot = load_whleaper()
+        self.hw = load_hardware_config(self.robot.joint_names, args.config_file)
+        self.limits = CommandLimits.for_robot(self.robot)
+        self.dt = args.dt
+        self.emulators = None
+        imu_port, channel, interface = self.hw.imu_port, self.hw.can_channel, self.hw.can_interface
+        can_bus = None
+        if args.emulate:
+            # Each emulator is a process of its own, speaking the real bytes: the IMU on a
+            # pseudo-terminal, the motors on a CAN wire over loopback UDP (SocketCAN frames).
+            from .emulators.canbus import UdpCanBus
+            from .processes import ChildProcess
+            can_bus = UdpCanBus("emulated-can", 0, 0)
+            imu_emu = ChildProcess("imu-emulator", "services.emulators.imu", [], stdin=True)
+            motor_emu = ChildProcess("motor-emulator", "services.emulators.motors",
+                                     ["--config-file", str(args.config_file), "--peer", str(can_bus.port)], stdin=True)
+            imu_port = imu_emu.wait_ready(30.0).split()[-1]
+            can_bus._peer = ("127.0.0.1", int(motor_emu.wait_ready(30.0).split()[-1]))
+            self.emulators = (imu_emu, motor_emu)
+            log(self.name, f"emulated devices: IMU on {imu_port}, motors on UDP CAN port {can_bus._peer[1]}")
+        self.imu = MipImu(imu_port, self.hw.imu_baudrate)
+        self.imu.configure()
+        self.bus = CanMotorBus(self.hw.motors(), channel, interface,
+                               args.reply_timeout if args.reply_timeout is not None else self.hw.reply_timeout_s,
+                               bus=can_bus)
+        self.joints = self.hw.joint_names
+        self.enabled = False
+        self.estop = False
+        self.faults: dict[str, str] = {}  # latched: what → description
+        self.seq = 0
+        self.applied_seq = -1
+        self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff) in joint space, or None
+        self.ticks_without_command = 10 ** 9
+        self.watchdog_trips = 0
+        self.stale_commands = 0
+        self.motor_frames = 0
+        self.stats = LatencyStats(self.dt)
+        self.work_us: deque[float] = deque(maxlen=STATS_WINDOW)  # devices read + state out + motors sent, per tick
+        self._answered = False
+        self._fresh = False
+        self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
+        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
+        self.rpc = self.session.declare_queryable(self.keys.bridge, zenoh.handlers.FifoChannel(64))
+
+    # --- safety -------------------------------------------------------------------------------
+
+    @property
+    def damping(self) -> bool:
+        return (self.command is None or self.ticks_without_command >= self.hw.watchdog_ticks or self.estop
+                or bool(self.faults))
+
+    def _fault(self, key: str, message: str) -> None:
+        if key not in self.faults:
+            self.faults[key] = message
+            log(self.name, f"FAULT {message}: damping")
+            self.event("fault", message, fault=key)
+
+    def _check_faults(self) -> np.ndarray:
+        """Latches new faults; returns the per-joint fault bits for the state."""
+        bus = self.bus
+        bits = bus.faults.copy()
+        if self.imu.age_s() > self.hw.imu_timeout_s:
+            self._fault("imu", f"IMU silent for {1e3 * min(self.imu.age_s(), 99.0):.0f} ms")
+        hot = bus.temperature >= self.hw.over_temperature_c
+        if hot.any() or bits.any():
+            for k in np.flatnonzero(hot | (bits != 0)):
+                joint = self.joints[k]
+                if bits[k]:
+                    self._fault(f"flags:{joint}", f"motor {joint} reports {', '.join(mit_can.fault_names(int(bits[k])))}")
+                if hot[k]:
+                    self._fault(f"hot:{joint}", f"motor {joint} at {bus.temperature[k]:.0f} °C")
+            bits[hot] |= FAULT_HOT
+        for joint in bus.silent():
+            bits[self.joints.index(joint)] |= FAULT_SILENT
+            self._fault(f"silent:{joint}", f"motor {joint} not replying")
+        return bits
+
+    # --- the loop -----------------------------------------------------------------------------
+
+    def _poll_commands(self) -> None:
+        while True:
+            sample = self.cmd_sub.try_recv()
+            if sample is None:
+                return
+            arrival = time.perf_counter()
+            try:
+                cmd = decode_command(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.count_error(exc)
+                continue
+            seq = cmd.state_seq
+            self.stats.answer(seq, arrival)
+            if seq <= self.applied_seq or self.seq - seq > 100 or seq > self.seq:
+                self.stale_commands += 1
+                continue
+            if seq == self.seq:
+                self._answered = True
+            self.command = clamp_command(self.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
+                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
+            self.applied_seq = seq
+            self._fresh = True
+
+    def _send_motors(self) -> None:
+        n = len(self.joints)
+        if self.damping:
+            q_des, dq_des, kp, kd, tau = np.zeros(n), np.zeros(n), np.zeros(n), self.limits.damping_kd, np.zeros(n)
+            q_m, dq_m, tau_m = self.hw.to_motor(q_des, dq_des, tau)
+        else:
+            q_des, dq_des, kp, kd, tau = self.command
+            q_m, dq_m, tau_m = self.hw.to_motor(q_des, dq_des, tau)
+        self.bus.send_all(q_m, dq_m, kp, kd, tau_m)
+        self.motor_frames += n
+
+    def _state(self, fault_bits: np.ndarray) -> bytes:
+        bus = self.bus
+        q, dq, tau = self.hw.to_joint(bus.position, bus.velocity, bus.torque)
+        temperature = np.where(np.isnan(bus.temperature), 0.0, bus.temperature)
+        s = self.imu.latest
+        imu_ok = s is not None and self.imu.age_s() <= self.hw.imu_timeout_s and s.quat_wxyz is not None
+        quat = s.quat_wxyz if imu_ok else (1.0, 0.0, 0.0, 0.0)
+        gyro = s.gyro_rad_s if imu_ok and s.gyro_rad_s else (0.0, 0.0, 0.0)
+        accel = s.accel_m_s2 if imu_ok and s.accel_m_s2 else (0.0, 0.0, 0.0)
+        flags = (STATE_IMU_VALID if imu_ok else 0) | (STATE_DAMPING if self.damping else 0) | (STATE_ESTOP if self.estop else 0)
+        return encode_state(self.seq, time.monotonic() - self._t0, quat, gyro, accel, q, dq, tau, temperature,
+                            fault_bits.tolist(), flags)
+
+    def run(self) -> None:
+        args = self.args
+        self._t0 = time.monotonic()
+        freeze_heap()
+        self.ready()
+        next_tick = time.perf_counter()
+        last_report = time.monotonic()
+        while not self.stop.is_set():
+            t_work = time.perf_counter()
+            self._serve_requests()
+            self.imu.poll()
+            self.bus.poll()
+            bits = self._check_faults()
+            self.seq += 1
+            self._answered, self._fresh = False, False
+            payload = self._state(bits)
+            self.stats.sent(self.seq, time.perf_counter())
+            self.state_pub.put(payload)
+            read_us = 1e6 * (time.perf_counter() - t_work)
+            deadline = next_tick + self.dt - args.send_margin
+            while not self._answered and time.perf_counter() < deadline:
+                self._poll_commands()
+                os.sched_yield()
+            self.ticks_without_command = 0 if self._fresh else self.ticks_without_command + 1
+            if self.ticks_without_command == self.hw.watchdog_ticks:
+                self.watchdog_trips += 1
+                self.event("watchdog", f"no valid command for {self.hw.watchdog_ticks} ticks: motors damping")
+            t_send = time.perf_counter()
+            self._send_motors()
+            self.work_us.append(read_us + 1e6 * (time.perf_counter() - t_send))
+            next_tick += self.dt
+            while time.perf_counter() < next_tick:
+                self._poll_commands()
+                os.sched_yield()
+            if time.perf_counter() - next_tick > 0.1:
+                next_tick = time.perf_counter()
+            if time.monotonic() - last_report > args.report_every > 0:
+                last_report = time.monotonic()
+                s = self.stats.summary()
+                log(self.name, f"ticks={s['ticks']} on time {100 * s['on_time_ratio']:.1f}% damping={self.damping} "
+                    f"faults={sorted(self.faults)}")
+
+    # --- RPC ----------------------------------------------------------------------------------
+
+    def _serve_requests(self) -> None:
+        while True:
+            query = self.rpc.try_recv()
+            if query is None:
+                return
+            try:
+                payload = query.payload
+                reply_json(query, self.handle(decode_json(payload.to_bytes() if payload is not None else b"{}", "bridge request")))
+            except Exception as exc:  # noqa: BLE001 - an RPC never stops the bridge
+                self.count_error(exc)
+                reply_error(query, exc)
+
+    def handle(self, request: dict) -> dict:
+        op = request.get("op")
+        if op == "enable":
+            if self.estop:
+                raise InvalidInputError("enable: emergency stop latched (clear_estop first)")
+            self.bus.enable()
+            self.enabled = True
+            self.event("enabled", "motors in motor mode")
+        elif op == "disable":
+            self.bus.disable()
+            self.enabled = False
+            self.event("disabled", "motors out of motor mode")
+        elif op == "estop":
+            self.estop = True
+            self.event("estop", "emergency stop (bridge RPC): damping until cleared")
+        elif op == "clear_estop":
+            self.estop = False
+        elif op == "clear_faults":
+            self.faults.clear()
+            self._check_faults()  # still there: latched again at once
+        elif op == "emulate":
+            return self.status() | self._emulate(request)
+        elif op == "stats":
+            out = self.stats.summary()
+            work = np.array(self.work_us) if self.work_us else np.zeros(1)
+            out["work_us"] = {"p50": float(np.percentile(work, 50)), "p99": float(np.percentile(work, 99)),
+                              "max": float(work.max())}
+            if request.get("clear"):
+                self.stats.clear()
+                self.work_us.clear()
+            return out
+        elif op != "status":
+            raise InvalidInputError(f"op {op!r}: expected enable, disable, estop, clear_estop, clear_faults, "
+                                    "status, stats or emulate")
+        return self.status()
+
+    def status(self) -> dict:
+        st = self.bus.status
+        return {"enabled": self.enabled, "damping": self.damping, "estop": self.estop, "faults": dict(self.faults),
+                "seq": self.seq, "watchdog_trips": self.watchdog_trips, "stale_commands": self.stale_commands,
+                "ticks_without_command": min(self.ticks_without_command, 10 ** 6), "motor_frames": self.motor_frames,
+                "can_frames_sent": self.bus.sent,
+                "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6)}, "errors": dict(self.errors),
+                "motors": {j: {"position_rad": st[j].position_rad, "temperature_c": st[j].temperature_c,
+                               "faults": st[j].faults, "replies": st[j].replies} for j in self.joints},
+                "emulated": self.emulators is not None}
+
+    def _emulate(self, request: dict) -> dict:
+        """Fault injection into the emulated devices (``--emulate`` only)."""
+        if self.emulators is None:
+            raise InvalidInputError("emulate: the bridge runs real devices (start it with --emulate)")
+        imu_emu, motor_emu = self.emulators
+        by_joint = dict(zip(self.joints, self.hw.can_ids))
+        unknown = set(request) - {"op", "imu_stall", "imu_garbage_bytes", "motor_silent", "motor_temperature_c", "stats"}
+        if unknown:
+            raise InvalidInputError(f"emulate: unknown field(s) {sorted(unknown)}")
+        if "imu_stall" in request:
+            imu_emu.send_line("stall" if request["imu_stall"] else "resume")
+        if "imu_garbage_bytes" in request:
+            imu_emu.send_line(f"garbage {int(request['imu_garbage_bytes'])}")
+        for field, command in (("motor_silent", lambda i, v: f"silent {i} {int(bool(v))}"),
+                               ("motor_temperature_c", lambda i, v: f"temperature {i} {float(v)}")):
+            for joint, value in (request.get(field) or {}).items():
+                if joint not in by_joint:
+                    raise InvalidInputError(f"emulate: unknown joint {joint!r}")
+                motor_emu.send_line(command(by_joint[joint], value))
+        if request.get("stats"):  # what the motor emulator received
+            before = len(motor_emu.lines)
+            motor_emu.send_line("stats")
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                for line in list(motor_emu.lines)[before:]:
+                    if line.startswith("stats "):
+                        frames, commands = map(int, line.split()[1:])
+                        return {"emulator_frames": frames, "emulator_commands": commands}
+                time.sleep(0.002)
+            raise TimeoutError("motor emulator: no stats line")
+        return {}
+
+    def close(self) -> None:
+        try:
+            if self.enabled:
+                self.bus.disable()  # out of motor mode on the way down
+        finally:
+            self.bus.close()
+            self.imu.close()
+            if self.emulators is not None:
+                for emu in self.emulators:
+                    emu.stop()
+            super().close()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="whleaper bridge", description="Whleaper hardware bridge")
+    add_common_arguments(parser)
+    parser.add_argument("--config-file", type=Path, default=HARDWARE_FILE, help="devices and joints (TOML)")
+    parser.add_argument("--emulate", action="store_true", help="emulated IMU and motors (threads, real protocols)")
+    parser.add_argument("--dt", type=float, default=1e-3)
+    parser.add_argument("--send-margin", type=float, default=2e-4, help="time kept at the end of a period to send [s]")
+    parser.add_argument("--reply-timeout", type=float, help="a motor silent this long is a fault [s] "
+                        "(default: the configuration's can.reply_timeout_s)")
+    parser.add_argument("--report-every", type=float, default=0.0)
+    args = parser.parse_args(argv)
+    try:
+        bridge = Bridge(args)
+    except WhleaperError as exc:  # a missing device, a bad configuration: say so, exit 2
+        log("bridge", str(exc))
+        return 2
+    try:
+        bridge.run()
+    finally:
+        log("bridge", f"stopping after {bridge.seq} ticks; motors out of motor mode")
+        bridge.stop.set()
+        bridge.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

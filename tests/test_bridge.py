@@ -1,0 +1,124 @@
+"""The hardware bridge end to end: controller ↔ bridge ↔ emulated motors and IMU (threads of the
+bridge speaking MIP over a pseudo-terminal and MIT frames on a virtual CAN bus), over zenoh: the
+1 kHz loop, commands reaching the motors, the state carrying the motors' values, the watchdog,
+faults (IMU stall, silent motor, over-temperature) into damping, and bad input survived."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from clients.api import StackClient
+from services.processes import Stack
+from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, decode_state
+
+
+@pytest.fixture(scope="module")
+def rig():
+    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05"]) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+        yield stack, client
+
+
+def bridge(client, op, **fields):
+    return client.call(client.keys.bridge, {"op": op, **fields})
+
+
+def _wait(predicate, timeout_s=10.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        out = predicate()
+        if out:
+            return out
+        time.sleep(0.01)
+    raise AssertionError("condition not reached")
+
+
+def test_the_bridge_starts_damping_with_the_motors_out_of_motor_mode(rig):
+    stack, client = rig
+    st = bridge(client, "status")
+    assert st["emulated"] and not st["enabled"] and st["damping"] and st["faults"] == {}
+    assert st["imu"]["samples"] > 100 and st["imu"]["checksum_errors"] == 0
+
+
+def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
+    stack, client = rig
+    bridge(client, "enable")
+    client.mode("stand")  # legs position-controlled to the pose (at most 1 rad/s): kp > 0
+    target = math.radians(61.4)  # the nominal knee
+    st = _wait(lambda: (s := bridge(client, "status"))["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 5.0)
+    assert st["enabled"] and st["faults"] == {}, st
+    knee = st["motors"]["left_knee"]["position_rad"]
+    assert knee == pytest.approx(target, abs=0.1)  # the emulated knee went where STAND sent it
+    time.sleep(1.5)  # settled
+    states = []
+    sub = client.session.declare_subscriber(client.keys.state, lambda s: states.append(decode_state(s.payload.to_bytes())))
+    time.sleep(0.3)
+    sub.undeclare()
+    st = bridge(client, "status")
+    last = states[-1]
+    assert last.flags & STATE_IMU_VALID
+    raw_left, raw_right = st["motors"]["left_knee"]["position_rad"], st["motors"]["right_knee"]["position_rad"]
+    # The state is the motors' values in joint space: the right leg's motors turn the other way.
+    assert last.q_rad[3] == pytest.approx(raw_left, abs=0.01) and last.q_rad[8] == pytest.approx(-raw_right, abs=0.01)
+    assert last.q_rad[3] == pytest.approx(target, abs=0.05) and last.q_rad[8] == pytest.approx(target, abs=0.05)
+    assert last.imu_quat_wxyz == pytest.approx((1, 0, 0, 0)) and last.accel_m_s2[2] == pytest.approx(9.80665, abs=1e-3)
+    assert len(states) > 200  # ~1 kHz
+
+
+def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(rig):
+    stack, client = rig
+    rng = np.random.default_rng(1)
+    pub = client.session.declare_publisher(client.keys.command)
+    for k in range(10_000):
+        pub.put(rng.integers(0, 256, int(rng.integers(0, 600)), dtype=np.uint8).tobytes())
+        if k % 100 == 99:
+            time.sleep(0.01)  # the bridge keeps the newest 256 unread payloads: pace the flood
+    bridge(client, "emulate", imu_garbage_bytes=1_000_000)
+    def counted():
+        s = bridge(client, "status")
+        return s if sum(s["errors"].values()) >= 9_000 and s["imu"]["garbage_bytes"] >= 900_000 else None
+    st = _wait(counted, 15.0)
+    seq = st["seq"]
+    time.sleep(0.2)
+    assert bridge(client, "status")["seq"] > seq + 100  # still ticking
+    assert "bridge" not in stack.dead()
+
+
+def test_faults_put_the_bridge_in_damping_until_cleared(rig):
+    stack, client = rig
+    for inject, key, undo in ((dict(imu_stall=True), "imu", dict(imu_stall=False)),
+                              (dict(motor_silent={"left_knee": True}), "silent:left_knee", dict(motor_silent={"left_knee": False})),
+                              (dict(motor_temperature_c={"right_hip_pitch": 95.0}), "hot:right_hip_pitch",
+                               dict(motor_temperature_c={"right_hip_pitch": 40.0}))):
+        bridge(client, "emulate", **inject)
+        st = _wait(lambda: (s := bridge(client, "status"))["faults"] and s)
+        assert key in st["faults"] and st["damping"], st
+        bridge(client, "emulate", **undo)
+        time.sleep(0.1)
+        bridge(client, "enable")  # back into motor mode: a motor clears its own latched fault
+        st = bridge(client, "clear_faults")
+        assert st["faults"] == {}, st
+        _wait(lambda: not bridge(client, "status")["damping"])  # commands apply again
+
+
+def test_killing_the_controller_damps_every_motor_within_20_ticks(rig):
+    stack, client = rig
+    _wait(lambda: not bridge(client, "status")["damping"])
+    stack.children["controller"].kill()
+    st = _wait(lambda: (s := bridge(client, "status"))["damping"] and s)
+    assert st["watchdog_trips"] >= 1 and st["ticks_without_command"] >= 20
+    stack.start_controller()  # for any test after this one
+
+
+def test_every_motor_frame_the_bridge_sends_reaches_the_emulated_motors(rig):
+    """Counted from the start: every frame sent before a moment has arrived a little later."""
+    stack, client = rig
+    first = bridge(client, "emulate", stats=True)
+    time.sleep(1.0)
+    sent = bridge(client, "emulate", stats=True)["can_frames_sent"]
+    time.sleep(0.3)
+    received = bridge(client, "emulate", stats=True)["emulator_frames"]
+    assert sent - first["can_frames_sent"] > 5_000  # 10 motors at ~1 kHz
+    assert received >= sent  # none lost
