@@ -29,7 +29,9 @@ def main() -> int:
     from services.processes import Stack
     from whleaper.messages import decode_state
     progress(f"starting controller + bridge on emulated devices for {args.seconds:g} s ...")
-    with Stack(robot_side="emulated-hardware") as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+    # The emulated motors answer from a process that this 2-core machine sometimes leaves waiting
+    # for tens of milliseconds: their reply timeout here is 50 ms (the robot's is 10 ms).
+    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05"]) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
         def bridge(op, **fields):
             return client.call(client.keys.bridge, {"op": op, **fields})
         bridge("enable")
@@ -57,7 +59,7 @@ def main() -> int:
               "on_time_ratio": round(stats["on_time_ratio"], 5),
               "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
               "work_us": {k: round(v, 1) for k, v in stats["work_us"].items()},
-              "can_frames_sent": sent, "emulator_frames": received, "frames_lost": sent - received,
+              "can_frames_sent": sent, "emulator_frames": received, "frames_lost": max(0, sent - received),
               "state_reflects_emulator": {"knee_error_rad": knee_err}, "faults": status["faults"],
               "watchdog_trips": status["watchdog_trips"], "targets": {"on_time_ratio": ">= 0.99", "frames_lost": "0"}}
     print(json.dumps(result))

@@ -94,7 +94,8 @@ class Bridge(Service):
         self._answered = False
         self._fresh = False
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
-        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
+        # A ring of the newest 4096 payloads: a flood of junk is decoded and counted, not dropped unseen.
+        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(4096))
         self.rpc = self.session.declare_queryable(self.keys.bridge, zenoh.handlers.FifoChannel(64))
 
     # --- safety -------------------------------------------------------------------------------

@@ -39,3 +39,7 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     loop = _bench("loop.py", "--seconds", "2")
     assert loop["ticks"] > 1000 and 0.0 <= loop["on_time_ratio"] <= 1.0 and not loop["fell"]
     assert loop["latency_us"]["p50"] > 0 and loop["inprocess_latency_us"]["p50"] > 0
+    bridge = _bench("bridge.py", "--seconds", "2")
+    assert bridge["ticks"] > 1000 and 0.0 <= bridge["on_time_ratio"] <= 1.0
+    assert bridge["frames_lost"] == 0 and bridge["can_frames_sent"] > 10_000
+    assert bridge["state_reflects_emulator"]["knee_error_rad"] < 0.01

@@ -71,15 +71,21 @@ def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(
     stack, client = rig
     rng = np.random.default_rng(1)
     pub = client.session.declare_publisher(client.keys.command)
+    _wait(lambda: pub.matching_status.matching)  # the bridge's subscriber known: no put goes nowhere
     for k in range(10_000):
         pub.put(rng.integers(0, 256, int(rng.integers(0, 600)), dtype=np.uint8).tobytes())
         if k % 100 == 99:
             time.sleep(0.01)  # the bridge keeps the newest 256 unread payloads: pace the flood
     bridge(client, "emulate", imu_garbage_bytes=1_000_000)
+    last = {}
+
     def counted():
-        s = bridge(client, "status")
+        s = last["s"] = bridge(client, "status")
         return s if sum(s["errors"].values()) >= 9_000 and s["imu"]["garbage_bytes"] >= 900_000 else None
-    st = _wait(counted, 15.0)
+    try:
+        st = _wait(counted, 15.0)
+    except AssertionError:
+        raise AssertionError(f"not all counted: errors {last['s']['errors']}, imu {last['s']['imu']}") from None
     seq = st["seq"]
     time.sleep(0.2)
     assert bridge(client, "status")["seq"] > seq + 100  # still ticking

@@ -94,6 +94,7 @@ PROCESSES = {
     "sim": ("services.simulator", "the pybullet simulator process"),
     "controller": ("services.controller", "the controller service"),
     "router": ("services.router", "the stack's zenoh router"),
+    "bridge": ("services.bridge", "the hardware bridge (IMU over serial, motors over CAN; --emulate for emulated devices)"),
     "teleop": ("clients.teleop", "teleop client: --script FILE, --gamepad or --keyboard"),
     "query": ("clients.query", "query the kinematics RPC (pendulum, ik, fk, com, limits, gains, mode)"),
     "experiment": ("clients.experiment", "the paper's DOF experiments (twist, base stability): CSVs and PNGs"),
