@@ -64,7 +64,8 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     assert last.q_rad[3] == pytest.approx(raw_left, abs=0.01) and last.q_rad[8] == pytest.approx(-raw_right, abs=0.01)
     assert last.q_rad[3] == pytest.approx(target, abs=0.05) and last.q_rad[8] == pytest.approx(target, abs=0.05)
     assert last.imu_quat_wxyz == pytest.approx((1, 0, 0, 0)) and last.accel_m_s2[2] == pytest.approx(9.80665, abs=1e-3)
-    assert len(states) > 200  # ~1 kHz
+    rate = (states[-1].seq - states[0].seq) / (states[-1].t_s - states[0].t_s)
+    assert len(states) > 100 and rate > 800  # a state every millisecond of the bridge's clock
 
 
 def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(rig):
@@ -104,9 +105,11 @@ def test_faults_put_the_bridge_in_damping_until_cleared(rig):
         bridge(client, "emulate", **undo)
         time.sleep(0.1)
         bridge(client, "enable")  # back into motor mode: a motor clears its own latched fault
-        st = bridge(client, "clear_faults")
-        assert st["faults"] == {}, st
-        _wait(lambda: not bridge(client, "status")["damping"])  # commands apply again
+
+        def cleared():  # (the emulator takes its fault commands a moment after they are sent)
+            s = bridge(client, "clear_faults")
+            return s if s["faults"] == {} and not s["damping"] else None
+        _wait(cleared)
 
 
 def test_killing_the_controller_damps_every_motor_within_20_ticks(rig):
