@@ -37,14 +37,13 @@ import zenoh
 from whleaper import mit_can
 from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.hardware_config import HARDWARE_FILE, load_hardware_config
-from whleaper.messages import (STATE_DAMPING, STATE_ESTOP, STATE_IMU_VALID, DecodeError, decode_command, decode_json,
-                               encode_state)
+from whleaper.messages import STATE_DAMPING, STATE_ESTOP, STATE_IMU_VALID, decode_json, encode_state
 from whleaper.model import load_whleaper
-from whleaper.motors import CommandLimits, clamp_command
+from whleaper.motors import CommandLimits
 
 from .hardware.imu import MipImu
 from .hardware.motors import CanMotorBus
-from .transport import STATS_WINDOW, LatencyStats, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
+from .transport import STATS_WINDOW, CommandIntake, LatencyStats, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
 
 FAULT_SILENT = 0x80
 FAULT_HOT = 0x40
@@ -79,31 +78,24 @@ class Bridge(Service):
                                args.reply_timeout if args.reply_timeout is not None else self.hw.reply_timeout_s,
                                bus=can_bus)
         self.joints = self.hw.joint_names
+        self._zeros = np.zeros(len(self.joints))
         self.enabled = False
         self.estop = False
         self.faults: dict[str, str] = {}  # latched: what → description
         self.seq = 0
-        self.applied_seq = -1
-        self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff) in joint space, or None
-        self.ticks_without_command = 10 ** 9
-        self.watchdog_trips = 0
-        self.stale_commands = 0
-        self.motor_frames = 0
         self.stats = LatencyStats(self.dt)
         self.work_us: deque[float] = deque(maxlen=STATS_WINDOW)  # devices read + state out + motors sent, per tick
-        self._answered = False
-        self._fresh = False
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
         # A ring of the newest 4096 payloads: a flood of junk is decoded and counted, not dropped unseen.
         self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(4096))
+        self.intake = CommandIntake(self.cmd_sub, self.limits, self.stats, self.hw.watchdog_ticks, self.count_error)
         self.rpc = self.session.declare_queryable(self.keys.bridge, zenoh.handlers.FifoChannel(64))
 
     # --- safety -------------------------------------------------------------------------------
 
     @property
     def damping(self) -> bool:
-        return (self.command is None or self.ticks_without_command >= self.hw.watchdog_ticks or self.estop
-                or bool(self.faults))
+        return self.intake.damping or self.estop or bool(self.faults)
 
     def _fault(self, key: str, message: str) -> None:
         if key not in self.faults:
@@ -133,39 +125,14 @@ class Bridge(Service):
 
     # --- the loop -----------------------------------------------------------------------------
 
-    def _poll_commands(self) -> None:
-        while True:
-            sample = self.cmd_sub.try_recv()
-            if sample is None:
-                return
-            arrival = time.perf_counter()
-            try:
-                cmd = decode_command(sample.payload.to_bytes())
-            except DecodeError as exc:
-                self.count_error(exc)
-                continue
-            seq = cmd.state_seq
-            self.stats.answer(seq, arrival)
-            if seq <= self.applied_seq or self.seq - seq > 100 or seq > self.seq:
-                self.stale_commands += 1
-                continue
-            if seq == self.seq:
-                self._answered = True
-            self.command = clamp_command(self.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
-                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
-            self.applied_seq = seq
-            self._fresh = True
-
     def _send_motors(self) -> None:
-        n = len(self.joints)
-        if self.damping:
-            q_des, dq_des, kp, kd, tau = np.zeros(n), np.zeros(n), np.zeros(n), self.limits.damping_kd, np.zeros(n)
-            q_m, dq_m, tau_m = self.hw.to_motor(q_des, dq_des, tau)
+        if self.damping:  # kp = 0, kd > 0, tau = 0
+            z = self._zeros
+            q_des, dq_des, kp, kd, tau = z, z, z, self.limits.damping_kd, z
         else:
-            q_des, dq_des, kp, kd, tau = self.command
-            q_m, dq_m, tau_m = self.hw.to_motor(q_des, dq_des, tau)
+            q_des, dq_des, kp, kd, tau = self.intake.command
+        q_m, dq_m, tau_m = self.hw.to_motor(q_des, dq_des, tau)
         self.bus.send_all(q_m, dq_m, kp, kd, tau_m)
-        self.motor_frames += n
 
     def _state(self, fault_bits: np.ndarray) -> bytes:
         bus = self.bus
@@ -194,25 +161,22 @@ class Bridge(Service):
             self.bus.poll()
             bits = self._check_faults()
             self.seq += 1
-            self._answered, self._fresh = False, False
             payload = self._state(bits)
-            self.stats.sent(self.seq, time.perf_counter())
+            self.intake.new_state(self.seq, time.perf_counter())
             self.state_pub.put(payload)
             read_us = 1e6 * (time.perf_counter() - t_work)
             deadline = next_tick + self.dt - args.send_margin
-            while not self._answered and time.perf_counter() < deadline:
-                self._poll_commands()
+            while not self.intake.answered and time.perf_counter() < deadline:
+                self.intake.poll()
                 os.sched_yield()
-            self.ticks_without_command = 0 if self._fresh else self.ticks_without_command + 1
-            if self.ticks_without_command == self.hw.watchdog_ticks:
-                self.watchdog_trips += 1
+            if self.intake.end_tick():
                 self.event("watchdog", f"no valid command for {self.hw.watchdog_ticks} ticks: motors damping")
             t_send = time.perf_counter()
             self._send_motors()
             self.work_us.append(read_us + 1e6 * (time.perf_counter() - t_send))
             next_tick += self.dt
             while time.perf_counter() < next_tick:
-                self._poll_commands()
+                self.intake.poll()
                 os.sched_yield()
             if time.perf_counter() - next_tick > 0.1:
                 next_tick = time.perf_counter()
@@ -275,9 +239,7 @@ class Bridge(Service):
     def status(self) -> dict:
         st = self.bus.status
         return {"enabled": self.enabled, "damping": self.damping, "estop": self.estop, "faults": dict(self.faults),
-                "seq": self.seq, "watchdog_trips": self.watchdog_trips, "stale_commands": self.stale_commands,
-                "ticks_without_command": min(self.ticks_without_command, 10 ** 6), "motor_frames": self.motor_frames,
-                "can_frames_sent": self.bus.sent,
+                "seq": self.seq, **self.intake.counters(), "can_frames_sent": self.bus.sent,
                 "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6)}, "errors": dict(self.errors),
                 "motors": {j: {"position_rad": st[j].position_rad, "temperature_c": st[j].temperature_c,
                                "faults": st[j].faults, "replies": st[j].replies} for j in self.joints},

@@ -34,15 +34,13 @@ import numpy as np
 import zenoh
 
 from whleaper.errors import InvalidInputError, WhleaperError
-from whleaper.messages import (STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, DecodeError, decode_command,
-                               decode_json, encode_state)
+from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, decode_json, encode_state
 from whleaper.model import load_whleaper
-from whleaper.motors import clamp_command
 from whleaper.rpc import POSE_FIELDS
 from whleaper.ik import PoseCommand
 
 from .sim_world import ImuNoise, SimWorld
-from .transport import LatencyStats, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
+from .transport import CommandIntake, LatencyStats, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
 TRUTH_EVERY = 10  # ticks between two ground-truth messages (100 Hz), sent while someone listens
@@ -58,59 +56,28 @@ class Simulator(Service):
         self.lockstep = args.timing == "lockstep"
         self.dt = args.dt
         self.seq = 0
-        self.applied_seq = -1  # state_seq of the command in use
-        self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
-        self.ticks_without_command = 10 ** 9  # start in damping
-        self.watchdog_trips = 0
         self.last_command_t: float | None = None  # robot time of the tick the last command arrived in
-        self.stale_commands = 0
         self.stats = LatencyStats(args.dt)
         self._published_at = 0.0
-        self._answered = False  # the command answering the current state has arrived
-        self._fresh = False  # a new valid command arrived in this tick
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
         self.truth_pub = self.session.declare_publisher(self.keys.truth)
         self._truth_wanted = False  # a subscriber of the ground truth exists (checked once a second)
         # Channels, not callbacks: zenoh's threads fill them without the GIL and the main loop
         # polls them (a yielding spin: ~3x lower latency than a blocking wake-up on this machine).
         self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
+        self.intake = CommandIntake(self.cmd_sub, self.world.limits, self.stats, args.watchdog_ticks, self.count_error)
         self.rpc = self.session.declare_queryable(self.keys.sim, zenoh.handlers.FifoChannel(64))
 
     @property
     def damping(self) -> bool:
         """Whether the motors damp: the controller disabled them, or the watchdog tripped."""
-        return self.command is None or self.ticks_without_command >= self.args.watchdog_ticks
-
-    def _poll_commands(self) -> None:
-        """Takes every command that has arrived; adopts the newest valid one."""
-        while True:
-            sample = self.cmd_sub.try_recv()
-            if sample is None:
-                return
-            arrival = time.perf_counter()
-            try:
-                cmd = decode_command(sample.payload.to_bytes())
-            except DecodeError as exc:
-                self.count_error(exc)
-                continue
-            seq = cmd.state_seq
-            self.stats.answer(seq, arrival)  # before the staleness check: a late answer is still an answer
-            if seq <= self.applied_seq or self.seq - seq > 100 or seq > self.seq:
-                self.stale_commands += 1
-                continue
-            if seq == self.seq:
-                self._answered = True
-            self.command = clamp_command(self.world.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
-                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
-            self.applied_seq = seq
-            self._fresh = True
-            self.last_command_t = self.world.t
+        return self.intake.damping
 
     def _wait_answer(self, deadline: float) -> None:
         """Polls for commands until the answer to the current state came or ``deadline``."""
         while True:
-            self._poll_commands()
-            if self._answered or time.perf_counter() >= deadline:
+            self.intake.poll()
+            if self.intake.answered or time.perf_counter() >= deadline:
                 return
             os.sched_yield()
 
@@ -129,23 +96,22 @@ class Simulator(Service):
             self.seq += 1
             payload = encode_state(self.seq, world.t, sensors.quat_wxyz, sensors.gyro, sensors.accel, sensors.q,
                                    sensors.dq, world.applied_tau, None, world.faults(), flags)
-            self._answered, self._fresh = False, False
             self._published_at = time.perf_counter()
-            self.stats.sent(self.seq, self._published_at)
+            self.intake.new_state(self.seq, self._published_at)
             self.state_pub.put(payload)
             if self.lockstep:
                 # Wait for the answer while a controller is answering; with nobody answering, keep
                 # a real-time pace (and take an answer as soon as one comes).
-                answering = self.ticks_without_command < args.watchdog_ticks
+                answering = self.intake.ticks_without_command < args.watchdog_ticks
                 self._wait_answer(self._published_at + (args.lockstep_wait if answering else self.dt))
             else:
                 self._wait_answer(next_tick + self.dt - args.step_margin)
-            self.ticks_without_command = 0 if self._fresh else self.ticks_without_command + 1
-            if self.ticks_without_command == args.watchdog_ticks:
-                self.watchdog_trips += 1
+            if self.intake.fresh:
+                self.last_command_t = world.t
+            if self.intake.end_tick():
                 self.event("watchdog", f"no valid command for {args.watchdog_ticks} ticks: motors damping",
                            t_s=world.t, last_command_t_s=self.last_command_t)
-            world.step(sensors, None if self.damping else self.command)
+            world.step(sensors, None if self.damping else self.intake.command)
             if self.seq % TRUTH_EVERY == 0:
                 if self.seq % 100 == 0:
                     self._truth_wanted = self.truth_pub.matching_status.matching
@@ -154,7 +120,7 @@ class Simulator(Service):
             next_tick += self.dt
             if not self.lockstep:
                 while time.perf_counter() < next_tick:  # late answers still count for the latency
-                    self._poll_commands()
+                    self.intake.poll()
                     os.sched_yield()
                 if time.perf_counter() - next_tick > 0.1:
                     next_tick = time.perf_counter()  # fell far behind (debugger, suspend): do not race
@@ -216,8 +182,7 @@ class Simulator(Service):
         if op == "status":
             return {"t_s": world.t, "seq": self.seq, "timing": self.args.timing,
                     "damping": self.damping,
-                    "ticks_without_command": min(self.ticks_without_command, 10 ** 6),
-                    "watchdog_trips": self.watchdog_trips, "last_command_t_s": self.last_command_t, "stale_commands": self.stale_commands,
+                    **self.intake.counters(), "last_command_t_s": self.last_command_t,
                     "decode_errors": dict(self.errors), "terrain": world.terrain, "truth": world.truth(),
                     "applied_tau_nm": world.applied_tau.tolist(), "zenoh": self.links()}
         if op == "stats":

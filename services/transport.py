@@ -21,6 +21,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections import Counter, deque
 from pathlib import Path
 
@@ -28,7 +29,8 @@ import numpy as np
 import zenoh
 
 from whleaper.keys import Keys
-from whleaper.messages import encode_json, error_reply
+from whleaper.messages import DecodeError, decode_command, encode_json, error_reply
+from whleaper.motors import clamp_command
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
@@ -166,3 +168,71 @@ class LatencyStats:
                 "on_time_ratio": self.on_time / self.ticks if self.ticks else 0.0,
                 "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                "max": float(lat.max())}}
+
+
+class CommandIntake:
+    """The robot side's command bookkeeping, one mechanism for the simulator and the hardware
+    bridge: takes every command payload that arrived, counts decode errors and stale commands,
+    adopts the newest valid one (clamped to the joint limits; ``enable`` cleared: None, damping),
+    and runs the watchdog over ticks without a fresh command.
+
+    Per tick: :meth:`new_state` when a state goes out, :meth:`poll` while waiting, :meth:`end_tick`
+    before the command is applied."""
+
+    HISTORY = 100  # a command answering a state older than this is stale
+
+    def __init__(self, sub, limits, stats: "LatencyStats", watchdog_ticks: int, count_error):
+        self.sub, self.limits, self.stats = sub, limits, stats
+        self.watchdog_ticks, self._count_error = watchdog_ticks, count_error
+        self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
+        self.applied_seq = -1  # state_seq of the command in use
+        self.seq = 0  # the state out now
+        self.stale_commands = 0
+        self.ticks_without_command = 10 ** 9  # start in damping
+        self.watchdog_trips = 0
+        self.answered = False  # the command answering the current state has arrived
+        self.fresh = False  # a new valid command arrived in this tick
+
+    def new_state(self, seq: int, sent_at: float) -> None:
+        self.seq, self.answered, self.fresh = seq, False, False
+        self.stats.sent(seq, sent_at)
+
+    def poll(self) -> None:
+        """Takes every command that has arrived; adopts the newest valid one."""
+        while True:
+            sample = self.sub.try_recv()
+            if sample is None:
+                return
+            arrival = time.perf_counter()
+            try:
+                cmd = decode_command(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self._count_error(exc)
+                continue
+            seq = cmd.state_seq
+            self.stats.answer(seq, arrival)  # before the staleness check: a late answer is still an answer
+            if seq <= self.applied_seq or self.seq - seq > self.HISTORY or seq > self.seq:
+                self.stale_commands += 1
+                continue
+            if seq == self.seq:
+                self.answered = True
+            self.command = clamp_command(self.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
+                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
+            self.applied_seq = seq
+            self.fresh = True
+
+    def end_tick(self) -> bool:
+        """Counts this tick for the watchdog; True on the tick it trips."""
+        self.ticks_without_command = 0 if self.fresh else self.ticks_without_command + 1
+        tripped = self.ticks_without_command == self.watchdog_ticks
+        self.watchdog_trips += tripped
+        return tripped
+
+    @property
+    def damping(self) -> bool:
+        """No command in use (none yet, or ``enable`` cleared), or the watchdog tripped."""
+        return self.command is None or self.ticks_without_command >= self.watchdog_ticks
+
+    def counters(self) -> dict:
+        return {"ticks_without_command": min(self.ticks_without_command, 10 ** 6), "watchdog_trips": self.watchdog_trips,
+                "stale_commands": self.stale_commands}
