@@ -34,6 +34,7 @@ A manoeuvre that needs a locked joint kind is refused with the reason (:meth:`ch
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 from typing import ClassVar, Mapping
@@ -81,15 +82,16 @@ def twist_profile(u: float) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
-class Manoeuvre:
+class Manoeuvre(abc.ABC):
     """The interface: a name, the joint kinds it needs, a duration, offsets over time."""
 
     name: ClassVar[str] = ""
     needs: ClassVar[tuple[str, ...]] = ()
 
     @property
+    @abc.abstractmethod
     def duration_s(self) -> float:
-        raise NotImplementedError
+        """How long it runs [s] (its offsets are zero from then on)."""
 
     def start(self, values: Mapping[str, float]) -> "Manoeuvre":
         """The manoeuvre as it will run from the command ``values`` at its start (some depend on
@@ -102,9 +104,9 @@ class Manoeuvre:
         if missing:
             raise InvalidInputError(f"{self.name} needs {', '.join(missing)}, which this robot has locked")
 
+    @abc.abstractmethod
     def offsets(self, t: float, values: Mapping[str, float]) -> dict[str, float]:
         """Offsets to add to ``values`` at ``t`` seconds after the start (all zero past the end)."""
-        raise NotImplementedError
 
 
 @dataclass(frozen=True)
@@ -320,7 +322,6 @@ class ManoeuvreRunner:
         self.t0 = 0.0
         self._stop_t: float | None = None
         self._frozen: dict[str, float] = {}
-        self.completed = 0
 
     def start(self, manoeuvre: Manoeuvre, t_s: float, values: Mapping[str, float], locked=()) -> Manoeuvre:
         if self.active is not None:
@@ -350,7 +351,6 @@ class ManoeuvreRunner:
         t = t_s - self.t0
         if t >= m.duration_s:
             self.active = None
-            self.completed += 1
             return None
         return m.offsets(t, values)
 

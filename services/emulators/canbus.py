@@ -108,3 +108,11 @@ class UdpCanBus(can.BusABC):
     def shutdown(self) -> None:
         self._sock.close()
         super().shutdown()
+
+
+def open_bus(interface: str, channel: str) -> can.BusABC:
+    """A CAN bus by interface name: ``loopback`` (:class:`LoopbackBus`), or any python-can
+    interface (``socketcan`` on the robot or a vcan interface, ``virtual``)."""
+    if interface == "loopback":
+        return LoopbackBus(channel)
+    return can.Bus(interface=interface, channel=channel, receive_own_messages=False)

@@ -11,7 +11,6 @@ Faults are injected through its standard input, one command a line: ``stall``, `
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import threading
@@ -21,6 +20,8 @@ import tty
 import numpy as np
 
 from whleaper import mip
+
+from . import run_as_process
 
 
 class ImuEmulator:
@@ -144,22 +145,20 @@ class ImuEmulator:
             self.sent += 1
 
 
-def _commands(emulator: ImuEmulator) -> None:
-    """Fault commands from standard input (``stall``, ``resume``, ``garbage N``)."""
-    rng = np.random.default_rng(0)
-    for line in sys.stdin:
-        words = line.split()
-        if words == ["stall"]:
-            emulator.stall(True)
-        elif words == ["resume"]:
-            emulator.stall(False)
-        elif len(words) == 2 and words[0] == "garbage" and words[1].isdigit():
-            left = int(words[1])
-            while left > 0:
-                n = min(left, 4096)
-                emulator.inject(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
-                left -= n
-        print(f"ok {line.strip()}", flush=True)
+def _command(emulator: ImuEmulator, rng, words: list[str]) -> None:
+    """A fault from standard input: ``stall``, ``resume``, ``garbage N``."""
+    if words == ["stall"]:
+        emulator.stall(True)
+    elif words == ["resume"]:
+        emulator.stall(False)
+    elif words[0] == "garbage":
+        left = int(words[1])
+        while left > 0:
+            n = min(left, 4096)
+            emulator.inject(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
+            left -= n
+    else:
+        raise ValueError(words)
 
 
 def main(argv=None) -> int:
@@ -171,15 +170,9 @@ def main(argv=None) -> int:
     parser.add_argument("--drop", type=float, default=0.0, help="probability of dropping a packet")
     args = parser.parse_args(argv)
     emulator = ImuEmulator(args.rate, args.gyro_noise, args.accel_noise, args.garbage, args.drop)
-    threading.Thread(target=_commands, args=(emulator,), name="imu-emulator-stdin", daemon=True).start()
-    print(f"READY imu-emulator {emulator.path}", flush=True)
-    try:
-        emulator.run()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        emulator.close()
-    return 0
+    rng = np.random.default_rng(0)
+    return run_as_process("imu-emulator", emulator.path, emulator.run, emulator.close,
+                          lambda words: _command(emulator, rng, words))
 
 
 if __name__ == "__main__":

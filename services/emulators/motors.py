@@ -21,6 +21,9 @@ import can
 from whleaper import mit_can
 from whleaper.mit_can import MotorRange
 
+from . import run_as_process
+from .canbus import open_bus
+
 MASTER_ID = 0  # replies go to the master's id, the motor's own id in their first byte
 OVER_TEMPERATURE_C = 90.0  # the emulated motor's own protection: it latches a fault flag and stops
 
@@ -68,13 +71,7 @@ class MotorEmulator:
         """``interface``: ``loopback`` (in-process, :mod:`services.emulators.canbus`), or any
         python-can interface (``virtual``, ``socketcan`` on a real or vcan interface); or an open
         ``bus`` (a :class:`~services.emulators.canbus.UdpCanBus` to another process)."""
-        if bus is not None:
-            self.bus = bus
-        elif interface == "loopback":
-            from .canbus import LoopbackBus
-            self.bus = LoopbackBus(channel)
-        else:
-            self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+        self.bus = bus if bus is not None else open_bus(interface, channel)
         self.motors = {i: EmulatedMotor(i, model) for i, model in motors.items()}
         self._order = list(self.motors.values())
         self._row = {m.motor_id: k for k, m in enumerate(self._order)}
@@ -161,26 +158,21 @@ class MotorEmulator:
                 pass
 
 
-def _commands(emulator: MotorEmulator) -> None:
-    """Commands from standard input: ``silent ID 1|0``, ``temperature ID °C``, ``fault ID FLAGS``,
+def _command(emulator: MotorEmulator, words: list[str]) -> str | None:
+    """A line from standard input: ``silent ID 1|0``, ``temperature ID °C``, ``fault ID FLAGS``,
     ``stats`` (answers ``stats FRAMES COMMANDS``: frames received, command frames applied)."""
-    for line in sys.stdin:
-        words = line.split()
-        if words == ["stats"]:
-            print(f"stats {emulator.frames} {sum(m.commands for m in emulator.motors.values())}", flush=True)
-            continue
-        try:
-            motor = emulator.motors[int(words[1])]
-            if words[0] == "silent":
-                motor.replying = words[2] != "1"
-            elif words[0] == "temperature":
-                motor.temperature_c = float(words[2])
-            elif words[0] == "fault":
-                motor.faults = int(words[2], 0)
-        except (IndexError, KeyError, ValueError):
-            print(f"bad command {line.strip()!r}", flush=True)
-            continue
-        print(f"ok {line.strip()}", flush=True)
+    if words == ["stats"]:
+        return f"stats {emulator.frames} {sum(m.commands for m in emulator.motors.values())}"
+    motor = emulator.motors[int(words[1])]
+    if words[0] == "silent":
+        motor.replying = words[2] != "1"
+    elif words[0] == "temperature":
+        motor.temperature_c = float(words[2])
+    elif words[0] == "fault":
+        motor.faults = int(words[2], 0)
+    else:
+        raise ValueError(words)
+    return None
 
 
 def main(argv=None) -> int:
@@ -196,15 +188,8 @@ def main(argv=None) -> int:
     hw = load_hardware_config(load_whleaper().joint_names, args.config_file)
     bus = UdpCanBus("emulated-can", 0, args.peer)
     emulator = MotorEmulator("emulated-can", dict(zip(hw.can_ids, hw.models)), bus=bus)
-    threading.Thread(target=_commands, args=(emulator,), name="motor-emulator-stdin", daemon=True).start()
-    print(f"READY motor-emulator {bus.port}", flush=True)
-    try:
-        emulator.run()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        bus.shutdown()
-    return 0
+    return run_as_process("motor-emulator", str(bus.port), emulator.run, bus.shutdown,
+                          lambda words: _command(emulator, words))
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ from whleaper import mit_can
 from whleaper.errors import WhleaperError
 from whleaper.mit_can import MotorRange
 
+from services.emulators.canbus import open_bus
+
 from . import DeviceNotFoundError
 
 
@@ -50,13 +52,7 @@ class CanMotorBus:
         """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
         in-process emulated motors (:mod:`services.emulators.canbus`); or an open ``bus``."""
         try:
-            if bus is not None:
-                self.bus = bus
-            elif interface == "loopback":
-                from services.emulators.canbus import LoopbackBus
-                self.bus = LoopbackBus(channel)
-            else:
-                self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+            self.bus = bus if bus is not None else open_bus(interface, channel)
         except (can.CanError, OSError, ValueError) as exc:
             raise DeviceNotFoundError(f"CAN {interface} {channel}: {exc}") from None
         self.motors = dict(motors)
