@@ -24,14 +24,16 @@ from common import percentiles, progress  # noqa: F401 (percentiles kept for sym
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--transport", choices=("can", "ethercat"), default="can",
+                        help="the motors' transport (ethercat: a fake master in the bridge, the motors behind it)")
     args = parser.parse_args()
     from clients.api import StackClient
     from services.processes import Stack
     from whleaper.messages import decode_state
-    progress(f"starting controller + bridge on emulated devices for {args.seconds:g} s ...")
+    progress(f"starting controller + bridge on emulated devices ({args.transport}) for {args.seconds:g} s ...")
     # The emulated motors answer from a process that this 2-core machine sometimes leaves waiting
     # for tens of milliseconds: their reply timeout here is 50 ms (the robot's is 10 ms).
-    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05"]) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05", "--transport", args.transport]) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
         def bridge(op, **fields):
             return client.call(client.keys.bridge, {"op": op, **fields})
         bridge("enable")
@@ -55,7 +57,7 @@ def main() -> int:
     received = landed["emulator_frames"]
     knee_err = max(abs(states[-1].q_rad[3] - status["motors"]["left_knee"]["position_rad"]),
                    abs(states[-1].q_rad[8] + status["motors"]["right_knee"]["position_rad"])) if states else None
-    result = {"seconds": args.seconds, "ticks": stats["ticks"], "answered": stats["answered"],
+    result = {"transport": args.transport, "seconds": args.seconds, "ticks": stats["ticks"], "answered": stats["answered"],
               "on_time_ratio": round(stats["on_time_ratio"], 5),
               "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
               "work_us": {k: round(v, 1) for k, v in stats["work_us"].items()},

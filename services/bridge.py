@@ -1,7 +1,8 @@
 """The hardware bridge: the robot side of the stack on the real machine (DESIGN §5).
 
 It speaks the simulator's messages, so the controller cannot tell them apart: every millisecond it
-reads the IMU (MIP over serial) and the motors (impedance CAN), publishes a state, takes the
+reads the IMU (MIP over serial) and the motors (impedance frames over CAN, or through the legs'
+EtherCAT microcontrollers: ``transport`` in the configuration), publishes a state, takes the
 controller's answer and sends each motor its command, clamped to the joint's limits.
 
 Safety, in this order, every tick:
@@ -11,20 +12,24 @@ Safety, in this order, every tick:
 - damping (kp = 0, kd > 0, tau = 0) whenever there is no valid command for ``watchdog_ticks``
   ticks, the command has ``enable`` cleared, an emergency stop is latched, or a fault is latched;
 - faults: the IMU silent for ``imu.timeout_s``, a motor silent for ``can.reply_timeout_s``, a motor
-  reporting a fault flag or hotter than ``safety.over_temperature_c``. Each raises an event and
+  reporting a fault flag or hotter than ``safety.over_temperature_c``, an EtherCAT slave out of OP or
+  reporting CAN bus-off or its watchdog. Each raises an event and
   latches damping until ``{"op": "clear_faults"}`` finds it gone. Per-joint fault bits go up in the
   state (motor flags; 0x80: silent; 0x40: over temperature) and the IMU-valid flag drops with the IMU.
 
-    python -m services.bridge [--config-file robots/hardware.toml] [--emulate] [--robot-id ID]
+    python -m services.bridge [--config-file robots/hardware.toml] [--transport can|ethercat] [--emulate] [--robot-id ID]
 
 ``--emulate`` starts the IMU emulator (a process on a pseudo-terminal) and the motor emulators (a
 process on a CAN wire over loopback UDP), both speaking the real byte protocols, and adds the
-``emulate`` RPC op to inject their faults.
+``emulate`` RPC op to inject their faults. With ``transport = "ethercat"`` the motors sit behind a
+fake EtherCAT master in the bridge's process (:mod:`services.emulators.ethercat`): there is no
+EtherCAT slave emulator.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -54,29 +59,46 @@ class Bridge(Service):
         super().__init__("bridge", args)
         self.robot = load_whleaper()
         self.hw = load_hardware_config(self.robot.joint_names, args.config_file)
+        if args.transport is not None:
+            self.hw = dataclasses.replace(self.hw, transport=args.transport)
         self.limits = CommandLimits.for_robot(self.robot)
         self.dt = args.dt
         self.emulators = None
         imu_port, channel, interface = self.hw.imu_port, self.hw.can_channel, self.hw.can_interface
-        can_bus = None
+        ethercat = self.hw.transport == "ethercat"
+        reply_timeout = args.reply_timeout if args.reply_timeout is not None else self.hw.reply_timeout_s
+        can_bus, self.fake_master = None, None
         if args.emulate:
             # Each emulator is a process of its own, speaking the real bytes: the IMU on a
-            # pseudo-terminal, the motors on a CAN wire over loopback UDP (SocketCAN frames).
-            from .emulators.canbus import UdpCanBus
+            # pseudo-terminal, the motors on a CAN wire over loopback UDP (SocketCAN frames). Over
+            # EtherCAT, a fake master holds the microcontrollers' process images, their motors behind.
             from .processes import ChildProcess
-            can_bus = UdpCanBus("emulated-can", 0, 0)
             imu_emu = ChildProcess("imu-emulator", "services.emulators.imu", [], stdin=True)
-            motor_emu = ChildProcess("motor-emulator", "services.emulators.motors",
-                                     ["--config-file", str(args.config_file), "--peer", str(can_bus.port)], stdin=True)
+            motor_emu = None
+            if ethercat:
+                from .emulators.ethercat import fake_ring
+                self.fake_master = fake_ring(self.hw, self.hw.ethercat_interface)
+            else:
+                from .emulators.canbus import UdpCanBus
+                can_bus = UdpCanBus("emulated-can", 0, 0)
+                motor_emu = ChildProcess("motor-emulator", "services.emulators.motors",
+                                         ["--config-file", str(args.config_file), "--peer", str(can_bus.port)], stdin=True)
             imu_port = imu_emu.wait_ready(30.0).split()[-1]
-            can_bus._peer = ("127.0.0.1", int(motor_emu.wait_ready(30.0).split()[-1]))
+            if motor_emu is not None:
+                can_bus._peer = ("127.0.0.1", int(motor_emu.wait_ready(30.0).split()[-1]))
             self.emulators = (imu_emu, motor_emu)
-            log(self.name, f"emulated devices: IMU on {imu_port}, motors on UDP CAN port {can_bus._peer[1]}")
+            where = "a fake EtherCAT master" if ethercat else f"UDP CAN port {can_bus._peer[1]}"
+            log(self.name, f"emulated devices: IMU on {imu_port}, motors on {where}")
         self.imu = MipImu(imu_port, self.hw.imu_baudrate)
         self.imu.configure()
-        self.bus = CanMotorBus(self.hw.motors(), channel, interface,
-                               args.reply_timeout if args.reply_timeout is not None else self.hw.reply_timeout_s,
-                               bus=can_bus)
+        if ethercat:
+            from .hardware.ethercat import EthercatMotorBus
+            self.bus = EthercatMotorBus(self.hw.motors(), self.hw.ethercat_interface,
+                                        [list(j) for j in self.hw.ethercat_slaves], reply_timeout,
+                                        master=self.fake_master, **self.hw.ethercat_options)
+        else:
+            self.bus = CanMotorBus(self.hw.motors(), channel, interface, reply_timeout, bus=can_bus)
+        log(self.name, f"motors over {self.hw.transport}")
         self.joints = self.hw.joint_names
         self._zeros = np.zeros(len(self.joints))
         self.enabled = False
@@ -121,6 +143,8 @@ class Bridge(Service):
         for joint in bus.silent():
             bits[self.joints.index(joint)] |= FAULT_SILENT
             self._fault(f"silent:{joint}", f"motor {joint} not replying")
+        for key, message in bus.link_faults().items():  # an EtherCAT slave out of OP, a CAN bus-off
+            self._fault(key, message)
         return bits
 
     # --- the loop -----------------------------------------------------------------------------
@@ -151,6 +175,7 @@ class Bridge(Service):
         args = self.args
         self._t0 = time.monotonic()
         freeze_heap()
+        self.bus.start()  # EtherCAT: the slaves to OP, their watchdog running from here
         self.ready()
         next_tick = time.perf_counter()
         last_report = time.monotonic()
@@ -240,6 +265,7 @@ class Bridge(Service):
         st = self.bus.status
         return {"enabled": self.enabled, "damping": self.damping, "estop": self.estop, "faults": dict(self.faults),
                 "seq": self.seq, **self.intake.counters(), "can_frames_sent": self.bus.sent,
+                "transport": self.hw.transport, **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
                 "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6)}, "errors": dict(self.errors),
                 "motors": {j: {"position_rad": st[j].position_rad, "temperature_c": st[j].temperature_c,
                                "faults": st[j].faults, "replies": st[j].replies} for j in self.joints},
@@ -263,19 +289,29 @@ class Bridge(Service):
             for joint, value in (request.get(field) or {}).items():
                 if joint not in by_joint:
                     raise InvalidInputError(f"emulate: unknown joint {joint!r}")
-                motor_emu.send_line(command(by_joint[joint], value))
+                self._motor_emulator(command(by_joint[joint], value))
         if request.get("stats"):  # what the motor emulator received
-            before = len(motor_emu.lines)
-            motor_emu.send_line("stats")
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline:
-                for line in list(motor_emu.lines)[before:]:
-                    if line.startswith("stats "):
-                        frames, commands = map(int, line.split()[1:])
-                        return {"emulator_frames": frames, "emulator_commands": commands}
-                time.sleep(0.002)
-            raise TimeoutError("motor emulator: no stats line")
+            frames, commands = map(int, self._motor_emulator("stats").split()[1:])
+            return {"emulator_frames": frames, "emulator_commands": commands}
         return {}
+
+    def _motor_emulator(self, line: str) -> str | None:
+        """A line to the motor emulator (its process's stdin, or the fake EtherCAT ring); the
+        ``stats`` line waits for the answer."""
+        if self.fake_master is not None:
+            return self.fake_master.command(line.split())
+        motor_emu = self.emulators[1]
+        before = len(motor_emu.lines)
+        motor_emu.send_line(line)
+        if line != "stats":
+            return None
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            for answer in list(motor_emu.lines)[before:]:
+                if answer.startswith("stats "):
+                    return answer
+            time.sleep(0.002)
+        raise TimeoutError("motor emulator: no stats line")
 
     def close(self) -> None:
         try:
@@ -286,7 +322,8 @@ class Bridge(Service):
             self.imu.close()
             if self.emulators is not None:
                 for emu in self.emulators:
-                    emu.stop()
+                    if emu is not None:
+                        emu.stop()
             super().close()
 
 
@@ -294,7 +331,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="whleaper bridge", description="Whleaper hardware bridge")
     add_common_arguments(parser)
     parser.add_argument("--config-file", type=Path, default=HARDWARE_FILE, help="devices and joints (TOML)")
-    parser.add_argument("--emulate", action="store_true", help="emulated IMU and motors (threads, real protocols)")
+    parser.add_argument("--transport", choices=("can", "ethercat"), help="the motors' transport (default: the configuration's)")
+    parser.add_argument("--emulate", action="store_true", help="emulated IMU and motors (processes, real protocols)")
     parser.add_argument("--dt", type=float, default=1e-3)
     parser.add_argument("--send-margin", type=float, default=2e-4, help="time kept at the end of a period to send [s]")
     parser.add_argument("--reply-timeout", type=float, help="a motor silent this long is a fault [s] "
@@ -308,6 +346,9 @@ def main(argv=None) -> int:
         return 2
     try:
         bridge.run()
+    except WhleaperError as exc:  # an EtherCAT slave refusing OP: say so, exit 2
+        log("bridge", str(exc))
+        return 2
     finally:
         log("bridge", f"stopping after {bridge.seq} ticks; motors out of motor mode")
         bridge.stop.set()

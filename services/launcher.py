@@ -5,6 +5,7 @@
     whleaper up --scenario twist --timing lockstep   # a scenario by name: runs, prints its figures, passes or fails
     whleaper up --list                           # the scenarios there are
     whleaper up --robot emulated-hardware --keyboard # the hardware bridge on emulated IMU and motors
+    whleaper up --robot hardware --gamepad       # the hardware bridge on the robot (robots/hardware.toml)
     whleaper up --gamepad | --keyboard           # drive it yourself
     whleaper up --no-teleop --keep               # just the stack; clients connect to tcp/127.0.0.1:7447
 
@@ -68,8 +69,10 @@ def main(argv=None) -> int:
     teleop.add_argument("--keyboard", action="store_true")
     teleop.add_argument("--no-teleop", action="store_true", help="start no teleop client")
     parser.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
-    parser.add_argument("--robot", choices=("simulator", "emulated-hardware"), default="simulator",
-                        help="the robot side: the pybullet simulator, or the hardware bridge on emulated devices")
+    parser.add_argument("--robot", choices=("simulator", "emulated-hardware", "hardware"), default="simulator",
+                        help="the robot side: the pybullet simulator, the hardware bridge on emulated devices, "
+                        "or the hardware bridge on the robot's devices")
+    parser.add_argument("--hardware-config", type=Path, help="the bridge's devices and joints (default robots/hardware.toml)")
     parser.add_argument("--gui", action="store_true", help="pybullet GUI")
     parser.add_argument("--robot-id", default="whleaper")
     parser.add_argument("--port", type=int, default=7447, help="router port on loopback")
@@ -94,23 +97,26 @@ def main(argv=None) -> int:
             return 2
     check_robot_id(args.robot_id)
     sim_args = ["--report-every", "5"] + (["--gui"] if args.gui else [])
-    hardware = args.robot == "emulated-hardware"
+    hardware = args.robot != "simulator"
     if hardware and not (args.gamepad or args.keyboard or args.no_teleop):
         args.no_teleop, args.keep = True, True  # the scripts drive the simulator (its support, its terrain)
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
                   config=args.config, router_listen=args.router_listen,
-                  robot_side=args.robot, bridge_args=["--report-every", "5"])
+                  robot_side=args.robot, bridge_args=["--report-every", "5"] + (
+                      ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
     t0 = time.monotonic()
     code = 0
     try:
-        side = "hardware bridge (emulated devices)" if hardware else f"simulator ({args.timing})"
+        side = {"simulator": f"simulator ({args.timing})", "emulated-hardware": "hardware bridge (emulated devices)",
+                "hardware": "hardware bridge (the robot's devices)"}[args.robot]
         print(f"[up] starting router (tcp/127.0.0.1:{args.port}), {side} and controller, "
               f"robot id {args.robot_id!r}", flush=True)
         stack.__enter__()
         print(f"[up] stack live in {time.monotonic() - t0:.1f} s", flush=True)
         if hardware:
-            print(f"[up] hardware bridge on emulated devices; the motors stay out of motor mode until "
+            devices = "emulated devices" if args.robot == "emulated-hardware" else "the robot's devices"
+            print(f"[up] hardware bridge on {devices}; the motors stay out of motor mode until "
                   f"`whleaper query bridge enable --robot-id {args.robot_id} --connect tcp/127.0.0.1:{args.port}`; "
                   "Ctrl-C stops", flush=True)
         teleop: ChildProcess | None = None

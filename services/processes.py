@@ -124,8 +124,8 @@ class Stack:
                  sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
                  controller: bool = True, simulator: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
                  router_listen: list[str] | None = None, robot_side: str = "simulator", bridge_args: list[str] = ()):
-        if robot_side not in ("simulator", "emulated-hardware"):
-            raise ValueError(f"robot_side {robot_side!r}: expected simulator or emulated-hardware")
+        if robot_side not in ("simulator", "emulated-hardware", "hardware"):
+            raise ValueError(f"robot_side {robot_side!r}: expected simulator, emulated-hardware or hardware")
         self.robot_side, self.bridge_args = robot_side, list(bridge_args)
         self.timing, self.echo, self.ready_timeout_s = timing, echo, ready_timeout_s
         self.robot_id = robot_id or f"test-{uuid.uuid4().hex[:8]}"
@@ -164,8 +164,9 @@ class Stack:
                 sim = None
             elif self.robot_side == "simulator":
                 sim = self.start_child("simulator", "services.simulator", self.common() + ["--timing", self.timing] + self.sim_args)
-            else:  # the hardware bridge on emulated devices (real byte protocols)
-                sim = self.start_child("bridge", "services.bridge", self.common() + ["--emulate"] + self.bridge_args)
+            else:  # the hardware bridge, on the robot's devices or emulated ones (real byte protocols)
+                emulate = ["--emulate"] if self.robot_side == "emulated-hardware" else []
+                sim = self.start_child("bridge", "services.bridge", self.common() + emulate + self.bridge_args)
             ctl = self.start_child("controller", "services.controller", self.common() + self.controller_args) \
                 if self.with_controller else None
             if sim is not None:

@@ -1,7 +1,9 @@
-"""The hardware bridge end to end: controller ↔ bridge ↔ emulated motors and IMU (threads of the
-bridge speaking MIP over a pseudo-terminal and MIT frames on a virtual CAN bus), over zenoh: the
-1 kHz loop, commands reaching the motors, the state carrying the motors' values, the watchdog,
-faults (IMU stall, silent motor, over-temperature) into damping, and bad input survived."""
+"""The hardware bridge end to end: controller ↔ bridge ↔ emulated motors and IMU (processes speaking
+MIP over a pseudo-terminal and MIT frames on a CAN wire; or the motors behind a fake EtherCAT master
+holding the legs' process images), over zenoh: the 1 kHz loop, commands reaching the motors, the
+state carrying the motors' values, the watchdog, faults (IMU stall, silent motor, over-temperature)
+into damping, and bad input survived. Every test runs over both transports: the bridge chooses by
+configuration and behaves the same."""
 
 import math
 import time
@@ -15,9 +17,11 @@ from services.processes import Stack
 from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, decode_state
 
 
-@pytest.fixture(scope="module")
-def rig():
-    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05"]) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+@pytest.fixture(scope="module", params=["can", "ethercat"])
+def rig(request):
+    args = ["--reply-timeout", "0.05", "--transport", request.param]
+    with Stack(robot_side="emulated-hardware", bridge_args=args) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+        assert bridge(client, "status")["transport"] == request.param
         yield stack, client
 
 
@@ -54,7 +58,7 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     time.sleep(1.5)  # settled
     states = []
     sub = client.session.declare_subscriber(client.keys.state, lambda s: states.append(decode_state(s.payload.to_bytes())))
-    time.sleep(0.3)
+    time.sleep(1.0)  # (a window long enough that one stall of this shared machine does not decide the rate)
     sub.undeclare()
     st = bridge(client, "status")
     last = states[-1]

@@ -137,3 +137,22 @@ def test_up_runs_the_stack_on_the_emulated_hardware_and_the_motors_wait_for_an_e
     finally:
         proc.kill()
     assert _pids(robot_id) == []
+
+
+def test_up_on_the_robot_without_its_devices_names_the_missing_one_and_exits_non_zero(tmp_path):
+    """``--robot hardware`` opens the real devices: where there are none (this machine), the bridge
+    says which one and the launcher stops everything it started."""
+    from whleaper.hardware_config import HARDWARE_FILE
+    config = tmp_path / "hardware.toml"
+    config.write_text(HARDWARE_FILE.read_text().replace("/dev/ttyACM0", str(tmp_path / "no-imu")).replace(
+        'motors_file = "motors.toml"', f'motors_file = "{HARDWARE_FILE.parent / "motors.toml"}"'))
+    robot_id = f"hw-{uuid.uuid4().hex[:6]}"
+    proc = _whleaper("up", "--robot", "hardware", "--hardware-config", str(config), "--port", str(free_port()),
+                     "--robot-id", robot_id, "--no-teleop")
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0, out
+    assert f"IMU port {tmp_path / 'no-imu'}" in out and "bridge exited with code 2" in out
+    assert _pids(robot_id) == []

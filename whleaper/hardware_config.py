@@ -1,6 +1,8 @@
 """The real robot's device configuration (``robots/hardware.toml``) and the joint ↔ motor mapping.
 
-Each joint has a CAN id, a motor model (its CAN ranges, ``robots/motors.toml``), a direction (+1 or
+The motors are reached over one CAN bus (``transport = "can"``) or through the two legs' EtherCAT
+microcontrollers, five motors on each one's CAN bus (``transport = "ethercat"``, ``[ethercat]``). Each
+joint has a CAN id, a motor model (its CAN ranges, ``robots/motors.toml``), a direction (+1 or
 −1) and a zero offset: ``q_joint = direction · (q_motor − zero_offset)``, velocities and torques by
 the direction alone, gains unchanged. The joint order is the wire's.
 """
@@ -9,7 +11,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +37,10 @@ class HardwareConfig:
     reply_timeout_s: float
     watchdog_ticks: int
     over_temperature_c: float
+    transport: str = "can"  # "can": the motors on one CAN bus; "ethercat": through the legs' microcontrollers
+    ethercat_interface: str = "eth0"
+    ethercat_slaves: tuple[tuple[str, ...], ...] = ()  # per slave, in ring order, its slots' joints
+    ethercat_options: dict = field(default_factory=dict)  # EthercatMotorBus keywords
 
     def to_joint(self, q_motor, dq_motor, tau_motor):
         d = self.direction
@@ -79,11 +85,25 @@ def load_hardware_config(joint_names, path: Path | str = HARDWARE_FILE) -> Hardw
     if len(set(ids)) != len(ids):
         raise InvalidInputError(f"hardware file {path}: CAN ids must be distinct")
     imu, bus, safety = doc.get("imu", {}), doc.get("can", {}), doc.get("safety", {})
+    transport = doc.get("transport", "can")
+    if transport not in ("can", "ethercat"):
+        raise InvalidInputError(f"hardware file {path}: transport {transport!r}: expected 'can' or 'ethercat'")
+    ecat = dict(doc.get("ethercat", {}))
+    half = len(joint_names) // 2  # default: one slave per leg, slots in wire order
+    slaves = ecat.pop("slaves", [list(joint_names[:half]), list(joint_names[half:])])
+    placed = [j for s in slaves for j in s]
+    if sorted(placed) != sorted(joint_names) or any(len(s) > 5 for s in slaves):
+        raise InvalidInputError(f"hardware file {path}: ethercat.slaves: every joint on one slot, at most 5 a slave")
+    interface = str(ecat.pop("interface", "eth0"))
+    known = {"vendor_id", "product_code", "can_bitrate", "watchdog_ms", "exchange_timeout_us", "state_timeout_s"}
+    if set(ecat) - known:
+        raise InvalidInputError(f"hardware file {path}: ethercat: unknown key(s) {sorted(set(ecat) - known)}")
     return HardwareConfig(tuple(joint_names), tuple(ids), tuple(ms), np.array(dirs, float), np.array(offs),
                           str(imu.get("port", "/dev/ttyACM0")), int(imu.get("baudrate", 921600)),
                           float(imu.get("timeout_s", 0.02)), str(bus.get("interface", "socketcan")),
                           str(bus.get("channel", "can0")), float(bus.get("reply_timeout_s", 0.01)),
-                          int(safety.get("watchdog_ticks", 20)), float(safety.get("over_temperature_c", 85.0)))
+                          int(safety.get("watchdog_ticks", 20)), float(safety.get("over_temperature_c", 85.0)),
+                          transport, interface, tuple(tuple(s) for s in slaves), ecat)
 
 
 __all__ = ["HardwareConfig", "load_hardware_config", "HARDWARE_FILE"]

@@ -111,9 +111,9 @@ class MotorEmulator:
                 if more is None:
                     break
                 batch.append(more)
-            self._handle_batch(batch, time.monotonic())
+            self.handle_batch(batch, time.monotonic())
 
-    def _handle_batch(self, batch: list, now: float) -> None:
+    def handle_batch(self, batch: list, now: float) -> None:
         """Applies a burst of frames, then sends every reply (decoded and encoded all at once)."""
         frames, rows, answering = [], [], []
         for msg in batch:

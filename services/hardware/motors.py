@@ -1,4 +1,6 @@
-"""The motor bus: impedance commands over CAN to each joint's motor, replies back (``whleaper.mit_can``).
+"""The motor bus: impedance commands to each joint's motor, replies back, as MIT frames
+(``whleaper.mit_can``), over CAN (:class:`CanMotorBus`) or through the legs' EtherCAT
+microcontrollers (:class:`services.hardware.ethercat.EthercatMotorBus`), one interface for both:
 
     bus = CanMotorBus({"left_knee": (4, models["knee_50nm"]), …}, channel="can0", interface="socketcan")
     bus.enable()                     # enter motor mode; MotorTimeoutError names the silent ones
@@ -7,11 +9,13 @@
     bus.status["left_knee"]          # position, velocity, torque, temperature, faults, reply age
 
 Every value goes through the model's clamps on the way out (the codec clamps). A motor that has not
-answered for ``reply_timeout_s`` of commands is reported (:meth:`silent`).
+answered for ``reply_timeout_s`` of commands is reported (:meth:`silent`); a transport's own faults
+(an EtherCAT slave out of OP, a CAN bus-off) are reported by :meth:`link_faults`.
 """
 
 from __future__ import annotations
 
+import abc
 import time
 from dataclasses import dataclass
 
@@ -46,15 +50,12 @@ class MotorStatus:
     replies: int = 0
 
 
-class CanMotorBus:
-    def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str, interface: str = "socketcan",
-                 reply_timeout_s: float = 0.01, bus=None):
-        """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
-        in-process emulated motors (:mod:`services.emulators.canbus`); or an open ``bus``."""
-        try:
-            self.bus = bus if bus is not None else open_bus(interface, channel)
-        except (can.CanError, OSError, ValueError) as exc:
-            raise DeviceNotFoundError(f"CAN {interface} {channel}: {exc}") from None
+class MotorBus(abc.ABC):
+    """What the bridge needs of a motor transport. A subclass moves frames: :meth:`_transmit` queues
+    one frame for a motor, :meth:`_flush` sends what was queued, :meth:`_receive` returns the
+    8-byte replies that arrived. The bookkeeping (latest values, reply ages, silence) is here."""
+
+    def __init__(self, motors: dict[str, tuple[int, MotorRange]], reply_timeout_s: float):
         self.motors = dict(motors)
         self.joints = list(self.motors)
         self._ids = [can_id for can_id, _ in self.motors.values()]
@@ -76,6 +77,31 @@ class CanMotorBus:
         self.send_errors = 0
         self.bad_replies = 0
 
+    # --- the transport ------------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def _transmit(self, row: int, data: bytes) -> bool:
+        """Queues (or sends) one frame to motor ``row``; False if the transport refused it."""
+
+    def _flush(self) -> None:
+        """Sends what :meth:`_transmit` queued (a transport that sends at once has nothing to do)."""
+
+    @abc.abstractmethod
+    def _receive(self) -> list[bytes]:
+        """The 8-byte replies that arrived since the last call (non-blocking)."""
+
+    @abc.abstractmethod
+    def close(self) -> None: ...
+
+    def start(self) -> None:
+        """The cycle begins now (a transport whose devices watch the cycle's regularity starts it)."""
+
+    def link_faults(self) -> dict[str, str]:
+        """The transport's own faults now, key → description (none on a plain CAN bus)."""
+        return {}
+
+    # --- the interface ------------------------------------------------------------------------
+
     @property
     def status(self) -> dict[str, MotorStatus]:
         def t(v):
@@ -84,14 +110,10 @@ class CanMotorBus:
                                float(self.temperature[i]), int(self.faults[i]), t(self.last_reply_t[i]),
                                t(self.last_sent_t[i]), int(self.replies[i])) for i, j in enumerate(self.joints)}
 
-    def close(self) -> None:
-        self.bus.shutdown()
-
     def _send(self, row: int, data: bytes, now: float) -> None:
-        try:
-            self.bus.send(can.Message(arbitration_id=self._ids[row], data=data, is_extended_id=False))
+        if self._transmit(row, data):
             self.sent += 1
-        except can.CanError:
+        else:
             self.send_errors += 1
         self.last_sent_t[row] = now
         if self._unanswered_since[row] == np.inf:
@@ -101,6 +123,7 @@ class CanMotorBus:
         now = time.monotonic()
         for joint in joints or self.joints:
             self._send(self.joints.index(joint), frame, now)
+        self._flush()
 
     def enable(self, timeout_s: float = 0.2) -> None:
         """Enter motor mode on every motor and wait for each one's reply."""
@@ -123,21 +146,19 @@ class CanMotorBus:
         for joint, (q, dq, kp, kd, tau) in commands.items():
             row = self.joints.index(joint)
             self._send(row, mit_can.encode_command(self.table.models[row], q, dq, kp, kd, tau), now)
+        self._flush()
 
     def send_all(self, q, dq, kp, kd, tau) -> None:
         """One command per motor, arrays in the order the motors were given (one encoding call)."""
         now = time.monotonic()
         for row, frame in enumerate(self.table.encode_commands(q, dq, kp, kd, tau)):
             self._send(row, frame, now)
+        self._flush()
 
     def poll(self) -> int:
         """Takes every reply that has arrived; returns how many."""
         frames, rows = [], []
-        while True:
-            msg = self.bus.recv(0.0)
-            if msg is None:
-                break
-            data = bytes(msg.data)
+        for data in self._receive():
             row = self._row_of_id.get(data[0]) if len(data) == 8 else None
             if row is None:
                 self.bad_replies += 1
@@ -160,3 +181,35 @@ class CanMotorBus:
         ``reply_timeout_s`` ago (a bus with nothing sent has no silent motor)."""
         late = time.monotonic() - self._unanswered_since > self.reply_timeout_s
         return [self.joints[i] for i in np.flatnonzero(late)] if late.any() else []
+
+
+class CanMotorBus(MotorBus):
+    """The motors on one CAN bus (python-can), each frame sent as it is given."""
+
+    def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str, interface: str = "socketcan",
+                 reply_timeout_s: float = 0.01, bus=None):
+        """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
+        in-process emulated motors (:mod:`services.emulators.canbus`); or an open ``bus``."""
+        try:
+            self.bus = bus if bus is not None else open_bus(interface, channel)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise DeviceNotFoundError(f"CAN {interface} {channel}: {exc}") from None
+        super().__init__(motors, reply_timeout_s)
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+    def _transmit(self, row: int, data: bytes) -> bool:
+        try:
+            self.bus.send(can.Message(arbitration_id=self._ids[row], data=data, is_extended_id=False))
+            return True
+        except can.CanError:
+            return False
+
+    def _receive(self) -> list[bytes]:
+        out = []
+        while True:
+            msg = self.bus.recv(0.0)
+            if msg is None:
+                return out
+            out.append(bytes(msg.data))
