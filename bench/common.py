@@ -24,9 +24,10 @@ def progress(message: str) -> None:
 
 
 @contextmanager
-def balancing_stack(timing: str, settle_s: float):
+def balancing_stack(timing: str, settle_s: float, with_stack: bool = False):
     """A stack (simulator and controller processes) with the robot balancing for ``settle_s`` of
-    robot time, and the simulator's latency statistics cleared: yields a telemetry client."""
+    robot time, and the simulator's latency statistics cleared: yields a telemetry client (and
+    first the :class:`~services.processes.Stack`, ``with_stack``)."""
     from clients.api import StackClient
     from services.processes import Stack
     with Stack(timing=timing) as stack:
@@ -34,4 +35,4 @@ def balancing_stack(timing: str, settle_s: float):
             client.start_balancing()
             client.wait_robot_time(settle_s)
             client.sim("stats", clear=True)
-            yield client
+            yield (stack, client) if with_stack else client

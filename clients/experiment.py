@@ -114,35 +114,27 @@ def _write_figures(path: Path, figures: dict[str, dict[str, float]]) -> None:
 
 
 def _plot_twist(path: Path, runs: dict[str, Run], figures) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
+    from whleaper.plots import Panel, Series, plot_panels
+    xlabel = "time from the twist command [s]"
+    yaw_panel = Panel("Twist: base yaw", "base yaw [°]", [], xlabel)
+    rate_panel = Panel("Twist: yaw rate", "base yaw rate [°/s]", [], xlabel)
     for config, run in runs.items():
         tab = run.table()
         t = np.array(tab["t_s"]) - TWIST_START_S
         keep = (t >= -0.3) & (t <= 1.7)
         yaw = np.array(tab["yaw_deg"])
         yaw -= yaw[np.searchsorted(t, 0.0)]
-        ax.plot(t[keep], yaw[keep], label=f"{config} (tracking RMS {figures[config]['tracking_rms_deg']:.2f}°)")
-        bx.plot(t[keep], np.array(tab["yaw_rate_deg_s"])[keep], label=config)
+        yaw_panel.series.append(Series(t[keep], yaw[keep],
+                                       f"{config} (tracking RMS {figures[config]['tracking_rms_deg']:.2f}°)"))
+        rate_panel.series.append(Series(t[keep], np.array(tab["yaw_rate_deg_s"])[keep], config))
     u = np.linspace(-0.3, 1.7, 400)
-    ax.plot(u, [4.5 * twist_profile(x / 0.9)[0] for x in u], "k--", lw=1, label="commanded")
-    ax.set(xlabel="time from the twist command [s]", ylabel="base yaw [°]", title="Twist: base yaw")
-    bx.set(xlabel="time from the twist command [s]", ylabel="base yaw rate [°/s]", title="Twist: yaw rate")
-    for a in (ax, bx):
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    yaw_panel.series.append(Series(u, [4.5 * twist_profile(x / 0.9)[0] for x in u], "commanded", "k--", {"lw": 1}))
+    plot_panels(path, [yaw_panel, rate_panel], ncols=2, figsize=(11, 4))
 
 
 def _plot_stability(path: Path, runs: dict[str, Run], figures) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2))
+    from whleaper.plots import Panel, Series, draw_panel, pyplot, save_figure
+    fig, (ax, bx) = pyplot().subplots(1, 2, figsize=(12, 4.2))
     names = ("roll_rms_deg", "pitch_rms_deg", "roll_rate_rms_deg_s", "pitch_rate_rms_deg_s")
     labels = ("roll [°]", "pitch [°]", "roll rate [°/s]", "pitch rate [°/s]")
     configs = list(runs)
@@ -154,17 +146,14 @@ def _plot_stability(path: Path, runs: dict[str, Run], figures) -> None:
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
     a, b = STABILITY_WINDOW_S
+    roll = Panel("Base roll over the course", "base roll [°]", [])
     for config, run in runs.items():
         tab = run.table()
         t = np.array(tab["t_s"])
         keep = (t >= a) & (t <= b)
-        bx.plot(t[keep], np.array(tab["roll_deg"])[keep], label=f"{config} roll")
-    bx.set(xlabel="time [s]", ylabel="base roll [°]", title="Base roll over the course")
-    bx.grid(alpha=0.3)
-    bx.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        roll.series.append(Series(t[keep], np.array(tab["roll_deg"])[keep], f"{config} roll"))
+    draw_panel(bx, roll)
+    save_figure(fig, path)
 
 
 def run_experiments(out: Path, only: str | None = None, gait: str = "slide", timing: str = "lockstep") -> dict:

@@ -8,6 +8,8 @@
     whleaper up --robot hardware --gamepad       # the hardware bridge on the robot (robots/hardware.toml)
     whleaper up --gamepad | --keyboard           # drive it yourself
     whleaper up --no-teleop --keep               # just the stack; clients connect to tcp/127.0.0.1:7447
+    whleaper up --record run.mcap                # also record every message (whleaper plot / replay it)
+    whleaper up --dashboard --keyboard           # and the operator's page on http://127.0.0.1:8080
 
 It starts a zenoh router, the simulator and the controller (and the teleop client), waits until
 each is live, prints their progress, and shuts every process down cleanly on Ctrl-C or when the
@@ -82,6 +84,11 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", action="store_true", help="keep the stack running after the script ends")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
     parser.add_argument("--csv", type=Path, help="scenario: write its recorded ground truth to this CSV")
+    parser.add_argument("--dashboard", action="store_true", help="also serve the operator's page (whleaper dashboard)")
+    parser.add_argument("--dashboard-host", default="127.0.0.1", help="the page's address (0.0.0.0: the operator's machine)")
+    parser.add_argument("--dashboard-port", type=int, default=8080)
+    parser.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message of the run into this "
+                        "MCAP file (the recorder starts before the teleop client and stops first)")
     parser.add_argument("--lock", metavar="KINDS", help="scenario: lock these joint kinds instead (e.g. hip_yaw: 8 DOF; "
                         "hip_roll,hip_yaw: 6 DOF)")
     args = parser.parse_args(argv)
@@ -107,6 +114,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
     t0 = time.monotonic()
     code = 0
+    recorder: ChildProcess | None = None
     try:
         side = {"simulator": f"simulator ({args.timing})", "emulated-hardware": "hardware bridge (emulated devices)",
                 "hardware": "hardware bridge (the robot's devices)"}[args.robot]
@@ -119,6 +127,15 @@ def main(argv=None) -> int:
             print(f"[up] hardware bridge on {devices}; the motors stay out of motor mode until "
                   f"`whleaper query bridge enable --robot-id {args.robot_id} --connect tcp/127.0.0.1:{args.port}`; "
                   "Ctrl-C stops", flush=True)
+        if args.dashboard:
+            page = stack.start_child("dashboard", "clients.dashboard", stack.common() + [
+                "--host", args.dashboard_host, "--port", str(args.dashboard_port)])
+            url = page.wait_ready(stack.ready_timeout_s).split()[-1]
+            print(f"[up] dashboard on {url}", flush=True)
+        if args.record is not None:
+            recorder = stack.start_child("recorder", "clients.record", stack.common() + [str(args.record.resolve())])
+            recorder.wait_ready(stack.ready_timeout_s)
+            print(f"[up] recording every message into {args.record}", flush=True)
         teleop: ChildProcess | None = None
         if not args.no_teleop:
             extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]
@@ -127,8 +144,12 @@ def main(argv=None) -> int:
                 extra += ["--lock", args.lock] if args.lock is not None else []
             interactive = args.gamepad or args.keyboard  # draws its own status line on this terminal
             teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra, capture=not interactive)
+        page_dead = False
         while True:
-            dead = [n for n in stack.dead() if n != "teleop"]
+            dead = [n for n in stack.dead() if n not in ("teleop", "dashboard")]
+            if "dashboard" in stack.dead() and not page_dead:  # the page is not the robot: the stack goes on
+                page_dead = True
+                print(f"[up] the dashboard exited ({stack.children['dashboard'].popen.returncode}); the stack goes on", flush=True)
             if dead:
                 print(f"[up] {', '.join(dead)} died: shutting down", flush=True)
                 code = 1
@@ -147,6 +168,8 @@ def main(argv=None) -> int:
         print(f"[up] {exc}", flush=True)
         code = 1
     finally:
+        if recorder is not None:
+            recorder.stop(grace_s=30.0)  # first (SIGINT): it writes what it holds and finishes the file
         codes = stack.close()
         bad = {n: c for n, c in codes.items() if c not in (0, None, -2, 130)}
         print(f"[up] stopped ({', '.join(f'{n} {c}' for n, c in codes.items())})", flush=True)

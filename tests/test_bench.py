@@ -43,3 +43,12 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert bridge["ticks"] > 1000 and 0.0 <= bridge["on_time_ratio"] <= 1.0
     assert bridge["frames_lost"] == 0 and bridge["can_frames_sent"] > 10_000
     assert bridge["state_reflects_emulator"]["knee_error_rad"] < 0.01
+    ecat = _bench("bridge.py", "--seconds", "2", "--transport", "ethercat")
+    assert ecat["transport"] == "ethercat" and ecat["frames_lost"] == 0 and ecat["can_frames_sent"] > 10_000
+
+
+def test_the_dashboard_bench_measures_the_loop_with_and_without_the_page_open():
+    dash = _bench("dashboard.py", "--seconds", "3")
+    assert dash["alone"]["latency_us"]["p50"] > 0 and dash["with_dashboard"]["latency_us"]["p50"] > 0
+    assert dash["dashboard"]["browsers"] == 1 and dash["dashboard"]["kept_up"]  # every telemetry message reached the page's process
+    assert dash["dashboard"]["refresh_hz"] > 5 and dash["mode_at_end"] == "SLIDE"

@@ -156,3 +156,21 @@ def test_up_on_the_robot_without_its_devices_names_the_missing_one_and_exits_non
     assert proc.returncode != 0, out
     assert f"IMU port {tmp_path / 'no-imu'}" in out and "bridge exited with code 2" in out
     assert _pids(robot_id) == []
+
+
+def test_up_with_the_dashboard_serves_the_page_and_stops_it_with_the_stack():
+    import urllib.request
+    robot_id, port, page_port = f"dash-{uuid.uuid4().hex[:6]}", free_port(), free_port()
+    proc = _whleaper("up", "--no-teleop", "--keep", "--dashboard", "--dashboard-port", str(page_port), "--port", str(port),
+                     "--robot-id", robot_id)
+    try:
+        lines = _wait_line(proc, "dashboard on http://", 120)
+        assert f"http://127.0.0.1:{page_port}" in lines[-1]
+        with urllib.request.urlopen(f"http://127.0.0.1:{page_port}", timeout=10) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, out
+    finally:
+        proc.kill()
+    assert _pids(robot_id) == []

@@ -2,7 +2,9 @@
 
 - ``whleaper up`` (the default): the whole stack in simulation, driving the demo course
   (``services.launcher``); ``whleaper sim``, ``controller``, ``router``, ``teleop``, ``query``
-  run one process each (``--help`` on each); ``whleaper experiment`` runs the DOF experiments.
+  run one process each (``--help`` on each); ``whleaper experiment`` runs the DOF experiments;
+  ``whleaper record``, ``plot`` and ``replay`` record a robot's traffic into an MCAP file, plot it
+  and publish it again.
 - ``whleaper pendulum``: loads the model and prints, at a few poses, the equivalent pendulum and
   the LQR gains the controller would use there.
 - ``whleaper urdf``: regenerates the URDF from the parameter file.
@@ -98,6 +100,10 @@ PROCESSES = {
     "teleop": ("clients.teleop", "teleop client: --script FILE, --gamepad or --keyboard"),
     "query": ("clients.query", "query the kinematics RPC (pendulum, ik, fk, com, limits, gains, mode)"),
     "experiment": ("clients.experiment", "the paper's DOF experiments (twist, base stability): CSVs and PNGs"),
+    "record": ("clients.record", "record every message of a robot into an MCAP file (Foxglove opens it)"),
+    "plot": ("clients.plot", "plots and a summary of a recording (tilt, speed, yaw, torques, latency)"),
+    "replay": ("clients.replay", "publish a recording again at its recorded pace (develop clients without a robot)"),
+    "dashboard": ("clients.dashboard", "the operator's web page (viser): the robot in 3D, telemetry, plots, controls, emergency stop"),
 }
 
 

@@ -1,4 +1,5 @@
-"""Figures of the control core: the pendulum over the squat, the scheduled gains, LQR responses.
+"""Figures: time-series panels (recordings, experiments) and the control core (the pendulum over
+the squat, the scheduled gains, LQR responses).
 
 matplotlib is imported here only (with the non-interactive Agg back end), so the rest of the
 library does not need it.
@@ -7,6 +8,7 @@ library does not need it.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,91 @@ from . import wip
 from .lqr import GainSchedule, LqrWeights, forward_gain
 from .model import RobotModel, nominal_joint_positions
 from .pendulum import equivalent_pendulum
+
+
+@dataclass
+class Series:
+    """One line of a panel: ``y`` over ``t``; ``style`` a matplotlib format string ("k--"), ``kw``
+    further line properties (lw, color, …)."""
+
+    t: np.ndarray
+    y: np.ndarray
+    label: str | None = None
+    style: str = ""
+    kw: dict = field(default_factory=dict)
+
+
+@dataclass
+class Panel:
+    """One axes of time series, with a grid and (when a series has a label) a legend.
+    ``hlines``: (y, label, style) horizontal reference lines (limits)."""
+
+    title: str
+    ylabel: str
+    series: list[Series]
+    xlabel: str = "time [s]"
+    hlines: list[tuple[float, str | None, str]] = field(default_factory=list)
+    legend_fontsize: float = 8
+    legend_ncol: int = 1
+
+
+def draw_panel(ax, panel: Panel) -> None:
+    """Draws ``panel`` on the matplotlib axes ``ax``."""
+    for s in panel.series:
+        ax.plot(np.asarray(s.t), np.asarray(s.y), *((s.style,) if s.style else ()), label=s.label, **s.kw)
+    for y, label, style in panel.hlines:
+        ax.axhline(y, label=label, **_line_style(style))
+    ax.set(xlabel=panel.xlabel, ylabel=panel.ylabel, title=panel.title)
+    ax.grid(alpha=0.3)
+    if any(s.label for s in panel.series) or any(label for _, label, _ in panel.hlines):
+        ax.legend(fontsize=panel.legend_fontsize, ncol=panel.legend_ncol)
+
+
+def _line_style(fmt: str) -> dict:
+    """axhline takes no format string: "k--" → color k, linestyle --."""
+    out = {"lw": 1}
+    for style in ("--", "-.", ":", "-"):
+        if style in fmt:
+            out["linestyle"] = style
+            fmt = fmt.replace(style, "")
+            break
+    if fmt:
+        out["color"] = fmt
+    return out
+
+
+def pyplot():
+    """matplotlib's pyplot on the non-interactive Agg back end."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return path
+
+
+def plot_panels(path: str | Path, panels: list[Panel], ncols: int = 1, figsize: tuple[float, float] | None = None,
+                title: str | None = None, sharex: bool = False, dpi: int = 110) -> Path:
+    """Writes a PNG of ``panels`` (time series) in a grid of ``ncols`` columns; returns its path."""
+    plt = pyplot()
+    nrows = math.ceil(len(panels) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=figsize or (6.0 * ncols, 3.2 * nrows), sharex=sharex,
+                             squeeze=False)
+    for ax, panel in zip(axes.flat, panels):
+        draw_panel(ax, panel)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path, dpi)
 
 
 def squat_poses(robot: RobotModel, n: int = 25) -> tuple[np.ndarray, list[np.ndarray]]:

@@ -1,0 +1,85 @@
+"""The closed loop with the operator dashboard open: the real-time balancing loop of bench/loop.py
+(simulator and controller processes at 1 kHz), first alone, then with the dashboard process and
+no browser, then with the dashboard serving its page to a headless Chromium that renders it (3D view in software, the browser niced
+below the loop as an operator's browser on the robot's computer should be), for ``--seconds``
+each (default 20), in one run on one machine.
+
+Prints one JSON line: per phase the simulator's state→command latency (p50, p99, max) and on-time
+ratio; the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
+telemetry it received against the span of telemetry sequence numbers it saw in that time (target:
+all of it, at 100 Hz) and its page refreshes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+
+from common import balancing_stack, progress
+
+
+def _phase(client, seconds: float) -> dict:
+    client.sim("stats", clear=True)
+    time.sleep(seconds)
+    stats = client.sim("stats")
+    return {"on_time_ratio": round(stats["on_time_ratio"], 5), "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()}}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--window", type=int, nargs=2, default=(1400, 1000), metavar=("W", "H"),
+                        help="the browser window [px] (its 3D view renders in software: cost grows with the pixels)")
+    args = parser.parse_args()
+    from clients.browser import headless_chromium
+    from services.processes import free_port
+    progress(f"balancing loop alone for {args.seconds:g} s ...")
+    with balancing_stack("realtime", 1.0, with_stack=True) as (stack, client):
+        alone = _phase(client, args.seconds)
+        port = free_port()
+        dash = stack.start_child("dashboard", "clients.dashboard", stack.common() + ["--port", str(port), "--report-every", "1"])
+        dash.wait_ready(60.0)
+        progress(f"with the dashboard process, no browser, for {args.seconds:g} s ...")
+        served = _phase(client, args.seconds)
+        with headless_chromium(f"http://127.0.0.1:{port}", args.window[0], args.window[1]):
+            time.sleep(5.0)  # the page loaded and rendering
+            progress(f"with the dashboard and a browser on it for {args.seconds:g} s ...")
+            before = _dash_counters(dash)
+            opened = _phase(client, args.seconds)
+            after = _dash_counters(dash)
+        mode = client.mode()["mode"]
+    received, published = after["received"] - before["received"], after["seq"] - before["seq"]
+    lat = {name: phase["latency_us"] for name, phase in (("alone", alone), ("served", served), ("opened", opened))}
+    result = {
+        "seconds": args.seconds, "window_px": list(args.window), "alone": alone, "dashboard_no_browser": served, "with_dashboard": opened,
+        "p50_ratio": round(lat["opened"]["p50"] / lat["alone"]["p50"], 2),
+        "p99_ratio": round(lat["opened"]["p99"] / lat["alone"]["p99"], 2),
+        "no_browser_p99_ratio": round(lat["served"]["p99"] / lat["alone"]["p99"], 2),
+        "dashboard": {"telemetry_received": received, "telemetry_seq_span": published,
+                      "backlog_drops": after["backlog"] - before["backlog"],
+                      # every message zenoh delivered was taken (zenoh itself may lose one under load)
+                      "kept_up": after["backlog"] == before["backlog"] and received >= 0.995 * published,
+                      "refresh_hz": round((after["refreshes"] - before["refreshes"]) / args.seconds, 1),
+                      "browsers": after["browsers"]},
+        "mode_at_end": mode, "targets": {"with_dashboard.latency_us.p99": "<= 1000", "dashboard.kept_up": True},
+    }
+    print(json.dumps(result))
+    return 0
+
+
+def _dash_counters(dash) -> dict:
+    """The dashboard's latest report line (it logs one a second)."""
+    time.sleep(1.1)
+    for line in reversed(list(dash.lines)):
+        m = re.search(r"telemetry received (\d+) \(last seq (\d+)\), undecodable \d+, backlog drops (\d+), "
+                      r"page refreshes (\d+), browsers (\d+)", line)
+        if m:
+            return {"received": int(m.group(1)), "seq": int(m.group(2)), "backlog": int(m.group(3)),
+                    "refreshes": int(m.group(4)), "browsers": int(m.group(5))}
+    raise RuntimeError("the dashboard reported nothing")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,158 @@
+"""``whleaper record OUT.mcap``: records every message of one robot into an MCAP file (Foxglove opens it).
+
+    whleaper record run.mcap                          # until Ctrl-C
+    whleaper record run.mcap --seconds 30 --robot-id whleaper --connect tcp/127.0.0.1:7447
+
+Subscribes to ``whleaper/<robot id>/**``. The zenoh callback only appends (key, payload, receive
+time) to a bounded buffer and returns; when the buffer is full the message is dropped and counted
+(zenoh's threads are never blocked). A writer thread drains the buffer into the file
+(:class:`whleaper.recording.RecordingWriter`: raw payloads, zstd chunks). Stops on Ctrl-C, SIGTERM
+or after ``--seconds``; then prints one line per channel (messages, seq gaps, buffer drops) and
+says whether anything was dropped. Exit 0, or 2 when the file cannot be written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+from whleaper.errors import InvalidInputError
+from whleaper.recording import RecordingWriter, topic_of
+
+from services.transport import Service, add_common_arguments, log
+
+NAME = "recorder"
+#: Receive buffer: ~8 s of the stack's traffic at 6000 messages/s (about 2300/s when balancing).
+DEFAULT_BUFFER = 50_000
+
+
+class Recorder(Service):
+    def __init__(self, args: argparse.Namespace, writer: RecordingWriter):
+        super().__init__(NAME, args)
+        # A thread that wants the GIL waits at most this long: the zenoh callback is not held up
+        # by the writer thread for the default 5 ms.
+        sys.setswitchinterval(5e-4)
+        self.writer = writer
+        self.capacity = args.buffer
+        self.buffer: deque[tuple[str, bytes, int]] = deque()
+        self.received = 0
+        self.dropped: Counter[str] = Counter()  # by key: the buffer was full
+        self.high_water = 0  # the most messages waiting at once
+        self.duration_s = 0.0
+        self.write_errors: Counter[str] = Counter()
+        self.sub = self.session.declare_subscriber(f"{self.keys.prefix}/**", self._on_sample)
+        self._closing = threading.Event()  # no more samples come: drain the buffer and end
+        self._drained = threading.Event()
+        self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
+
+    def _on_sample(self, sample) -> None:
+        # zenoh's thread: append and return (no blocking, no zenoh calls).
+        t_ns = time.time_ns()
+        self.received += 1
+        if len(self.buffer) >= self.capacity:
+            self.dropped[str(sample.key_expr)] += 1
+            return
+        self.buffer.append((str(sample.key_expr), sample.payload.to_bytes(), t_ns))
+
+    def _write_loop(self) -> None:
+        buf, writer = self.buffer, self.writer
+        while True:
+            closing = self._closing.is_set()  # read before the buffer: set, nothing more arrives
+            if not buf:
+                if closing:
+                    break
+                time.sleep(0.002)
+                continue
+            self.high_water = max(self.high_water, len(buf))
+            while buf:
+                key, payload, t_ns = buf.popleft()
+                try:
+                    writer.write(key, payload, t_ns)
+                except Exception as exc:  # noqa: BLE001 - one bad write is counted, the recording goes on
+                    self.write_errors[type(exc).__name__] += 1
+        self._drained.set()
+
+    def run(self, seconds: float | None, report_every: float) -> None:
+        self._thread.start()
+        self.ready()
+        t0 = last = time.monotonic()
+        last_count = 0
+        while not self.stop.wait(0.05):
+            now = time.monotonic()
+            if seconds is not None and now - t0 >= seconds:
+                break
+            if report_every > 0 and now - last >= report_every:
+                n = self.received
+                log(NAME, f"{now - t0:6.1f} s  {n} messages ({(n - last_count) / (now - last):.0f}/s), "
+                    f"waiting {len(self.buffer)}, dropped {sum(self.dropped.values())}")
+                last, last_count = now, n
+        self.duration_s = time.monotonic() - t0
+
+    def finish(self) -> dict:
+        """Stops receiving, writes what is buffered, finishes the file; returns the counters."""
+        self.sub.undeclare()
+        self._closing.set()
+        self._drained.wait()
+        dropped = {topic_of(k, self.keys.robot_id) or k: n for k, n in self.dropped.items()}
+        counters = {"received": self.received, "dropped": dropped, "dropped_total": sum(dropped.values()),
+                    "buffer_capacity": self.capacity, "buffer_high_water": self.high_water,
+                    "write_errors": dict(self.write_errors), "seconds": round(self.duration_s, 3)}
+        self.writer.finish(counters)
+        return counters
+
+
+def report(writer: RecordingWriter, counters: dict, path: Path) -> list[str]:
+    """The end-of-recording lines: one per channel, then the drops, stated either way."""
+    lines = []
+    dropped = counters["dropped"]
+    for topic, c in writer.summary().items():
+        seq = (f", seq {c['first_seq']}..{c['last_seq']}, missing {c['missing']}" if "missing" in c else "")
+        lines.append(f"{topic}: {c['messages']} messages{seq}, dropped {dropped.get(topic, 0)}")
+    for topic in sorted(set(dropped) - set(writer.counts)):
+        lines.append(f"{topic}: 0 messages, dropped {dropped[topic]}")
+    total = counters["dropped_total"]
+    size = path.stat().st_size if path.exists() else 0
+    lines.append(f"wrote {path} ({size / 1e6:.2f} MB, {counters['seconds']:.1f} s, {writer.invalid} invalid payloads); "
+                 + (f"DROPPED {total} messages (receive buffer of {counters['buffer_capacity']} full)" if total
+                    else "no message dropped"))
+    return lines
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="whleaper record", description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path, metavar="OUT.mcap", help="the file to write (replaced if it exists)")
+    add_common_arguments(parser)
+    parser.add_argument("--seconds", type=float, help="stop after this long (default: on Ctrl-C/SIGTERM)")
+    parser.add_argument("--buffer", type=int, default=DEFAULT_BUFFER, help="receive buffer [messages]")
+    parser.add_argument("--report-every", type=float, default=5.0, help="progress line every N s (0: none)")
+    args = parser.parse_args(argv)
+    if args.buffer < 1:
+        parser.error("--buffer: at least 1")
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        writer = RecordingWriter(args.out, args.robot_id, metadata={"started_at_ns": str(time.time_ns())})
+    except (OSError, InvalidInputError) as exc:
+        log(NAME, f"cannot record to {args.out}: {exc}")
+        return 2
+    try:
+        recorder = Recorder(args, writer)
+    except BaseException:
+        writer.finish({"error": "the recorder did not start"})
+        raise
+    try:
+        log(NAME, f"recording whleaper/{args.robot_id}/** into {args.out}")
+        recorder.run(args.seconds, args.report_every)
+        counters = recorder.finish()
+    finally:
+        recorder.close()
+    for line in report(writer, counters, args.out):
+        print(f"[{NAME}] {line}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""The operator dashboard: a real stack (simulator, controller), the dashboard process, and a
+headless Chromium on its page: the 3D view is there, the numbers follow the telemetry live, and the
+page's emergency stop puts the controller in DAMP. Plus the page's own bookkeeping: the 100 Hz
+telemetry decimated for display, the planar pose integrated from the speed, the base orientation."""
+
+import math
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from clients.api import StackClient
+from clients.browser import BrowserNotFoundError, find_chromium, headless_chromium
+from clients.dashboard import PLOTTED, History, PoseEstimate, rpy_matrix, rpy_to_wxyz
+from services.processes import Stack, free_port
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "out" / "test-artifacts"
+
+
+def _tel(t, pitch=0.0, speed=0.0, yaw=0.0):
+    return {"t_s": t, "pitch_rad": pitch, "roll_rad": 0.0, "yaw_rad": yaw, "lqr_state": np.array([0.0, speed, 0.0, 0.0]),
+            "speed_command": np.array([speed, 0.0]), "wheel_torque_nm": np.zeros(2), "compute_us": np.array([50.0, 90.0, 120.0])}
+
+
+def test_the_history_keeps_the_last_seconds_of_telemetry_at_the_display_rate():
+    h = History(seconds=10.0, rate_hz=20.0)
+    kept = sum(h.add(_tel(k * 0.01, pitch=math.radians(k * 0.01))) for k in range(3000))  # 30 s at 100 Hz
+    assert kept == 600  # one sample in five
+    rel, pitch, roll = h.data(PLOTTED[0][1])
+    assert len(rel) == 201 and rel[0] == pytest.approx(-10.0, abs=0.05) and rel[-1] == 0.0
+    assert pitch[-1] == pytest.approx(29.95, abs=0.01)  # degrees on the plot
+    h.add(_tel(0.5))  # the simulator was reset: the clock went back
+    assert len(h.t) == 1
+
+
+def test_the_pose_is_the_forward_speed_integrated_along_the_yaw():
+    p = PoseEstimate()
+    for k in range(201):  # 2 s at 1 m/s heading +y
+        p.update(_tel(k * 0.01, speed=1.0, yaw=math.pi / 2))
+    assert (p.x, p.y) == pytest.approx((0.0, 2.0), abs=1e-6)
+
+
+@pytest.mark.parametrize("rpy", [(0.1, -0.2, 0.3), (-0.4, 0.05, 2.5), (0.0, 0.0, -3.0)])
+def test_the_base_orientation_is_roll_pitch_yaw_about_fixed_axes(rpy):
+    expected = Rotation.from_euler("xyz", rpy)  # extrinsic x, y, z: R = Rz Ry Rx
+    assert rpy_matrix(*rpy) == pytest.approx(expected.as_matrix(), abs=1e-12)
+    w, x, y, z = rpy_to_wxyz(*rpy)
+    assert Rotation.from_quat([x, y, z, w]).as_matrix() == pytest.approx(expected.as_matrix(), abs=1e-12)
+
+
+def _telemetry_payload(seq: int, t: float, pitch: float) -> bytes:
+    from whleaper.messages import TELEMETRY
+    f = np.zeros(TELEMETRY.num_floats)
+    f[TELEMETRY.slices["pitch_rad"]] = pitch
+    f[TELEMETRY.slices["pendulum"]] = (11.2, 0.16, 0.42, 0.0)
+    f[TELEMETRY.slices["compute_us"]] = (60.0, 90.0, 140.0)
+    return TELEMETRY.pack(0, seq, t, f, (3, 7, seq, seq, 0, 0, 0, 0))
+
+
+def test_every_telemetry_message_reaches_the_page_and_junk_is_counted_not_fatal():
+    """100 Hz telemetry and 1000 junk payloads on the telemetry key, through a real router: the
+    dashboard takes every message, counts every junk one, and shows the newest."""
+    from clients.dashboard import Dashboard
+    with Stack(controller=False, simulator=False) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+        dash = Dashboard(client, port=free_port())
+        try:
+            pub = client.session.declare_publisher(client.keys.telemetry)
+            _wait(lambda: pub.matching_status.matching, 10.0)
+            rng = np.random.default_rng(3)
+            for k in range(1, 301):
+                pub.put(_telemetry_payload(k, 0.01 * k, math.radians(0.01 * k)))
+                if k % 30 == 0:
+                    for _ in range(100):
+                        pub.put(rng.integers(0, 256, int(rng.integers(0, 500)), dtype=np.uint8).tobytes())
+                    dash.refresh()
+                time.sleep(0.002)
+            _wait(lambda: dash.received + dash.decode_errors >= 1300, 10.0)
+            dash.refresh()
+            assert (dash.received, dash.decode_errors) == (300, 1000)
+            dash.draw(dash.last_tel)  # (drawn only while a browser is connected)
+            assert dash.last_tel["seq"] == 300 and dash.numbers["pitch"].value == pytest.approx(3.0, abs=1e-3)
+            assert len(dash.history.t) == 60  # 3 s of robot time (0.01 … 3.00 s) at the display's 20 Hz
+            dash._draw_text(dash.last_tel)  # (the text panels refresh at a quarter of the page's rate)
+            assert "m_p **11.20** kg" in dash.pendulum.content and "p99 **90** µs" in dash.timing.content
+        finally:
+            dash.close()
+
+
+@pytest.fixture(scope="module")
+def live():
+    # Lockstep: the browser's software rendering competes for this machine's two cores, and a
+    # real-time simulator starved of its answers would damp the motors; in lockstep the robot
+    # waits for its controller, and the page's behaviour is what is tested (bench/dashboard.py
+    # measures the real-time loop with the page open).
+    with Stack(timing="lockstep") as stack, StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
+        client.start_balancing()
+        port = free_port()
+        dash = stack.start_child("dashboard", "clients.dashboard", stack.common() + ["--port", str(port)])
+        dash.wait_ready(60.0)
+        yield stack, client, f"http://127.0.0.1:{port}"
+
+
+STATUS = "//p[contains(., 'robot time')]"  # the status line (its text split by bold parts)
+PITCH = "//*[normalize-space(text())='pitch [°]']/following::input[1]"
+
+
+def _page(driver) -> tuple[str, float, float] | None:
+    """The status line, its robot time and the pitch shown, read in one go (one JS call: the page
+    cannot change between them)."""
+    got = driver.execute_script(
+        "const x = (p) => document.evaluate(p, document, null, XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;"
+        f"const s = x(\"{STATUS}\"), p = x(\"{PITCH}\"); return s && p ? [s.innerText, p.value] : null;")
+    if not got:
+        return None
+    m = re.search(r"robot time ([0-9.]+) s", got[0])
+    return (got[0], float(m.group(1)), float(got[1])) if m else None
+
+
+def _wait(predicate, timeout_s):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        out = predicate()
+        if out:
+            return out
+        time.sleep(0.1)
+    raise AssertionError("condition not reached")
+
+
+def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controller_in_damp(live):
+    stack, client, url = live
+    try:
+        find_chromium()
+    except BrowserNotFoundError as exc:
+        pytest.fail(f"the dashboard's browser test needs Chromium: {exc}")
+    from selenium.common.exceptions import NoSuchElementException
+    from selenium.webdriver.common.by import By
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with headless_chromium(url) as driver:
+        def found(xpath):
+            try:
+                return driver.find_element(By.XPATH, xpath)
+            except NoSuchElementException:
+                return None
+        canvas = _wait(lambda: found("//canvas"), 30.0)  # the 3D view
+        assert canvas.size["width"] > 300 and canvas.size["height"] > 300
+        assert driver.execute_script("const c = document.createElement('canvas'); return !!c.getContext('webgl2')")
+        # Live: the page follows the robot's clock, and shows what the telemetry said at that time.
+        # (The browser renders its 3D view in software, niced below the control loop: on this
+        # 2-core machine it gets the CPU the loop leaves, and its page updates come in bursts.)
+        first = _wait(lambda: _page(driver), 60.0)
+        later = _wait(lambda: (p := _page(driver)) and p[1] > first[1] + 1.0 and p, 60.0)
+        status, t_page, pitch_page = later
+        assert status.startswith("SLIDE")
+        tel = min(client.telemetry, key=lambda m: abs(m["t_s"] - t_page))
+        assert abs(tel["t_s"] - t_page) < 0.006  # the telemetry of that moment (shown to 0.01 s)
+        assert pitch_page == pytest.approx(math.degrees(tel["pitch_rad"]), abs=0.01)
+        driver.save_screenshot(str(ARTIFACTS / "dashboard.png"))
+        driver.find_element(By.XPATH, "//button[normalize-space(.)='EMERGENCY STOP']").click()
+        st = _wait(lambda: (s := client.mode())["mode"] == "DAMP" and s["estop"] and s, 30.0)
+        assert st["estop"]
+        _wait(lambda: (p := _page(driver)) and "EMERGENCY STOP latched" in p[0], 60.0)
+        driver.save_screenshot(str(ARTIFACTS / "dashboard-estop.png"))
+    assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
+    assert "dashboard" not in stack.dead()
