@@ -1,6 +1,7 @@
-"""Shared fixtures: the robot model is loaded once per test session."""
+"""Shared fixtures: the robot model is loaded once per test session; small helpers."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -26,3 +27,14 @@ def leg_pose(robot, hip_pitch_deg, knee_deg, hip_roll_deg=0.0, hip_yaw_deg=0.0, 
         for kind, deg in zip(("hip_roll", "hip_yaw", "hip_pitch", "knee"), angles):
             values[f"{side}_{kind}"] = math.radians(deg)
     return robot.joint_vector(values)
+
+
+def wait_until(predicate, timeout_s: float = 10.0, poll_s: float = 0.01):
+    """``predicate()``'s first truthy value, polled until ``timeout_s``; AssertionError after."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        out = predicate()
+        if out:
+            return out
+        time.sleep(poll_s)
+    raise AssertionError(f"condition not reached within {timeout_s} s")

@@ -15,6 +15,7 @@ import zenoh
 from clients.api import StackClient
 from services.processes import Stack
 from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, decode_state
+from conftest import wait_until
 
 
 @pytest.fixture(scope="module", params=["can", "ethercat"])
@@ -29,14 +30,6 @@ def bridge(client, op, **fields):
     return client.call(client.keys.bridge, {"op": op, **fields})
 
 
-def _wait(predicate, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        out = predicate()
-        if out:
-            return out
-        time.sleep(0.01)
-    raise AssertionError("condition not reached")
 
 
 def test_the_bridge_starts_damping_with_the_motors_out_of_motor_mode(rig):
@@ -51,7 +44,7 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     bridge(client, "enable")
     client.mode("stand")  # legs position-controlled to the pose (at most 1 rad/s): kp > 0
     target = math.radians(61.4)  # the nominal knee
-    st = _wait(lambda: (s := bridge(client, "status"))["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 5.0)
+    st = wait_until(lambda: (s := bridge(client, "status"))["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 5.0)
     assert st["enabled"] and st["faults"] == {}, st
     knee = st["motors"]["left_knee"]["position_rad"]
     assert knee == pytest.approx(target, abs=0.1)  # the emulated knee went where STAND sent it
@@ -76,7 +69,7 @@ def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(
     stack, client = rig
     rng = np.random.default_rng(1)
     pub = client.session.declare_publisher(client.keys.command)
-    _wait(lambda: pub.matching_status.matching)  # the bridge's subscriber known: no put goes nowhere
+    wait_until(lambda: pub.matching_status.matching)  # the bridge's subscriber known: no put goes nowhere
     for k in range(10_000):
         pub.put(rng.integers(0, 256, int(rng.integers(0, 600)), dtype=np.uint8).tobytes())
         if k % 100 == 99:
@@ -88,7 +81,7 @@ def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(
         s = last["s"] = bridge(client, "status")
         return s if sum(s["errors"].values()) >= 9_000 and s["imu"]["garbage_bytes"] >= 900_000 else None
     try:
-        st = _wait(counted, 15.0)
+        st = wait_until(counted, 15.0)
     except AssertionError:
         raise AssertionError(f"not all counted: errors {last['s']['errors']}, imu {last['s']['imu']}") from None
     seq = st["seq"]
@@ -104,7 +97,7 @@ def test_faults_put_the_bridge_in_damping_until_cleared(rig):
                               (dict(motor_temperature_c={"right_hip_pitch": 95.0}), "hot:right_hip_pitch",
                                dict(motor_temperature_c={"right_hip_pitch": 40.0}))):
         bridge(client, "emulate", **inject)
-        st = _wait(lambda: (s := bridge(client, "status"))["faults"] and s)
+        st = wait_until(lambda: (s := bridge(client, "status"))["faults"] and s)
         assert key in st["faults"] and st["damping"], st
         bridge(client, "emulate", **undo)
         time.sleep(0.1)
@@ -113,14 +106,14 @@ def test_faults_put_the_bridge_in_damping_until_cleared(rig):
         def cleared():  # (the emulator takes its fault commands a moment after they are sent)
             s = bridge(client, "clear_faults")
             return s if s["faults"] == {} and not s["damping"] else None
-        _wait(cleared)
+        wait_until(cleared)
 
 
 def test_killing_the_controller_damps_every_motor_within_20_ticks(rig):
     stack, client = rig
-    _wait(lambda: not bridge(client, "status")["damping"])
+    wait_until(lambda: not bridge(client, "status")["damping"])
     stack.children["controller"].kill()
-    st = _wait(lambda: (s := bridge(client, "status"))["damping"] and s)
+    st = wait_until(lambda: (s := bridge(client, "status"))["damping"] and s)
     assert st["watchdog_trips"] >= 1 and st["ticks_without_command"] >= 20
     stack.start_controller()  # for any test after this one
 

@@ -16,6 +16,7 @@ from clients.api import StackClient
 from clients.browser import BrowserNotFoundError, find_chromium, headless_chromium
 from clients.dashboard import PLOTTED, History, PoseEstimate, rpy_matrix, rpy_to_wxyz
 from services.processes import Stack, free_port
+from conftest import wait_until
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "out" / "test-artifacts"
 
@@ -68,7 +69,7 @@ def test_every_telemetry_message_reaches_the_page_and_junk_is_counted_not_fatal(
         dash = Dashboard(client, port=free_port())
         try:
             pub = client.session.declare_publisher(client.keys.telemetry)
-            _wait(lambda: pub.matching_status.matching, 10.0)
+            wait_until(lambda: pub.matching_status.matching, 10.0)
             rng = np.random.default_rng(3)
             for k in range(1, 301):
                 pub.put(_telemetry_payload(k, 0.01 * k, math.radians(0.01 * k)))
@@ -77,7 +78,7 @@ def test_every_telemetry_message_reaches_the_page_and_junk_is_counted_not_fatal(
                         pub.put(rng.integers(0, 256, int(rng.integers(0, 500)), dtype=np.uint8).tobytes())
                     dash.refresh()
                 time.sleep(0.002)
-            _wait(lambda: dash.received + dash.decode_errors >= 1300, 10.0)
+            wait_until(lambda: dash.received + dash.decode_errors >= 1300, 10.0)
             dash.refresh()
             assert (dash.received, dash.decode_errors) == (300, 1000)
             dash.draw(dash.last_tel)  # (drawn only while a browser is connected)
@@ -119,14 +120,6 @@ def _page(driver) -> tuple[str, float, float] | None:
     return (got[0], float(m.group(1)), float(got[1])) if m else None
 
 
-def _wait(predicate, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        out = predicate()
-        if out:
-            return out
-        time.sleep(0.1)
-    raise AssertionError("condition not reached")
 
 
 def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controller_in_damp(live):
@@ -144,14 +137,14 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
                 return driver.find_element(By.XPATH, xpath)
             except NoSuchElementException:
                 return None
-        canvas = _wait(lambda: found("//canvas"), 30.0)  # the 3D view
+        canvas = wait_until(lambda: found("//canvas"), 30.0)  # the 3D view
         assert canvas.size["width"] > 300 and canvas.size["height"] > 300
         assert driver.execute_script("const c = document.createElement('canvas'); return !!c.getContext('webgl2')")
         # Live: the page follows the robot's clock, and shows what the telemetry said at that time.
         # (The browser renders its 3D view in software, niced below the control loop: on this
         # 2-core machine it gets the CPU the loop leaves, and its page updates come in bursts.)
-        first = _wait(lambda: _page(driver), 60.0)
-        later = _wait(lambda: (p := _page(driver)) and p[1] > first[1] + 1.0 and p, 60.0)
+        first = wait_until(lambda: _page(driver), 60.0)
+        later = wait_until(lambda: (p := _page(driver)) and p[1] > first[1] + 1.0 and p, 60.0)
         status, t_page, pitch_page = later
         assert status.startswith("SLIDE")
         tel = min(client.telemetry, key=lambda m: abs(m["t_s"] - t_page))
@@ -159,9 +152,9 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
         assert pitch_page == pytest.approx(math.degrees(tel["pitch_rad"]), abs=0.01)
         driver.save_screenshot(str(ARTIFACTS / "dashboard.png"))
         driver.find_element(By.XPATH, "//button[normalize-space(.)='EMERGENCY STOP']").click()
-        st = _wait(lambda: (s := client.mode())["mode"] == "DAMP" and s["estop"] and s, 30.0)
+        st = wait_until(lambda: (s := client.mode())["mode"] == "DAMP" and s["estop"] and s, 30.0)
         assert st["estop"]
-        _wait(lambda: (p := _page(driver)) and "EMERGENCY STOP latched" in p[0], 60.0)
+        wait_until(lambda: (p := _page(driver)) and "EMERGENCY STOP latched" in p[0], 60.0)
         driver.save_screenshot(str(ARTIFACTS / "dashboard-estop.png"))
     assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
     assert "dashboard" not in stack.dead()
