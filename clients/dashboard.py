@@ -59,7 +59,7 @@ class History:
     100 Hz telemetry decimated for display)."""
 
     def __init__(self, seconds: float = 10.0, rate_hz: float = 20.0):
-        self.period = 1.0 / rate_hz
+        self.seconds, self.period = seconds, 1.0 / rate_hz
         n = int(seconds * rate_hz) + 1
         self.t: deque = deque(maxlen=n)
         self.series = {(f, i): deque(maxlen=n) for _, lines in PLOTTED for _, f, i, _ in lines}
@@ -223,8 +223,13 @@ class Dashboard:
         with gui.add_folder("Timing and faults"):
             self.timing = gui.add_markdown("")
         with gui.add_folder("Plots"):
-            self.plots = [gui.add_uplot(self.history.data(lines), self._series(lines), title=title, aspect=2.0)
-                          for title, lines in PLOTTED]
+            from viser import uplot
+            # x: seconds before now. Each chart starts with two points: one created empty never draws
+            # (viser's uPlot component), whatever data it gets later.
+            scales = {"x": uplot.Scale(time=False, range=(-self.history.seconds, 0.0)), "y": uplot.Scale(auto=True)}
+            start = (np.array([-self.history.seconds, 0.0]),)
+            self.plots = [gui.add_uplot(start + tuple(np.zeros(2) for _ in lines), self._series(lines), title=title,
+                                        aspect=2.0, scales=scales) for title, lines in PLOTTED]
 
     @staticmethod
     def _series(lines):
