@@ -30,19 +30,19 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from whleaper.joints import JOINT_NAMES
-from whleaper.messages import Mode, Teleop, decode_telemetry
+from whleaper.messages import Mode, decode_telemetry
 from whleaper.model import load_whleaper
 from whleaper.params import DEFAULT_URDF_FILE
 from whleaper.motors import CommandLimits
 from whleaper.teleop import TeleopLimits
 
 from clients.api import StackClient
+from clients.teleop import TeleopSender
 from services.transport import add_common_arguments, log
 
 NAME = "dashboard"
@@ -144,8 +144,7 @@ class Dashboard:
         self.last_tel: dict | None = None
         self._drawn = None  # the joint angles and base pose last drawn
         self._stop = threading.Event()
-        self._teleop = Teleop(client_id=self.client_id)
-        self._take_control_left = 0
+        self.teleop = TeleopSender(client, self.client_id, take_control=False)  # takes control on "drive"
 
         self.server = viser.ViserServer(host=host, port=port, label="Whleaper", verbose=False)
         self.port = self.server.get_port()
@@ -251,22 +250,21 @@ class Dashboard:
 
     def emergency_stop(self) -> None:
         """Teleop emergency stop (three messages: one may be lost) and the mode RPC's."""
+        self.teleop.update(estop=True)
         for _ in range(3):
-            self._send_teleop(estop=True)
+            self._send_teleop()
+        self.teleop.update(estop=False)
         self._call_mode(estop=True)
         log(NAME, "emergency stop sent")
 
     def _take_control(self) -> None:
         if self.drive.value:
-            self._take_control_left = 10
+            self.teleop.update(take_control=True)
 
-    def _send_teleop(self, **flags) -> None:
-        values = {name: float(s.value) for name, s in self.sliders.items()}
-        take = self._take_control_left > 0 and self.drive.value
-        self._take_control_left -= take
-        self._teleop = replace(self._teleop, seq=self._teleop.seq + 1, t_s=time.monotonic(), take_control=take,
-                               **values, **flags)
-        self.client.send_teleop(self._teleop)
+    def _send_teleop(self) -> None:
+        """One teleop message with the sliders' values (a take-over while one is pending)."""
+        self.teleop.update(**{name: float(s.value) for name, s in self.sliders.items()})
+        self.teleop.send(time.monotonic())
 
     # --- the refresh loop ---------------------------------------------------------------------
 

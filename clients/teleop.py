@@ -42,10 +42,12 @@ RESEND_S = 0.05  # scripted mode: the longest wall-clock gap between two teleop 
 class TeleopSender:
     """The message this client sends, updated by an input source, sent with a fresh seq."""
 
-    def __init__(self, client: StackClient, client_id: int):
+    def __init__(self, client: StackClient, client_id: int, take_control: bool = True):
+        """``take_control``: the first messages take teleop control (else only after
+        ``update(take_control=True)``)."""
         self.client = client
         self.msg = Teleop(client_id=client_id, take_control=True)
-        self._take_control_left = 10  # repeat the take-over in the first messages (the first may be lost)
+        self._take_control_left = 10 if take_control else 0  # repeat the take-over (the first may be lost)
 
     def update(self, **fields) -> None:
         """Sets teleop values, ``mode_request`` (a :class:`Mode`), ``estop``, ``clear_estop`` or

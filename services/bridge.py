@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from collections import deque
@@ -190,19 +189,14 @@ class Bridge(Service):
             self.intake.new_state(self.seq, time.perf_counter())
             self.state_pub.put(payload)
             read_us = 1e6 * (time.perf_counter() - t_work)
-            deadline = next_tick + self.dt - args.send_margin
-            while not self.intake.answered and time.perf_counter() < deadline:
-                self.intake.poll()
-                os.sched_yield()
+            self.intake.wait(next_tick + self.dt - args.send_margin, for_answer=True)
             if self.intake.end_tick():
                 self.event("watchdog", f"no valid command for {self.hw.watchdog_ticks} ticks: motors damping")
             t_send = time.perf_counter()
             self._send_motors()
             self.work_us.append(read_us + 1e6 * (time.perf_counter() - t_send))
             next_tick += self.dt
-            while time.perf_counter() < next_tick:
-                self.intake.poll()
-                os.sched_yield()
+            self.intake.wait(next_tick)
             if time.perf_counter() - next_tick > 0.1:
                 next_tick = time.perf_counter()
             if time.monotonic() - last_report > args.report_every > 0:

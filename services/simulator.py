@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -73,14 +72,6 @@ class Simulator(Service):
         """Whether the motors damp: the controller disabled them, or the watchdog tripped."""
         return self.intake.damping
 
-    def _wait_answer(self, deadline: float) -> None:
-        """Polls for commands until the answer to the current state came or ``deadline``."""
-        while True:
-            self.intake.poll()
-            if self.intake.answered or time.perf_counter() >= deadline:
-                return
-            os.sched_yield()
-
     def run(self) -> None:
         args, world = self.args, self.world
         world.set_terrain("flat")
@@ -103,9 +94,9 @@ class Simulator(Service):
                 # Wait for the answer while a controller is answering; with nobody answering, keep
                 # a real-time pace (and take an answer as soon as one comes).
                 answering = self.intake.ticks_without_command < args.watchdog_ticks
-                self._wait_answer(self._published_at + (args.lockstep_wait if answering else self.dt))
+                self.intake.wait(self._published_at + (args.lockstep_wait if answering else self.dt), for_answer=True)
             else:
-                self._wait_answer(next_tick + self.dt - args.step_margin)
+                self.intake.wait(next_tick + self.dt - args.step_margin, for_answer=True)
             if self.intake.fresh:
                 self.last_command_t = world.t
             if self.intake.end_tick():
@@ -119,9 +110,7 @@ class Simulator(Service):
                     self.truth_pub.put(json.dumps(world.truth()))
             next_tick += self.dt
             if not self.lockstep:
-                while time.perf_counter() < next_tick:  # late answers still count for the latency
-                    self.intake.poll()
-                    os.sched_yield()
+                self.intake.wait(next_tick)  # late answers still count for the latency
                 if time.perf_counter() - next_tick > 0.1:
                     next_tick = time.perf_counter()  # fell far behind (debugger, suspend): do not race
             if time.monotonic() - last_report > args.report_every > 0:

@@ -221,6 +221,16 @@ class CommandIntake:
             self.applied_seq = seq
             self.fresh = True
 
+    def wait(self, until: float, for_answer: bool = False) -> None:
+        """Takes commands as they arrive (a yielding spin: a blocked thread's wake-up costs more
+        than the answer) until ``time.perf_counter()`` reaches ``until`` or, ``for_answer``, the
+        answer to the current state has come."""
+        while True:
+            self.poll()
+            if (for_answer and self.answered) or time.perf_counter() >= until:
+                return
+            os.sched_yield()
+
     def end_tick(self) -> bool:
         """Counts this tick for the watchdog; True on the tick it trips."""
         self.ticks_without_command = 0 if self.fresh else self.ticks_without_command + 1

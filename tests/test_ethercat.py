@@ -229,7 +229,7 @@ def test_the_layout_of_the_slots_must_place_every_joint_once():
 
 
 def test_state_bits_are_pysoem_s():
-    pysoem = pytest.importorskip("pysoem")  # a dependency: present wherever the project is installed
+    import pysoem  # a dependency of the project
     assert (INIT, SAFEOP, OP, ERROR) == (pysoem.INIT_STATE, pysoem.SAFEOP_STATE, pysoem.OP_STATE, pysoem.STATE_ERROR)
 
 

@@ -10,7 +10,6 @@ the direction alone, gains unchanged. The joint order is the wire's.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .mit_can import MotorRange, load_motor_models
+from .params import read_toml
 
 HARDWARE_FILE = Path(__file__).resolve().parents[1] / "robots" / "hardware.toml"
 
@@ -57,11 +57,7 @@ class HardwareConfig:
 def load_hardware_config(joint_names, path: Path | str = HARDWARE_FILE) -> HardwareConfig:
     """Reads ``path``; every joint of ``joint_names`` (wire order) must be there, and nothing else."""
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InvalidInputError(f"hardware file {path}: {exc}") from None
+    doc = read_toml(path, "hardware file")
     models = load_motor_models(path.parent / doc.get("motors_file", "motors.toml"))
     joints = doc.get("joints", {})
     missing, extra = set(joint_names) - set(joints), set(joints) - set(joint_names)

@@ -19,13 +19,13 @@ Ranges are per motor model and come from configuration (``robots/motors.toml``),
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InvalidInputError, NonFiniteInputError
+from .params import read_toml
 
 ENTER_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFC,))
 EXIT_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFD,))
@@ -207,11 +207,7 @@ def fault_names(faults: int) -> list[str]:
 def load_motor_models(path: Path | str = MOTORS_FILE) -> dict[str, MotorRange]:
     """The ``[models.NAME]`` tables of a motors file as ranges (typed errors name the bad entry)."""
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InvalidInputError(f"motors file {path}: {exc}") from None
+    doc = read_toml(path, "motors file")
     out = {}
     for name, m in doc.get("models", {}).items():
         try:

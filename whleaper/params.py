@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ParameterError
+from .errors import InvalidInputError, ParameterError
 
 #: Repository root (the package is installed in editable mode from the repository).
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -133,6 +133,15 @@ def _solid(entry: dict, where: str) -> Solid:
     if mass <= 0.0 or centre.shape != (3,) or not np.all(np.isfinite(centre)):
         raise ParameterError(f"{where}: mass must be positive and centre three finite numbers")
     return solid
+
+
+def read_toml(path: str | Path, what: str, error: type[Exception] = InvalidInputError) -> dict:
+    """A TOML file as a dict; a missing or malformed file is an ``error`` naming ``what`` and ``path``."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise error(f"{what} {path}: {exc}") from None
 
 
 def load_parameters(path: str | Path = DEFAULT_PARAMETER_FILE) -> RobotParameters:

@@ -26,3 +26,27 @@ def run_as_process(name: str, info: str, run, close, command) -> int:
     finally:
         close()
     return 0
+
+
+class EmulatorThread:
+    """An emulator run in a thread of this process (tests): ``start``/``close`` or ``with``. The
+    subclass has ``run()`` (until ``self._stop`` is set) and ``_release()`` (its port or bus)."""
+
+    _thread: threading.Thread | None = None
+
+    def start(self):
+        self._thread = threading.Thread(target=self.run, name=type(self).__name__, daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self._release()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()

@@ -21,10 +21,10 @@ import numpy as np
 
 from whleaper import mip
 
-from . import run_as_process
+from . import EmulatorThread, run_as_process
 
 
-class ImuEmulator:
+class ImuEmulator(EmulatorThread):
     """One emulated device: a pty whose other end is :attr:`path`."""
 
     def __init__(self, rate_hz: float = 1000.0, gyro_noise: float = 0.0, accel_noise: float = 0.0,
@@ -47,7 +47,6 @@ class ImuEmulator:
         self.accel = (0.0, 0.0, 9.80665)
         self._parser = mip.MipParser()
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     # --- faults -------------------------------------------------------------------------------
 
@@ -69,26 +68,12 @@ class ImuEmulator:
 
     # --- running ------------------------------------------------------------------------------
 
-    def start(self) -> "ImuEmulator":
-        self._thread = threading.Thread(target=self.run, name="imu-emulator", daemon=True)
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
+    def _release(self) -> None:
         for fd in (self.master, self._slave):
             try:
                 os.close(fd)
             except OSError:
                 pass
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.close()
 
     def _write(self, data: bytes) -> None:
         try:

@@ -21,7 +21,7 @@ import can
 from whleaper import mit_can
 from whleaper.mit_can import MotorRange
 
-from . import run_as_process
+from . import EmulatorThread, run_as_process
 from .canbus import open_bus
 
 MASTER_ID = 0  # replies go to the master's id, the motor's own id in their first byte
@@ -66,7 +66,7 @@ class EmulatedMotor:
             self.faults |= mit_can.FAULT_OVER_TEMPERATURE
 
 
-class MotorEmulator:
+class MotorEmulator(EmulatorThread):
     def __init__(self, channel: str, motors: dict[int, MotorRange], interface: str = "loopback", bus=None):
         """``interface``: ``loopback`` (in-process, :mod:`services.emulators.canbus`), or any
         python-can interface (``virtual``, ``socketcan`` on a real or vcan interface); or an open
@@ -79,24 +79,9 @@ class MotorEmulator:
         self.frames = 0
         self.bad_frames = 0
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
-    def start(self) -> "MotorEmulator":
-        self._thread = threading.Thread(target=self.run, name="motor-emulator", daemon=True)
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
+    def _release(self) -> None:
         self.bus.shutdown()
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.close()
 
     def run(self) -> None:
         while not self._stop.is_set():

@@ -96,7 +96,7 @@ class EthercatMotorBus(MotorBus):
         self.exchanges = 0
         self.lost_exchanges = 0
         self.recoveries = 0
-        self._lost_streak = 0
+        self._lost = False  # the last exchange was lost: check the states when they come back
         self._last_check = -np.inf
         self.state_timeout_s = state_timeout_s
         self._started = False
@@ -215,12 +215,12 @@ class EthercatMotorBus(MotorBus):
             self._frames[s] = [None] * pdo.MOTORS_PER_SLAVE
         if wkc < m.expected_wkc:
             self.lost_exchanges += 1
-            self._lost_streak += 1
+            self._lost = True
             self._check_states()
             return
-        if self._lost_streak or any(st != OP for st in self.slave_state):
+        if self._lost or any(st != OP for st in self.slave_state):
             self._check_states()
-        self._lost_streak = 0
+        self._lost = False
         for s, slave in enumerate(m.slaves):
             try:
                 inputs = pdo.unpack_inputs(bytes(slave.input))
