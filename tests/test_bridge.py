@@ -36,7 +36,9 @@ def test_the_bridge_starts_damping_with_the_motors_out_of_motor_mode(rig):
     stack, client = rig
     st = bridge(client, "status")
     assert st["emulated"] and not st["enabled"] and st["damping"] and st["faults"] == {}
-    assert st["imu"]["samples"] > 100 and st["imu"]["checksum_errors"] == 0
+    # The IMU streams (its first 100 samples may still be on their way when the rig is ready).
+    st = wait_until(lambda: (s := bridge(client, "status"))["imu"]["samples"] > 100 and s, 5.0)
+    assert st and st["imu"]["checksum_errors"] == 0, st
 
 
 def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):

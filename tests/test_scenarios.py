@@ -1,5 +1,6 @@
 """The manoeuvres of the paper, run as scenarios over the real processes (simulator and controller
-over zenoh, lockstep so the runs are deterministic), each judged by its own pass checks on the
+over zenoh, lockstep so the physics does not depend on the machine's load; the script's commands
+still reach the controller on a tick that varies by a few ms), each judged by its own pass checks on the
 simulator's ground truth; and the locked-joint variants, which must fail where the paper says a
 robot with fewer hip DOF cannot do the manoeuvre."""
 
@@ -62,7 +63,9 @@ def test_obstacle_avoidance_with_hip_roll_locked_runs_into_the_box(stack):
     code, fig, out = run_scenario(stack, "obstacle_avoidance", "--lock", "hip_roll")
     assert code == 1 and "obstacle_avoidance needs hip_roll" in out, out
     assert figure(fig, "track_gain_m") < 0.02 and figure(fig, "obstacle_contacts") > 0
-    assert figure(fig, "max_x_m") < 3.0  # it did not get past
+    # The wheel hits the box: it stops the robot short of it, or (when the impact lifts the
+    # wheel over, which a few ms of command timing decides) the robot falls.
+    assert figure(fig, "max_x_m") < 3.0 or figure(fig, "fell") == 1.0, fig
 
 
 def test_skate_turn_turns_90_degrees_at_half_a_metre_per_second_inside_a_metre(stack):
