@@ -24,6 +24,7 @@ from collections import deque
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -36,10 +37,12 @@ from whleaper.messages import DecodeError, Mode, decode_json, decode_state, deco
 from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
 from whleaper.teleop import parse_mode
+from whleaper.walking import MlpPolicy, PolicyFileError
 
 from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
 
+POLICY_DIR = Path(__file__).resolve().parents[1] / "policies"
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
 
 
@@ -52,7 +55,12 @@ class ControllerService(Service):
         t0 = time.perf_counter()
         robot = load_whleaper()
         schedule = GainSchedule.for_robot(robot)
-        self.ctl = Controller(robot, schedule=schedule)
+        self.ctl = Controller(robot, schedule=schedule, walk_policies=load_walk_policies(args.walk_policy))
+        if self.ctl.walk_policies:
+            log(self.name, "walking policies: " + ", ".join(f"{k} ({p.meta.get('steps', '?')} training steps)"
+                                                           for k, p in sorted(self.ctl.walk_policies.items())))
+        else:
+            log(self.name, "no walking policy found: WALK will be refused")
         # The RPC has its own model (and data): it runs beside the loop.
         self.kinematics = KinematicsService(load_whleaper(), schedule, self._current_gain)
         log(self.name, f"model and gain schedule ready in {time.perf_counter() - t0:.1f} s")
@@ -237,9 +245,32 @@ class ControllerService(Service):
             spin_until = time.perf_counter() + RPC_SPIN_S
 
 
+def load_walk_policies(paths: list[Path] | None) -> dict[str, MlpPolicy]:
+    """The walking policies by robot configuration: the files given (their configuration from
+    their metadata), else every ``policies/walk_*.npz`` of the repository. A given file that does
+    not load stops the controller (PolicyFileError); a shipped one that does not is skipped."""
+    policies: dict[str, MlpPolicy] = {}
+    for path in paths or []:
+        policy = MlpPolicy.load(path)
+        policies[policy.meta.get("config", "10dof")] = policy
+    if paths:
+        return policies
+    for path in sorted(POLICY_DIR.glob("walk_*.npz")):
+        try:
+            policy = MlpPolicy.load(path)
+        except PolicyFileError as exc:
+            log("controller", f"skipping {path.name}: {exc}")
+            continue
+        policies[policy.meta.get("config", path.stem.removeprefix("walk_"))] = policy
+    return policies
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="whleaper controller", description="Whleaper controller service")
     add_common_arguments(parser)
+    parser.add_argument("--walk-policy", type=Path, action="append",
+                        help=f"a walking policy (.npz, repeatable: one per joint-lock configuration); "
+                             f"default: {POLICY_DIR.name}/walk_*.npz")
     args = parser.parse_args(argv)
     service = ControllerService(args)
     try:

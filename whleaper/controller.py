@@ -15,7 +15,11 @@ Modes (DESIGN §3)::
 - SLIDE balances with :class:`~whleaper.core.BalanceCore` (estimate → pendulum → scheduled LQR →
   leg IK → gravity feed-forward) and drives with the teleop speeds.
 - JUMP (from SLIDE only, :mod:`whleaper.jump`): crouch, push at full torque, tuck and reach down in
-  flight, land, back to SLIDE. WALK is refused with a reason until the walking policy lands.
+  flight, land, back to SLIDE.
+- WALK (from SLIDE only, :mod:`whleaper.walker`): to the walking stance at standstill under the LQR,
+  wheels braked, then the trained policy at 50 Hz on the teleop's forward and lateral speed and yaw
+  rate; a SLIDE request walks back (the policy stands, the stance, the LQR). Refused with a reason
+  when the controller has no policy for the robot's joint locks.
 - In SLIDE a manoeuvre (:mod:`whleaper.manoeuvres`) may run: its offsets are added to the teleop
   command, clamped to the teleop ranges; leaving SLIDE drops it. :meth:`Controller.lock` plans the
   legs without locked joint kinds (a 6- or 8-DOF robot), and manoeuvres that need them are refused.
@@ -42,6 +46,8 @@ from .manoeuvres import Manoeuvre, ManoeuvreRunner
 from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
                        Mode, State, Teleop)
 from .model import RobotModel
+from .walker import Walker, WalkPhase
+from .walking import MlpPolicy, robot_config
 from .teleop import TeleopFilter, TeleopLimits
 
 
@@ -79,8 +85,12 @@ class MotorCommand:
 
 class Controller:
     def __init__(self, robot: RobotModel, settings: ControllerSettings | None = None,
-                 schedule: GainSchedule | None = None):
+                 schedule: GainSchedule | None = None, walk_policies: dict[str, MlpPolicy] | None = None):
+        """``walk_policies``: the walking policies by robot configuration (``10dof``, ``8dof``:
+        hip yaw locked, ``6dof``: hip roll and yaw locked)."""
         self.robot, self.settings = robot, settings or ControllerSettings()
+        self.walk_policies = dict(walk_policies or {})
+        self.walker: Walker | None = None
         s = self.settings
         self.core = BalanceCore(robot, schedule=schedule, dt=s.dt)
         self.teleop = TeleopFilter(s.limits)
@@ -196,7 +206,18 @@ class Controller:
         if self.estop:
             return False, "emergency stop latched: clear it first (the controller stays in DAMP)"
         if mode == Mode.WALK:
-            return False, "WALK needs the walking policy, which this controller does not have yet"
+            if self.mode != Mode.SLIDE:
+                return False, f"WALK starts from SLIDE, not from {self.mode.name}"
+            config = robot_config(self.locked)
+            policy = self.walk_policies.get(config)
+            if policy is None:
+                return False, (f"WALK needs a walking policy for the {config} robot (loaded: "
+                               f"{', '.join(sorted(self.walk_policies)) or 'none'}); "
+                               "train one with 'python -m training.train_walk' and give it with --walk-policy")
+            self.walker = Walker(self.robot, policy)
+            self.walker.begin(self.t_s, self._pose, self._command["speed_m_s"], self._command["yaw_rate_rad_s"])
+            self._enter(Mode.WALK, f"requested by {source}: to the stance, then the {config} policy")
+            return True, "WALK"
         if mode == Mode.JUMP:
             if self.mode != Mode.SLIDE:
                 return False, f"JUMP starts from SLIDE, not from {self.mode.name}"
@@ -211,6 +232,12 @@ class Controller:
             self._enter(Mode.STAND, f"requested by {source}")
             return True, "STAND (Whleaper cannot stand still on its wheels: keep it on its support or go on to SLIDE)"
         if mode == Mode.SLIDE:
+            if self.mode == Mode.WALK and self.walker is not None:
+                if self.walker.phase == WalkPhase.SETTLE:
+                    self._enter(Mode.SLIDE, f"requested by {source} before the policy started", keep_core=True)
+                    return True, "SLIDE"
+                self.walker.stop(self.t_s)
+                return True, "SLIDE after the walk ends (the policy stands, then the LQR takes over)"
             if self.mode != Mode.STAND:
                 return False, f"SLIDE is entered from STAND, not from {self.mode.name}"
             self._enter(Mode.SLIDE, f"requested by {source}")
@@ -272,6 +299,8 @@ class Controller:
                 return self._slide(state)
             if self.mode == Mode.JUMP:
                 return self._jump(state)
+            if self.mode == Mode.WALK:
+                return self._walk(state)
             if self.mode == Mode.STAND:
                 return self._stand(state)
         except Exception as exc:  # noqa: BLE001 - any failure in a tick is answered by damping
@@ -302,9 +331,11 @@ class Controller:
         self._last_tau = tau
         return MotorCommand(True, q_des, self._zeros, self._kp, self._kd_stand, tau)
 
-    def _slide(self, state: State) -> MotorCommand:
+    def _slide(self, state: State, values: dict | None = None, pose: PoseCommand | None = None) -> MotorCommand:
+        """The LQR tick; ``values`` and ``pose`` replace the teleop's (WALK's stance)."""
         core, s = self.core, self.settings
-        values, pose = self._command_now()
+        if values is None:
+            values, pose = self._command_now()
         self._command, self._pose = values, pose
         # A twist's reaction on the legs turns the wheels the other way: the wheels' torque
         # difference cancels it, (M_r − M_l) d / (2R) = I_twist ψ̈_twist.
@@ -324,6 +355,36 @@ class Controller:
             return self._damp(state)
         self._last_tau = out.tau_ff
         return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
+
+    def _walk(self, state: State) -> MotorCommand:
+        walker, s = self.walker, self.settings
+        if walker.phase == WalkPhase.SETTLE:
+            pose, speed, yaw_rate = walker.settle_command(state.t_s)
+            values = dict(self.teleop.values, speed_m_s=speed, yaw_rate_rad_s=yaw_rate)
+            cmd = self._slide(state, values, pose)
+            if self.mode != Mode.WALK:  # fell while settling
+                return cmd
+            est = self.last.state
+            ready = walker.settled(state.t_s, est.theta_dot_rad_s, est.x_dot_m_s)
+            if ready is None:
+                return cmd
+            if not ready:
+                self._enter(Mode.SLIDE, "WALK given up: the robot did not come to rest in the stance", keep_core=True)
+                return cmd
+            walker.start_policy(state.t_s, state.q_rad)
+            self._event("walk", "walking policy started", phase="WALK")
+        roll, pitch = _roll_pitch(state.imu_quat_wxyz)
+        if max(abs(roll), abs(pitch)) > walker.settings.fall_tilt_rad:
+            self.fallen = True
+            self._enter(Mode.DAMP, f"fall in WALK: roll {math.degrees(roll):.0f}°, pitch {math.degrees(pitch):.0f}°")
+            return self._damp(state)
+        v = self.teleop.values
+        q_des, kp, kd = walker.tick(state.t_s, state.imu_quat_wxyz, state.gyro_rad_s, state.q_rad, state.dq_rad_s,
+                                    (v["speed_m_s"], v.get("lateral_speed_m_s", 0.0), v["yaw_rate_rad_s"]))
+        if walker.handed_back(state.t_s):
+            self._enter(Mode.SLIDE, "walk ended: the LQR takes over")
+        self._last_tau = self._zeros
+        return MotorCommand(True, q_des, self._zeros, kp, kd, self._zeros)
 
     def _jump(self, state: State) -> MotorCommand:
         jump, s = self.jump, self.settings
@@ -394,13 +455,16 @@ class Controller:
 
     # --- mode changes, events, telemetry ------------------------------------------------------
 
-    def _enter(self, mode: Mode, reason: str) -> None:
+    def _enter(self, mode: Mode, reason: str, keep_core: bool = False) -> None:
+        """``keep_core``: SLIDE goes on with the LQR's state (from WALK's settling, still sliding)."""
         previous = self.mode
         if mode == Mode.STAND and previous != Mode.STAND:
             self._stand_q = None  # start from the measured pose
-        if mode == Mode.SLIDE:
+        if mode == Mode.SLIDE and not keep_core:
             self.core.reset(0.0, None)  # position and heading references from the first estimate
             self.fallen = False
+        if mode != Mode.WALK:
+            self.walker = None
         if mode != Mode.JUMP:
             self.jump = None
         if mode == Mode.DAMP:

@@ -1,0 +1,220 @@
+"""The walking policy's interface (observation, joint targets, the numpy MLP and its file), the
+training environment, the training command with its export, and WALK mode in the controller: the
+switch through the stance, the refusals, and joint targets within the ranges whatever the policy
+outputs."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from whleaper.controller import Controller
+from whleaper.messages import Mode, decode_state, encode_state
+from whleaper.model import load_whleaper
+from whleaper.motors import clamp_command
+from whleaper.walker import WalkPhase
+from whleaper.walking import (ACTION_SIZE, OBS_SIZE, WHEEL_ACTION_SCALE_RAD, LegJoints, MlpPolicy, PolicyFileError,
+                              gravity_in_base, joint_targets, observation, robot_config, stand_pose)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_whleaper()
+
+
+def random_policy(seed: int = 0, scale: float = 0.3, hidden: int = 16) -> MlpPolicy:
+    rng = np.random.default_rng(seed)
+    weights = [(scale * rng.standard_normal((hidden, OBS_SIZE)), np.zeros(hidden)),
+               (scale * rng.standard_normal((ACTION_SIZE, hidden)), np.zeros(ACTION_SIZE))]
+    return MlpPolicy(weights, np.zeros(OBS_SIZE), np.ones(OBS_SIZE), meta={"config": "10dof"})
+
+
+def test_gravity_in_base_points_down_and_follows_a_pitch():
+    assert gravity_in_base((1, 0, 0, 0)) == pytest.approx([0, 0, -1])
+    a = math.radians(20)  # nose down by 20° about y: gravity leans toward +x in the body frame
+    g = gravity_in_base((math.cos(a / 2), 0, math.sin(a / 2), 0))
+    assert g == pytest.approx([math.sin(a), 0, -math.cos(a)], abs=1e-12)
+
+
+def test_observation_layout_holds_each_measurement_where_the_table_says(robot):
+    joints = LegJoints.for_robot(robot)
+    q_stand = stand_pose(robot)
+    q = q_stand + 0.01 * np.arange(10)
+    dq = np.arange(10, dtype=float)
+    brake = np.array([q[joints.wheels[0]] - 0.2, q[joints.wheels[1]] + 0.1])
+    obs = observation(joints, q_stand, brake, (1, 0, 0, 0), (4, 0, 0), q, dq, np.full(10, 0.5), (0.25, -0.1, 1.0), 0.15)
+    assert obs.shape == (OBS_SIZE,)
+    assert obs[3] == pytest.approx(1.0)  # 0.25 × 4 rad/s
+    assert obs[6:14] == pytest.approx(0.01 * joints.legs)
+    assert obs[14:22] == pytest.approx(0.05 * joints.legs)
+    assert obs[22:24] == pytest.approx(0.05 * joints.wheels)
+    assert obs[24:26] == pytest.approx([0.2, -0.1])
+    assert obs[36:39] == pytest.approx([0.5, -0.5, 1.0])
+    assert obs[39:41] == pytest.approx([1.0, 0.0], abs=1e-12)  # a quarter of the 0.6 s gait period
+
+
+def test_joint_targets_stay_in_the_joint_ranges_and_the_wheels_near_their_brake(robot):
+    joints = LegJoints.for_robot(robot)
+    q_stand, brake = stand_pose(robot), np.array([3.0, -7.0])
+    for action in (np.full(10, 50.0), np.full(10, -50.0), np.random.default_rng(1).uniform(-3, 3, 10)):
+        q = joint_targets(joints, q_stand, brake, robot.lower_rad, robot.upper_rad, action)
+        legs = joints.legs
+        assert np.all(q[legs] >= robot.lower_rad[legs]) and np.all(q[legs] <= robot.upper_rad[legs])
+        assert np.all(np.abs(q[joints.wheels] - brake) <= WHEEL_ACTION_SCALE_RAD + 1e-12)
+
+
+def test_policy_file_round_trips_and_bad_files_are_refused(tmp_path):
+    policy = random_policy()
+    path = tmp_path / "p.npz"
+    policy.save(path)
+    again = MlpPolicy.load(path)
+    obs = np.random.default_rng(2).standard_normal(OBS_SIZE)
+    assert again(obs) == pytest.approx(policy(obs), abs=1e-12) and again.meta == {"config": "10dof"}
+    with pytest.raises(PolicyFileError, match="not found"):
+        MlpPolicy.load(tmp_path / "missing.npz")
+    np.savez(tmp_path / "bad.npz", W0=np.zeros((3, 3)))
+    with pytest.raises(PolicyFileError):
+        MlpPolicy.load(tmp_path / "bad.npz")
+    with pytest.raises(PolicyFileError, match="inputs"):
+        MlpPolicy([(np.zeros((4, 5)), np.zeros(4))], np.zeros(5), np.ones(5))
+
+
+def test_configurations_are_named_by_their_locks():
+    assert robot_config([]) == "10dof" and robot_config(["hip_yaw"]) == "8dof"
+    assert robot_config(["hip_yaw", "hip_roll"]) == "6dof"
+
+
+# --- WALK in the controller (in-process, over the simulator's world) ------------------------------
+
+
+class Loop:
+    """The simulator's world and the controller in one process, the state through its codec."""
+
+    def __init__(self, robot, policies):
+        from services.sim_world import SimWorld
+        self.world, self.ctl, self.seq = SimWorld(robot), Controller(robot, walk_policies=policies), 0
+        self.world.reset(hold=True)
+        self.max_excess = 0.0
+        self.events, self.event_times = [], []
+
+    def run(self, seconds: float):
+        w, ctl = self.world, self.ctl
+        for _ in range(int(round(seconds * 1000))):
+            s = w.read()
+            self.seq += 1
+            state = decode_state(encode_state(self.seq, w.t, s.quat_wxyz, s.gyro, s.accel, s.q, s.dq, w.applied_tau,
+                                              None, w.faults()))
+            ctl.accept(state)
+            cmd = ctl.step(state)
+            if cmd.enable:
+                excess = np.maximum(cmd.q_des - w.limits.upper_rad, 0) + np.maximum(w.limits.lower_rad - cmd.q_des, 0)
+                self.max_excess = max(self.max_excess, float(excess.max()))
+            self.events += [e["message"] for e in ctl.events]
+            self.event_times += [(e["t_s"], e["message"]) for e in ctl.events]
+            ctl.events.clear()
+            w.step(s, clamp_command(w.limits, cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff) if cmd.enable else None)
+
+    def balance(self):
+        self.run(0.01)  # a state first: STAND needs one
+        assert self.ctl.request_mode(Mode.STAND)[0]
+        self.run(0.5)
+        assert self.ctl.request_mode(Mode.SLIDE)[0]
+        self.world.release()
+        self.run(1.0)
+
+
+def test_walk_is_refused_without_a_policy_for_the_configuration_and_outside_slide(robot):
+    ctl = Controller(robot, walk_policies={"8dof": random_policy()})
+    ok, reason = ctl.request_mode(Mode.WALK)
+    assert not ok and "from SLIDE" in reason
+    loop = Loop(robot, {"8dof": random_policy()})
+    loop.balance()
+    ok, reason = loop.ctl.request_mode(Mode.WALK)
+    assert not ok and "walking policy for the 10dof robot" in reason and "8dof" in reason
+    assert loop.ctl.mode == Mode.SLIDE
+    loop.world.close()
+
+
+def test_slide_to_walk_settles_in_the_stance_then_runs_the_policy_at_50_hz_within_the_joint_ranges(robot):
+    # A wild untrained policy: WALK starts it only after settling, and its targets stay in range.
+    loop = Loop(robot, {"10dof": random_policy(scale=3.0)})
+    loop.balance()
+    ok, _ = loop.ctl.request_mode(Mode.WALK)
+    walker = loop.ctl.walker
+    assert ok and loop.ctl.mode == Mode.WALK and walker.phase == WalkPhase.SETTLE
+    loop.run(0.9)
+    assert walker.phase == WalkPhase.SETTLE and walker.evaluations == 0  # settle_min_s (1 s) in the stance first
+    loop.run(4.0)  # the wild policy falls: WALK goes to DAMP, never past the joint ranges
+    times = {m.split(":")[0]: t for t, m in loop.event_times}
+    started, fell = times["walking policy started"], times["WALK → DAMP"]
+    assert loop.ctl.mode == Mode.DAMP and loop.ctl.fallen and fell > started
+    assert walker.evaluations / (fell - started) == pytest.approx(50.0, rel=0.1)  # 50 Hz inside the 1 kHz loop
+    assert loop.max_excess <= 1e-9
+    loop.world.close()
+
+
+def test_a_slide_request_while_settling_returns_to_slide_without_a_fall(robot):
+    loop = Loop(robot, {"10dof": random_policy()})
+    loop.balance()
+    loop.ctl.request_mode(Mode.WALK)
+    loop.run(0.3)
+    ok, reason = loop.ctl.request_mode(Mode.SLIDE)
+    assert ok and loop.ctl.mode == Mode.SLIDE, reason
+    loop.run(2.0)
+    assert loop.ctl.mode == Mode.SLIDE and not loop.ctl.fallen
+    loop.world.close()
+
+
+# --- the training environment and command (PyTorch and stable-baselines3: the 'train' extra) ----
+
+
+def test_training_environment_steps_observes_and_ends_on_a_fall():
+    from training.walk_env import WalkEnv
+    env = WalkEnv(seed=3)
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (OBS_SIZE,) and np.all(np.isfinite(obs))
+    assert obs[0:3] == pytest.approx(gravity_in_base(env.sensors.quat_wxyz), abs=1e-6)
+    total, fell_at = 0.0, None
+    for k in range(250):  # 5 s: braked on round wheels without a policy, it falls
+        obs, reward, terminated, truncated, info = env.step(np.zeros(ACTION_SIZE))
+        assert np.isfinite(reward) and not truncated
+        total += reward
+        if terminated:
+            fell_at = k
+            break
+    assert fell_at is not None and info["fallen"] and env.reward_terms["termination"] == 1.0
+    env.close()
+
+
+def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_resumes(tmp_path):
+    run, out = tmp_path / "run", tmp_path / "walk.npz"
+    cmd = [sys.executable, "-m", "training.train_walk", "--steps", "1024", "--envs", "1", "--run-dir", str(run),
+           "--policy-out", str(out), "--no-progress-bar"]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert (run / "model.zip").is_file() and (run / "vecnormalize.pkl").is_file() and (run / "reward_curve.png").is_file()
+    assert json.loads(first.stdout.strip().splitlines()[-1])["steps"] == 1024
+    # The exported numpy actor is the trained network: equal to stable-baselines3's deterministic action.
+    import pickle
+
+    from stable_baselines3 import PPO
+    model = PPO.load(str(run / "model.zip"), device="cpu")
+    norm = pickle.loads((run / "vecnormalize.pkl").read_bytes())
+    policy = MlpPolicy.load(out)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        obs = rng.standard_normal(OBS_SIZE)
+        normalized = np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + norm.epsilon), -10, 10)
+        action, _ = model.predict(normalized.astype(np.float32), deterministic=True)
+        assert np.clip(policy(obs), -1, 1) == pytest.approx(action, abs=1e-5)
+    again = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
+    rows = (run / "progress.csv").read_text().splitlines()
+    assert rows[0] == "steps,ep_reward,ep_len_s,wall_s" and int(rows[-1].split(",")[0]) == 2048

@@ -1,0 +1,165 @@
+"""Trains the walking policy with PPO (stable-baselines3, PyTorch on the CPU), resumable, and
+exports it for the controller.
+
+    python -m training.train_walk --steps 3e6 --envs 2            # from scratch
+    python -m training.train_walk --steps 2e6 --resume            # on from the last checkpoint
+    python -m training.train_walk --export-only                   # checkpoint → policy .npz
+
+A run lives in ``--run-dir`` (default ``training/runs/walk_<config>``): ``model.zip`` and
+``vecnormalize.pkl`` (the checkpoint, saved every ``--save-every`` steps and at the end),
+``progress.csv`` (per update: steps, mean episode reward and length, wall time) and
+``reward_curve.png``. The policy goes to ``policies/walk_<config>.npz`` (numpy only, see
+:class:`whleaper.walking.MlpPolicy`). ``--lock hip_roll --lock hip_yaw`` trains the 6-DOF robot,
+``--lock hip_yaw`` the 8-DOF one: one policy per configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICIES = ROOT / "policies"
+
+
+def make_env(rank: int, seed: int, locked, physics_dt: float):
+    def thunk():
+        from stable_baselines3.common.monitor import Monitor
+        from training.walk_env import WalkEnv
+        return Monitor(WalkEnv(seed=seed + 1000 * rank, locked=locked, physics_dt=physics_dt))
+    return thunk
+
+
+def export(model, vecnorm, path: Path, meta: dict) -> Path:
+    """The deterministic actor (mlp_extractor.policy_net + action_net) and the observation
+    normalisation, as a numpy archive."""
+    import torch.nn as nn
+    from whleaper.walking import MlpPolicy
+    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)] + [model.policy.action_net]
+    weights = [(m.weight.detach().cpu().numpy().astype(float), m.bias.detach().cpu().numpy().astype(float)) for m in layers]
+    rms = vecnorm.obs_rms
+    policy = MlpPolicy(weights, rms.mean, rms.var, vecnorm.clip_obs, meta)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    policy.save(path)
+    return path
+
+
+def plot_curve(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    if not rows:
+        return
+    steps = [float(r["steps"]) / 1e6 for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(steps, [float(r["ep_reward"]) for r in rows])
+    ax[0].set_xlabel("environment steps [M]"), ax[0].set_ylabel("mean episode reward"), ax[0].grid(alpha=0.3)
+    ax[1].plot(steps, [float(r["ep_len_s"]) for r in rows])
+    ax[1].set_xlabel("environment steps [M]"), ax[1].set_ylabel("mean episode length [s] (limit 20)"), ax[1].grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=float, default=3e6, help="environment steps to train (this call)")
+    p.add_argument("--envs", type=int, default=max(1, min(4, os.cpu_count() or 1)), help="parallel environments")
+    p.add_argument("--subproc", action=argparse.BooleanOptionalAction, default=None,
+                   help="environments in worker processes (default: when --envs > 1)")
+    p.add_argument("--lock", action="append", default=[], choices=["hip_roll", "hip_yaw"])
+    p.add_argument("--physics-dt", type=float, default=0.005)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--run-dir", type=Path)
+    p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    p.add_argument("--save-every", type=float, default=2e5)
+    p.add_argument("--export-only", action="store_true")
+    p.add_argument("--policy-out", type=Path)
+    p.add_argument("--no-progress-bar", action="store_true")
+    args = p.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import numpy as np
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+    torch.set_num_threads(1)
+
+    from whleaper.walking import robot_config
+    name = robot_config(args.lock)
+    run = args.run_dir or ROOT / "training" / "runs" / f"walk_{name}"
+    run.mkdir(parents=True, exist_ok=True)
+    policy_out = args.policy_out or POLICIES / f"walk_{name}.npz"
+    ckpt, norm_file, progress = run / "model.zip", run / "vecnormalize.pkl", run / "progress.csv"
+    subproc = args.subproc if args.subproc is not None else args.envs > 1
+    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt) for i in range(args.envs)]
+    venv = (SubprocVecEnv(fns) if subproc else DummyVecEnv(fns))
+    if args.resume or args.export_only:
+        if not ckpt.is_file():
+            print(f"no checkpoint in {run} to resume from", file=sys.stderr)
+            return 2
+        venv = VecNormalize.load(str(norm_file), venv)
+        model = PPO.load(str(ckpt), env=venv, device="cpu")
+    else:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=0.99)
+        model = PPO("MlpPolicy", venv, learning_rate=3e-4, n_steps=1024, batch_size=512, n_epochs=5, gamma=0.99,
+                    gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
+                    policy_kwargs=dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-1.0), verbose=0)
+        progress.unlink(missing_ok=True)
+    meta = {"config": name, "locked": sorted(args.lock), "physics_dt": args.physics_dt, "algorithm": "PPO (stable-baselines3)"}
+
+    def save() -> None:
+        model.save(str(ckpt))
+        venv.save(str(norm_file))
+        rows = list(csv.DictReader(progress.open())) if progress.is_file() else []
+        meta.update(steps=int(model.num_timesteps), ep_reward=float(rows[-1]["ep_reward"]) if rows else None)
+        export(model, venv, policy_out, meta)
+        plot_curve(rows, run / "reward_curve.png", f"PPO walking, {name}")
+
+    class Progress(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.t0, self.last_save = time.time(), model.num_timesteps
+            self.new_file = not progress.is_file()
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            buf = self.model.ep_info_buffer
+            if not buf:
+                return
+            rew = float(np.mean([e["r"] for e in buf]))
+            length = float(np.mean([e["l"] for e in buf])) * 0.02
+            with progress.open("a", newline="") as f:
+                w = csv.writer(f)
+                if self.new_file:
+                    w.writerow(["steps", "ep_reward", "ep_len_s", "wall_s"])
+                    self.new_file = False
+                w.writerow([self.model.num_timesteps, round(rew, 3), round(length, 3), round(time.time() - self.t0, 1)])
+            if args.no_progress_bar:
+                print(f"steps {self.model.num_timesteps:>9d}  reward {rew:8.2f}  episode {length:5.1f} s  "
+                      f"{self.model.num_timesteps / max(1e-9, time.time() - self.t0):.0f} steps/s (this call)", flush=True)
+            if self.model.num_timesteps - self.last_save >= args.save_every:
+                self.last_save = self.model.num_timesteps
+                save()
+
+    if not args.export_only:
+        print(f"training {name}: {args.steps:.3g} steps, {args.envs} environments "
+              f"({'processes' if subproc else 'in-process'}), run {run}", flush=True)
+        model.learn(total_timesteps=int(args.steps), callback=Progress(), reset_num_timesteps=not args.resume,
+                    progress_bar=not args.no_progress_bar)
+    save()
+    print(json.dumps({"run": str(run), "policy": str(policy_out), **meta}))
+    venv.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,198 @@
+"""A gymnasium environment for learning to walk, over the same simulated robot as the simulator
+process (:class:`services.sim_world.SimWorld`: the URDF, the emulated motors' impedance law, torque
+and velocity limits, the IMU and the joint locks), stepped in-process for speed.
+
+The policy acts at 50 Hz (:data:`whleaper.walking.POLICY_DT_S`) on joint-position targets about
+the standing pose, the wheels' about the angle they were braked at (ankles, not drive); the physics runs at ``physics_dt`` (5 ms by default:
+``bench/walk_env.py`` measured 1 ms physics four times slower, and the legs' PD is stable at 5 ms).
+It sees what the controller can build on the real robot (:func:`whleaper.walking.observation`).
+
+Rewards (per policy step), after the robot's paper (§III-B) and legged_gym:
+large negative terms for termination (a fall: tilt beyond 50°, base low, or a link other than a
+wheel on the ground) and for joint-limit violation; command tracking (forward and lateral speed,
+yaw rate); feet air time; base height; gait phase (the stance foot on the ground, the swing foot
+off it); penalties on vertical speed, base rotation, roll/pitch rate, torque and action rate.
+Domain randomisation: ground and wheel friction, base mass, pushes (sudden changes of base velocity).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pybullet
+
+from services.sim_world import Sensors, SimWorld
+from whleaper.model import load_whleaper
+from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, LegJoints,
+                              gravity_in_base, joint_targets, observation, stand_pose, walk_gains)
+
+#: Reward weights (per policy step).
+WEIGHTS = {
+    "track_lin": 1.5, "track_yaw": 0.5, "air_time": 1.0, "gait": 0.5, "alive": 0.5,
+    "lin_vel_z": -1.0, "ang_vel_xy": -0.05, "orientation": -5.0, "base_height": -20.0,
+    "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
+}
+
+
+class WalkEnv(gym.Env):
+    """Walking on flat ground at commanded (forward, lateral, yaw rate) velocities.
+
+    ``locked``: joint kinds held fixed (``hip_roll``, ``hip_yaw``: the 8- and 6-DOF robots);
+    ``command``: a fixed command, else one drawn every ``command_every_s`` from
+    :data:`whleaper.walking.COMMAND_RANGE` (a fifth of them zero: standing still, stepping);
+    ``randomize``: friction, mass and pushes; ``episode_s``: the time limit."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
+                 command=None, command_every_s: float = 5.0, episode_s: float = 20.0):
+        self.robot = load_whleaper()
+        self.world = SimWorld(self.robot, dt=physics_dt, seed=seed)
+        self.substeps = max(1, round(POLICY_DT_S / physics_dt))
+        self.joints = LegJoints.for_robot(self.robot)
+        self.q_stand = stand_pose(self.robot)
+        self.kp, self.kd = walk_gains(self.robot, self.joints)
+        self.lower, self.upper = self.world.limits.lower_rad, self.world.limits.upper_rad
+        span = self.upper - self.lower
+        finite = np.isfinite(span)
+        self.soft_lower = np.where(finite, self.lower + 0.05 * np.where(finite, span, 0), -np.inf)
+        self.soft_upper = np.where(finite, self.upper - 0.05 * np.where(finite, span, 0), np.inf)
+        self.locked = tuple(locked)
+        self.fixed_command = None if command is None else np.asarray(command, float)
+        self.command_every = int(round(command_every_s / POLICY_DT_S))
+        self.max_steps = int(round(episode_s / POLICY_DT_S))
+        self.randomize = randomize
+        self.rng = np.random.default_rng(seed)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_SIZE,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_SIZE,), np.float32)
+        c, body = self.world.client, self.world.body
+        self._base_mass = pybullet.getDynamicsInfo(body, -1, physicsClientId=c)[0]
+        self._wheel_links = set(self.world.wheel_links)
+        self._zero = np.zeros(self.robot.num_joints)
+        self.reward_terms: dict[str, float] = {}
+
+    # --- gymnasium ----------------------------------------------------------------------------
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        w, c, rng = self.world, self.world.client, self.rng
+        if self.randomize:
+            friction = float(rng.uniform(0.6, 1.2))
+            for link in w.wheel_links:
+                pybullet.changeDynamics(w.body, link, lateralFriction=friction, physicsClientId=c)
+            pybullet.changeDynamics(w.ground, -1, lateralFriction=float(rng.uniform(0.6, 1.2)), physicsClientId=c)
+            pybullet.changeDynamics(w.body, -1, mass=self._base_mass + float(rng.uniform(-1.0, 1.0)), physicsClientId=c)
+        q0 = self.q_stand.copy()
+        if self.randomize:
+            q0[self.joints.legs] += rng.uniform(-0.05, 0.05, len(self.joints.legs))
+        w.reset(q=q0, hold=False)
+        w.lock(list(self.locked))
+        self.wheel_hold = np.array([s[0] for s in pybullet.getJointStates(w.body, [w.idx[i] for i in self.joints.wheels],
+                                                                          physicsClientId=c)])
+        self.t_steps = 0
+        self.phase_t = float(rng.uniform(0, GAIT_PERIOD_S)) if self.randomize else 0.0
+        self.last_action = np.zeros(ACTION_SIZE)
+        self.air_time = np.zeros(2)
+        self.in_contact = np.ones(2, bool)
+        self.command = self._draw_command()
+        self.next_push = self._draw_push_step()
+        self.h0 = self._base_height()
+        self.sensors = w.read()
+        return self._obs().astype(np.float32), {}
+
+    def step(self, action):
+        w, c = self.world, self.world.client
+        action = np.clip(np.asarray(action, float), -1.0, 1.0)
+        q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action)
+        command = (q_des, self._zero, self.kp, self.kd, self._zero)
+        tau_sq = 0.0
+        for _ in range(self.substeps):
+            states = pybullet.getJointStates(w.body, w.idx, physicsClientId=c)
+            q = np.array([s[0] for s in states])
+            dq = np.array([s[1] for s in states])
+            w.step(Sensors(None, None, None, q, dq), command)
+            tau_sq += float(w.applied_tau @ w.applied_tau)
+        self.t_steps += 1
+        self.phase_t += POLICY_DT_S
+        if self.randomize and self.t_steps == self.next_push:
+            lin, ang = pybullet.getBaseVelocity(w.body, physicsClientId=c)
+            kick = self.rng.uniform(-0.3, 0.3, 2)
+            pybullet.resetBaseVelocity(w.body, [lin[0] + kick[0], lin[1] + kick[1], lin[2]], ang, physicsClientId=c)
+            self.next_push = self.t_steps + self._draw_push_step()
+        if self.fixed_command is None and self.t_steps % self.command_every == 0:
+            self.command = self._draw_command()
+        self.sensors = w.read()
+        reward, fallen = self._reward(action, tau_sq / self.substeps)
+        self.last_action = action
+        truncated = self.t_steps >= self.max_steps
+        return self._obs().astype(np.float32), reward, fallen, truncated and not fallen, {"fallen": fallen}
+
+    def close(self):
+        self.world.close()
+
+    # --- pieces -------------------------------------------------------------------------------
+
+    def _draw_command(self) -> np.ndarray:
+        if self.fixed_command is not None:
+            return self.fixed_command.copy()
+        if self.rng.random() < 0.2:
+            return np.zeros(3)
+        cmd = self.rng.uniform(COMMAND_RANGE[:, 0], COMMAND_RANGE[:, 1])
+        if "hip_roll" in self.locked:
+            cmd[1] = 0.0  # lateral walking needs hip roll
+        return cmd
+
+    def _draw_push_step(self) -> int:
+        return int(self.rng.integers(150, 300))  # every 3-6 s
+
+    def _base_height(self) -> float:
+        pos, _ = pybullet.getBasePositionAndOrientation(self.world.body, physicsClientId=self.world.client)
+        return float(pos[2])
+
+    def _obs(self) -> np.ndarray:
+        s = self.sensors
+        return observation(self.joints, self.q_stand, self.wheel_hold, s.quat_wxyz, s.gyro, s.q, s.dq, self.last_action,
+                           self.command, self.phase_t)
+
+    def _reward(self, action: np.ndarray, tau_sq: float) -> tuple[float, bool]:
+        w, c, s = self.world, self.world.client, self.sensors
+        pos, orn = pybullet.getBasePositionAndOrientation(w.body, physicsClientId=c)
+        lin, ang = pybullet.getBaseVelocity(w.body, physicsClientId=c)
+        yaw = pybullet.getEulerFromQuaternion(orn)[2]
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        v_fwd, v_lat = cy * lin[0] + sy * lin[1], -sy * lin[0] + cy * lin[1]
+        g = gravity_in_base(s.quat_wxyz)
+        contacts = pybullet.getContactPoints(w.body, w.ground, physicsClientId=c)
+        links = {p[3] for p in contacts}
+        foot = np.array([w.wheel_links[0] in links, w.wheel_links[1] in links])
+        other = bool(links - self._wheel_links)
+        fallen = other or g[2] > -math.cos(math.radians(50)) or pos[2] < 0.6 * self.h0
+        cmd = self.command
+        moving = float(np.linalg.norm(cmd) > 0.05)
+        # Feet air time: on touch-down, the time in the air less 0.25 s (short shuffles cost).
+        first = foot & ~self.in_contact
+        self.air_time += POLICY_DT_S
+        air = float(np.sum((self.air_time - 0.25) * first)) * moving
+        self.air_time[foot] = 0.0
+        self.in_contact = foot
+        # Gait: the left foot stands in the first half period, the right in the second.
+        left_stance = math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S) >= 0.0
+        expected = np.array([left_stance, not left_stance])
+        gait = float(np.mean(foot == expected))
+        q = s.q
+        excess = float(np.sum(np.maximum(self.soft_lower - q, 0) + np.maximum(q - self.soft_upper, 0)))
+        terms = {
+            "track_lin": math.exp(-((cmd[0] - v_fwd) ** 2 + (cmd[1] - v_lat) ** 2) / 0.05),
+            "track_yaw": math.exp(-(cmd[2] - ang[2]) ** 2 / 0.25),
+            "air_time": air, "gait": gait, "alive": 1.0,
+            "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
+            "orientation": g[0] ** 2 + g[1] ** 2, "base_height": (pos[2] - self.h0) ** 2,
+            "torque": tau_sq, "action_rate": float(np.sum((action - self.last_action) ** 2)),
+            "joint_limit": excess, "termination": float(fallen),
+        }
+        self.reward_terms = terms
+        return float(sum(WEIGHTS[k] * v for k, v in terms.items())), fallen

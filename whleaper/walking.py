@@ -1,0 +1,186 @@
+"""The walking policy's interface, shared by the training environment and the controller: what
+the policy sees (the observation, built from what the real robot measures), what it outputs (joint-
+position targets about the standing pose; the wheels' about the angle they were braked at, so a
+wheel can act as an ankle and roll the robot a few centimetres, not drive it), and the policy itself, a small
+MLP evaluated with numpy alone (the weights exported from training to a ``.npz``).
+
+One definition of each, so the policy the controller runs sees exactly what it was trained on.
+
+Observation (``OBS_SIZE`` = 41 floats), in this order:
+
+====================  ====  ===================================================================
+gravity in base       3     unit vector of gravity in the IMU frame (from the attitude quaternion)
+gyro × 0.25           3     [rad/s] body rates
+leg q − q_stand       8     [rad] hip roll, yaw, pitch, knee, left then right (wire order less wheels)
+leg dq × 0.05         8     [rad/s]
+wheel dq × 0.05       2     [rad/s]
+wheel q − q_brake     2     [rad] each wheel's angle from where it was braked (WALK's start)
+last action           10    the previous output (unitless, in [-1, 1])
+command               3     forward speed / 0.5, lateral speed / 0.2, yaw rate / 1.0
+gait phase            2     sin, cos of 2π t / GAIT_PERIOD_S
+====================  ====  ===================================================================
+
+Action: 10 values in [-1, 1], the legs' 8 (wire order, wheels left out) then the wheels' 2: leg
+target = q_stand + ``ACTION_SCALE_RAD`` × action, clamped to the joint ranges (and, in the
+controller, by every limit the command path applies); wheel target = q_brake +
+``WHEEL_ACTION_SCALE_RAD`` × action."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InvalidInputError
+from .model import RobotModel, nominal_joint_positions
+
+#: The policy runs once every this many 1 kHz ticks (50 Hz).
+POLICY_DECIMATION = 20
+POLICY_DT_S = 0.02
+GAIT_PERIOD_S = 0.6
+ACTION_SCALE_RAD = 0.25
+WHEEL_ACTION_SCALE_RAD = 0.5
+OBS_SIZE = 41
+ACTION_SIZE = 10
+#: The stance the policy acts around: hip pitch −30°, knee 60° (the standing pose), hips neutral.
+STAND_HIP_PITCH_RAD = -math.pi / 6
+STAND_KNEE_RAD = math.pi / 3
+#: Command scales (the observation divides by them) and the ranges trained on.
+COMMAND_SCALE = np.array([0.5, 0.2, 1.0])
+COMMAND_RANGE = np.array([[-0.2, 0.4], [-0.15, 0.15], [-0.5, 0.5]])
+#: The PD gains of the walking legs [N m/rad], [N m s/rad] (hip roll, yaw, pitch, knee) and of the
+#: braked wheels.
+WALK_KP = np.array([40.0, 30.0, 40.0, 60.0])
+WALK_KD = np.array([1.0, 0.8, 1.0, 1.5])
+WHEEL_BRAKE_KP, WHEEL_BRAKE_KD = 20.0, 0.5
+
+
+@dataclass(frozen=True)
+class LegJoints:
+    """Indices (wire order) of the legs' eight joints and the two wheels."""
+
+    legs: np.ndarray
+    wheels: np.ndarray
+
+    @classmethod
+    def for_robot(cls, robot: RobotModel) -> "LegJoints":
+        wheels = np.array([robot.legs[s].wheel_idx for s in ("left", "right")])
+        legs = np.array([i for i in range(robot.num_joints) if i not in set(wheels.tolist())])
+        return cls(legs, wheels)
+
+
+def robot_config(locked) -> str:
+    """The configuration a policy is trained for: ``10dof``, ``8dof`` (hip yaw locked), ``6dof``
+    (hip roll and yaw locked), else ``lock_<kinds>``."""
+    kinds = tuple(sorted(locked))
+    return {(): "10dof", ("hip_yaw",): "8dof", ("hip_roll", "hip_yaw"): "6dof"}.get(kinds, "lock_" + "_".join(kinds))
+
+
+def stand_pose(robot: RobotModel) -> np.ndarray:
+    """The ten joint angles the policy acts around."""
+    return nominal_joint_positions(robot, STAND_HIP_PITCH_RAD, STAND_KNEE_RAD)
+
+
+def gravity_in_base(quat_wxyz) -> np.ndarray:
+    """Gravity's direction (unit vector, pointing down) in the frame the quaternion rotates from."""
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    # Third row of R(q) is the world z axis in body coordinates; gravity is −z.
+    return -np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
+
+
+def observation(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarray, quat_wxyz, gyro, q, dq,
+                last_action, command, phase_t_s: float) -> np.ndarray:
+    """The policy's input (see the module's table). ``q``, ``dq``: all ten joints, wire order;
+    ``wheel_brake``: the wheels' angles when braked; ``command``: (forward m/s, lateral m/s, yaw
+    rate rad/s)."""
+    out = np.empty(OBS_SIZE)
+    out[0:3] = gravity_in_base(quat_wxyz)
+    out[3:6] = 0.25 * np.asarray(gyro, float)
+    q, dq = np.asarray(q, float), np.asarray(dq, float)
+    out[6:14] = q[joints.legs] - q_stand[joints.legs]
+    out[14:22] = 0.05 * dq[joints.legs]
+    out[22:24] = 0.05 * dq[joints.wheels]
+    out[24:26] = q[joints.wheels] - wheel_brake
+    out[26:36] = last_action
+    out[36:39] = np.asarray(command, float) / COMMAND_SCALE
+    phase = 2.0 * math.pi * phase_t_s / GAIT_PERIOD_S
+    out[39], out[40] = math.sin(phase), math.cos(phase)
+    return out
+
+
+def joint_targets(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarray, lower: np.ndarray,
+                  upper: np.ndarray, action) -> np.ndarray:
+    """Ten joint-position targets from ``action`` (clipped to [-1, 1]; the legs' clamped to the
+    joint ranges)."""
+    a = np.clip(np.asarray(action, float), -1.0, 1.0)
+    q = q_stand.copy()
+    q[joints.legs] += ACTION_SCALE_RAD * a[:8]
+    q = np.clip(q, lower, upper)
+    q[joints.wheels] = wheel_brake + WHEEL_ACTION_SCALE_RAD * a[8:]
+    return q
+
+
+def walk_gains(robot: RobotModel, joints: LegJoints) -> tuple[np.ndarray, np.ndarray]:
+    """(kp, kd) for all ten joints in WALK: the legs' PD gains and the wheels' brake."""
+    kp, kd = np.empty(robot.num_joints), np.empty(robot.num_joints)
+    kp[joints.legs], kd[joints.legs] = np.tile(WALK_KP, 2), np.tile(WALK_KD, 2)
+    kp[joints.wheels], kd[joints.wheels] = WHEEL_BRAKE_KP, WHEEL_BRAKE_KD
+    return kp, kd
+
+
+class PolicyFileError(InvalidInputError):
+    """A policy file that is missing, malformed or for another observation/action layout."""
+
+
+class MlpPolicy:
+    """The deterministic actor of a trained policy: observation normalisation, then tanh hidden
+    layers, then a linear output (the action's mean). Evaluated with numpy alone.
+
+    File format (``.npz``): ``obs_mean``, ``obs_var`` (the running normalisation, ``clip_obs``),
+    ``W0, b0, …, Wn, bn`` (``Wi`` of shape (out, in)), and ``meta`` (a JSON string)."""
+
+    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], obs_mean: np.ndarray, obs_var: np.ndarray,
+                 clip_obs: float = 10.0, meta: dict | None = None):
+        if not weights or weights[0][0].shape[1] != OBS_SIZE or weights[-1][0].shape[0] != ACTION_SIZE:
+            raise PolicyFileError(f"policy: expected {OBS_SIZE} inputs and {ACTION_SIZE} outputs")
+        for (w, b), (w_next, _) in zip(weights, weights[1:]):
+            if w.shape[0] != b.shape[0] or w_next.shape[1] != w.shape[0]:
+                raise PolicyFileError("policy: layer shapes do not chain")
+        self.weights = [(np.ascontiguousarray(w, float), np.asarray(b, float)) for w, b in weights]
+        self.obs_mean = np.asarray(obs_mean, float)
+        self.obs_scale = 1.0 / np.sqrt(np.asarray(obs_var, float) + 1e-8)
+        self.clip_obs = float(clip_obs)
+        self.meta = dict(meta or {})
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = np.clip((obs - self.obs_mean) * self.obs_scale, -self.clip_obs, self.clip_obs)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(self.weights):
+            x = w @ x + b
+            if i < last:
+                np.tanh(x, out=x)
+        return x
+
+    def save(self, path: Path) -> None:
+        import json
+        arrays = {"obs_mean": self.obs_mean, "obs_var": 1.0 / self.obs_scale ** 2 - 1e-8,
+                  "clip_obs": np.array(self.clip_obs), "meta": np.array(json.dumps(self.meta))}
+        for i, (w, b) in enumerate(self.weights):
+            arrays[f"W{i}"], arrays[f"b{i}"] = w, b
+        np.savez(path, **arrays)
+
+    @classmethod
+    def load(cls, path: Path) -> "MlpPolicy":
+        import json
+        path = Path(path)
+        if not path.is_file():
+            raise PolicyFileError(f"policy file {path} not found")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                n = sum(1 for k in f.files if k.startswith("W"))
+                weights = [(f[f"W{i}"], f[f"b{i}"]) for i in range(n)]
+                return cls(weights, f["obs_mean"], f["obs_var"], float(f["clip_obs"]), json.loads(str(f["meta"])))
+        except (KeyError, ValueError, OSError) as exc:
+            raise PolicyFileError(f"policy file {path}: {exc}") from exc
