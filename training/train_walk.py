@@ -70,9 +70,10 @@ def plot_curve(rows: list[dict], path: Path, title: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=float, default=3e6, help="environment steps to train (this call)")
-    p.add_argument("--envs", type=int, default=max(1, min(4, os.cpu_count() or 1)), help="parallel environments")
-    p.add_argument("--subproc", action=argparse.BooleanOptionalAction, default=None,
-                   help="environments in worker processes (default: when --envs > 1)")
+    p.add_argument("--envs", type=int, default=8, help="environments stepped together (one batch for the network)")
+    p.add_argument("--subproc", action=argparse.BooleanOptionalAction, default=False,
+                   help="each environment in its own worker process (measured here: 956 steps/s for 8 in "
+                        "processes against 1545 in this process, where the network's evaluation is batched)")
     p.add_argument("--lock", action="append", default=[], choices=["hip_roll", "hip_yaw"])
     p.add_argument("--physics-dt", type=float, default=0.005)
     p.add_argument("--seed", type=int, default=0)
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
     run.mkdir(parents=True, exist_ok=True)
     policy_out = args.policy_out or POLICIES / f"walk_{name}.npz"
     ckpt, norm_file, progress = run / "model.zip", run / "vecnormalize.pkl", run / "progress.csv"
-    subproc = args.subproc if args.subproc is not None else args.envs > 1
+    subproc = args.subproc
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt) for i in range(args.envs)]
     venv = (SubprocVecEnv(fns) if subproc else DummyVecEnv(fns))
     if args.resume or args.export_only:

@@ -111,6 +111,20 @@ def _midpoints(truth) -> np.ndarray:
     return np.array([s["wheel_centre_m"][:2] for s in truth])
 
 
+def _displacement(truth, axis: int) -> float:
+    """The wheel midpoint's displacement in the window along the base's first heading: its x
+    (``axis`` 0, forward) or y (1, left) axis [m]."""
+    mid = _midpoints(truth)
+    yaw = truth[0]["base_rpy_rad"][2]
+    d = mid[-1] - mid[0]
+    fwd = d[0] * math.cos(yaw) + d[1] * math.sin(yaw)
+    return float(fwd if axis == 0 else -d[0] * math.sin(yaw) + d[1] * math.cos(yaw))
+
+
+def _time_in(tel, mode: Mode) -> float:
+    return float(sum(b["t_s"] - a["t_s"] for a, b in zip(tel, tel[1:]) if a["mode"] == mode))
+
+
 def _path_error(run, truth, tel) -> float:
     """Distance from the final wheel midpoint to where the commanded speed and yaw rate (telemetry,
     after limits and manoeuvres) lead from the window's first pose: the script's path."""
@@ -148,7 +162,7 @@ def _joint_excess(run, truth, tel) -> float:
 
 def _fell(run, truth, tel) -> float:
     """1 if balance was lost in the window: the fall flag rose (a flag still set from an earlier
-    run is not a fall), or the controller, having entered SLIDE in the window, left SLIDE or JUMP for DAMP
+    run is not a fall), or the controller, having entered SLIDE in the window, left SLIDE, JUMP or WALK for DAMP
     (a tick error, a lost state; a script asking for DAMP after balancing would count too)."""
     seen_up = entered = False
     for a, b in zip(tel, tel[1:]):
@@ -157,7 +171,7 @@ def _fell(run, truth, tel) -> float:
         if b["mode"] == Mode.SLIDE and a["mode"] != Mode.SLIDE:
             entered = True
         if (seen_up and b["flags"] & TELEMETRY_FALLEN) or (
-                entered and a["mode"] in (Mode.SLIDE, Mode.JUMP) and b["mode"] == Mode.DAMP):
+                entered and a["mode"] in (Mode.SLIDE, Mode.JUMP, Mode.WALK) and b["mode"] == Mode.DAMP):
             return 1.0
     return 0.0
 
@@ -181,6 +195,11 @@ METRICS = {
                 "farthest the wheel midpoint got from its start [m]"),
     "distance_m": (lambda r, t, _: float(np.linalg.norm(_midpoints(t)[-1] - _midpoints(t)[0])),
                    "straight distance the wheel midpoint moved [m]"),
+    "forward_m": (lambda r, t, _: _displacement(t, 0), "wheel midpoint's displacement along the first heading [m]"),
+    "lateral_m": (lambda r, t, _: _displacement(t, 1), "wheel midpoint's displacement to the left of the first heading [m]"),
+    "walk_s": (lambda r, t, tel: _time_in(tel, Mode.WALK), "robot time the controller spent in WALK [s]"),
+    "final_mode": (lambda r, t, tel: float(tel[-1]["mode"]) if tel else 0.0,
+                   "the controller's mode at the window's end (1 DAMP, 2 STAND, 3 SLIDE, 4 WALK, 5 JUMP)"),
     "min_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].min()), "smallest x of the wheel midpoint [m]"),
     "max_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].max()), "largest x of the wheel midpoint [m]"),
     "max_abs_y_m": (lambda r, t, _: float(np.abs(_midpoints(t)[:, 1]).max()), "largest |y| of the wheel midpoint [m]"),
