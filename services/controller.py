@@ -55,7 +55,7 @@ class ControllerService(Service):
         t0 = time.perf_counter()
         robot = load_whleaper()
         schedule = GainSchedule.for_robot(robot)
-        self.ctl = Controller(robot, schedule=schedule, walk_policies=load_walk_policies(args.walk_policy))
+        self.ctl = Controller(robot, schedule=schedule, walk_policies=load_walk_policies(args.walk_policy, args.policy_dir))
         if self.ctl.walk_policies:
             log(self.name, "walking policies: " + ", ".join(f"{k} ({p.meta.get('steps', '?')} training steps)"
                                                            for k, p in sorted(self.ctl.walk_policies.items())))
@@ -245,17 +245,18 @@ class ControllerService(Service):
             spin_until = time.perf_counter() + RPC_SPIN_S
 
 
-def load_walk_policies(paths: list[Path] | None) -> dict[str, MlpPolicy]:
+def load_walk_policies(paths: list[Path] | None, directory: Path = POLICY_DIR) -> dict[str, MlpPolicy]:
     """The walking policies by robot configuration: the files given (their configuration from
-    their metadata), else every ``policies/walk_*.npz`` of the repository. A given file that does
-    not load stops the controller (PolicyFileError); a shipped one that does not is skipped."""
+    their metadata), else every ``walk_*.npz`` in ``directory`` (the repository's ``policies/``).
+    A given file that does not load stops the controller (PolicyFileError); one found in the
+    directory that does not is skipped, saying so."""
     policies: dict[str, MlpPolicy] = {}
     for path in paths or []:
         policy = MlpPolicy.load(path)
         policies[policy.meta.get("config", "10dof")] = policy
     if paths:
         return policies
-    for path in sorted(POLICY_DIR.glob("walk_*.npz")):
+    for path in sorted(Path(directory).glob("walk_*.npz")):
         try:
             policy = MlpPolicy.load(path)
         except PolicyFileError as exc:
@@ -270,7 +271,9 @@ def main(argv=None) -> int:
     add_common_arguments(parser)
     parser.add_argument("--walk-policy", type=Path, action="append",
                         help=f"a walking policy (.npz, repeatable: one per joint-lock configuration); "
-                             f"default: {POLICY_DIR.name}/walk_*.npz")
+                             f"default: every walk_*.npz of --policy-dir")
+    parser.add_argument("--policy-dir", type=Path, default=POLICY_DIR,
+                        help=f"where the walking policies are found (default: the repository's {POLICY_DIR.name}/)")
     args = parser.parse_args(argv)
     service = ControllerService(args)
     try:

@@ -63,8 +63,10 @@ class Run:
 
 
 @pytest.fixture(scope="module")
-def run():
-    with Stack(timing="lockstep") as stack:
+def run(tmp_path_factory):
+    # No walking policy here (an empty policy directory): WALK is refused with its reason.
+    empty = tmp_path_factory.mktemp("no_policies")
+    with Stack(timing="lockstep", controller_args=["--policy-dir", str(empty)]) as stack:
         r = Run(stack)
         try:
             yield r
@@ -270,7 +272,7 @@ def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_re
 def test_mode_rpc_refuses_walk_with_a_reason(run):
     run.start_balancing()
     reply = run.client.mode("walk")
-    assert not reply["ok"] and "WALK" in reply["reason"] and "walking policy" in reply["reason"]
+    assert not reply["ok"] and "WALK needs a walking policy for the 10dof robot (loaded: none)" in reply["reason"]
     assert reply["mode"] == "SLIDE"
     with pytest.raises(RpcError) as info:
         run.client.mode("fly")

@@ -192,6 +192,15 @@ def test_training_environment_steps_observes_and_ends_on_a_fall():
     env.close()
 
 
+def test_the_curriculum_first_balances_then_steps_and_overrides_hold_in_every_stage():
+    from training.train_walk import CURRICULUM, stage_weights
+    assert stage_weights(0, {}) == (0, {})
+    start = CURRICULUM[1][0]
+    index, weights = stage_weights(start + 1, {"alive": 2.0})
+    assert index == 1 and weights["gait"] > 0 and weights["swing_height"] > 0 and weights["foot_slip"] < 0
+    assert weights["alive"] == 2.0 and stage_weights(5, {"alive": 2.0}) == (0, {"alive": 2.0})
+
+
 def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_resumes(tmp_path):
     run, out = tmp_path / "run", tmp_path / "walk.npz"
     cmd = [sys.executable, "-m", "training.train_walk", "--steps", "1024", "--envs", "1", "--run-dir", str(run),

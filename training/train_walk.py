@@ -25,14 +25,26 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICIES = ROOT / "policies"
+#: The curriculum: (from this many steps, reward weights over training.walk_env.WEIGHTS). First
+#: balance and track the command (a robot that cannot stand yet falls when made to step); then
+#: step: the gait and air-time rewards up, the swing foot rewarded for following its clearance
+#: profile (a dense signal: a little lift earns a little), and a foot that rolls or slides on the
+#: ground penalised (by 2 M steps the first stage's policy shuffles itself along on its braked
+#: wheels, feet down; 0.5 M steps of the contact rewards alone did not lift a foot).
+CURRICULUM = [(0, {}), (2_000_000, {"gait": 1.0, "air_time": 1.0, "foot_slip": -5.0, "swing_height": 2.0})]
 
 
-def make_env(rank: int, seed: int, locked, physics_dt: float):
-    def thunk():
-        from stable_baselines3.common.monitor import Monitor
-        from training.walk_env import WalkEnv
-        return Monitor(WalkEnv(seed=seed + 1000 * rank, locked=locked, physics_dt=physics_dt))
-    return thunk
+def stage_weights(steps: int, overrides: dict) -> tuple[int, dict]:
+    """(stage index, reward weights) in force at ``steps``."""
+    index = max(i for i, (start, _) in enumerate(CURRICULUM) if steps >= start)
+    return index, {**CURRICULUM[index][1], **overrides}
+
+
+def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict):
+    """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
+    from functools import partial
+    from training.walk_env import monitored_env
+    return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -61,6 +73,10 @@ def plot_curve(rows: list[dict], path: Path, title: str) -> None:
     ax[0].set_xlabel("environment steps [M]"), ax[0].set_ylabel("mean episode reward"), ax[0].grid(alpha=0.3)
     ax[1].plot(steps, [float(r["ep_len_s"]) for r in rows])
     ax[1].set_xlabel("environment steps [M]"), ax[1].set_ylabel("mean episode length [s] (limit 20)"), ax[1].grid(alpha=0.3)
+    for a in ax:
+        for start, _ in CURRICULUM[1:]:
+            a.axvline(start / 1e6, color="0.5", ls="--", lw=1)
+    ax[0].text(CURRICULUM[1][0] / 1e6, ax[0].get_ylim()[1], " curriculum: step", va="top", fontsize=8, color="0.35")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -71,9 +87,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=float, default=3e6, help="environment steps to train (this call)")
     p.add_argument("--envs", type=int, default=8, help="environments stepped together (one batch for the network)")
-    p.add_argument("--subproc", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--subproc", action="store_true",
                    help="each environment in its own worker process (measured here: 956 steps/s for 8 in "
-                        "processes against 1545 in this process, where the network's evaluation is batched)")
+                        "processes, 987 for 8 shared over 2 workers, against 1535 for 8 in this process, "
+                        "where the network's evaluation is batched and no pipe is crossed)")
     p.add_argument("--lock", action="append", default=[], choices=["hip_roll", "hip_yaw"])
     p.add_argument("--physics-dt", type=float, default=0.005)
     p.add_argument("--seed", type=int, default=0)
@@ -83,6 +100,12 @@ def main(argv=None) -> int:
     p.add_argument("--export-only", action="store_true")
     p.add_argument("--policy-out", type=Path)
     p.add_argument("--no-progress-bar", action="store_true")
+    p.add_argument("--n-steps", type=int, default=256, help="steps per environment between two updates")
+    p.add_argument("--epochs", type=int, default=10, help="passes over each rollout")
+    p.add_argument("--batch", type=int, default=512, help="minibatch size")
+    p.add_argument("--log-std-init", type=float, default=-1.5, help="initial log standard deviation of the actions")
+    p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
+                   help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
@@ -98,9 +121,16 @@ def main(argv=None) -> int:
     run.mkdir(parents=True, exist_ok=True)
     policy_out = args.policy_out or POLICIES / f"walk_{name}.npz"
     ckpt, norm_file, progress = run / "model.zip", run / "vecnormalize.pkl", run / "progress.csv"
-    subproc = args.subproc
-    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt) for i in range(args.envs)]
-    venv = (SubprocVecEnv(fns) if subproc else DummyVecEnv(fns))
+    weights = {}
+    for item in args.weight:
+        term, _, value = item.partition("=")
+        from training.walk_env import WEIGHTS
+        if term not in WEIGHTS:
+            p.error(f"--weight {item}: unknown term; terms are {sorted(WEIGHTS)}")
+        weights[term] = float(value)
+    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights) for i in range(args.envs)]
+    overrides = weights
+    venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
     if args.resume or args.export_only:
         if not ckpt.is_file():
             print(f"no checkpoint in {run} to resume from", file=sys.stderr)
@@ -109,11 +139,22 @@ def main(argv=None) -> int:
         model = PPO.load(str(ckpt), env=venv, device="cpu")
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=0.99)
-        model = PPO("MlpPolicy", venv, learning_rate=3e-4, n_steps=1024, batch_size=512, n_epochs=5, gamma=0.99,
+        model = PPO("MlpPolicy", venv, learning_rate=3e-4, n_steps=args.n_steps, batch_size=args.batch,
+                    n_epochs=args.epochs, gamma=0.99,
                     gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
-                    policy_kwargs=dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-1.0), verbose=0)
+                    policy_kwargs=dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=args.log_std_init),
+                    verbose=0)
         progress.unlink(missing_ok=True)
     meta = {"config": name, "locked": sorted(args.lock), "physics_dt": args.physics_dt, "algorithm": "PPO (stable-baselines3)"}
+    stage = [-1]
+
+    def apply_stage() -> None:
+        index, w = stage_weights(model.num_timesteps, overrides)
+        if index != stage[0]:
+            stage[0] = index
+            venv.env_method("set_weights", w)
+            meta.update(stage=index, weights=w)
+            print(f"curriculum stage {index} from {model.num_timesteps} steps: weights {w or 'as WEIGHTS'}", flush=True)
 
     def save() -> None:
         model.save(str(ckpt))
@@ -127,6 +168,7 @@ def main(argv=None) -> int:
         def __init__(self):
             super().__init__()
             self.t0, self.last_save = time.time(), model.num_timesteps
+            self.start = model.num_timesteps
             self.new_file = not progress.is_file()
 
         def _on_step(self) -> bool:
@@ -146,14 +188,16 @@ def main(argv=None) -> int:
                 w.writerow([self.model.num_timesteps, round(rew, 3), round(length, 3), round(time.time() - self.t0, 1)])
             if args.no_progress_bar:
                 print(f"steps {self.model.num_timesteps:>9d}  reward {rew:8.2f}  episode {length:5.1f} s  "
-                      f"{self.model.num_timesteps / max(1e-9, time.time() - self.t0):.0f} steps/s (this call)", flush=True)
+                      f"{(self.model.num_timesteps - self.start) / max(1e-9, time.time() - self.t0):.0f} steps/s (this call)", flush=True)
+            apply_stage()
             if self.model.num_timesteps - self.last_save >= args.save_every:
                 self.last_save = self.model.num_timesteps
                 save()
 
+    apply_stage()
     if not args.export_only:
         print(f"training {name}: {args.steps:.3g} steps, {args.envs} environments "
-              f"({'processes' if subproc else 'in-process'}), run {run}", flush=True)
+              f"({'in worker processes' if args.subproc else 'in this process'}), run {run}", flush=True)
         model.learn(total_timesteps=int(args.steps), callback=Progress(), reset_num_timesteps=not args.resume,
                     progress_bar=not args.no_progress_bar)
     save()

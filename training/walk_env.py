@@ -11,7 +11,9 @@ Rewards (per policy step), after the robot's paper (§III-B) and legged_gym:
 large negative terms for termination (a fall: tilt beyond 50°, base low, or a link other than a
 wheel on the ground) and for joint-limit violation; command tracking (forward and lateral speed,
 yaw rate); feet air time; base height; gait phase (the stance foot on the ground, the swing foot
-off it); penalties on vertical speed, base rotation, roll/pitch rate, torque and action rate.
+off it, and following a half sine of 6 cm clearance); penalties on vertical speed, base rotation, roll/pitch rate, torque and action rate, and
+on a foot that rolls or slides while on the ground (which keeps the wheels from shuffling the
+robot along instead of stepping).
 Domain randomisation: ground and wheel friction, base mass, pushes (sudden changes of base velocity).
 """
 
@@ -30,10 +32,12 @@ from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZ
 
 #: Reward weights (per policy step).
 WEIGHTS = {
-    "track_lin": 1.5, "track_yaw": 0.5, "air_time": 1.0, "gait": 0.5, "alive": 0.5,
+    "track_lin": 1.5, "track_yaw": 0.5, "air_time": 0.5, "gait": 0.2, "alive": 1.0,
     "lin_vel_z": -1.0, "ang_vel_xy": -0.05, "orientation": -5.0, "base_height": -20.0,
     "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
+    "foot_slip": 0.0, "swing_height": 0.0,
 }
+SWING_HEIGHT_M = 0.06  # the swing foot's clearance at mid-swing
 
 
 class WalkEnv(gym.Env):
@@ -42,12 +46,14 @@ class WalkEnv(gym.Env):
     ``locked``: joint kinds held fixed (``hip_roll``, ``hip_yaw``: the 8- and 6-DOF robots);
     ``command``: a fixed command, else one drawn every ``command_every_s`` from
     :data:`whleaper.walking.COMMAND_RANGE` (a fifth of them zero: standing still, stepping);
-    ``randomize``: friction, mass and pushes; ``episode_s``: the time limit."""
+    ``randomize``: friction, mass and pushes; ``episode_s``: the time limit; ``weights``: reward
+    weights other than :data:`WEIGHTS`'s."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
-                 command=None, command_every_s: float = 5.0, episode_s: float = 20.0):
+                 command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None):
+        self.weights = {**WEIGHTS, **(weights or {})}
         self.robot = load_whleaper()
         self.world = SimWorld(self.robot, dt=physics_dt, seed=seed)
         self.substeps = max(1, round(POLICY_DT_S / physics_dt))
@@ -134,6 +140,10 @@ class WalkEnv(gym.Env):
     def close(self):
         self.world.close()
 
+    def set_weights(self, weights: dict) -> None:
+        """Reward weights from now on: :data:`WEIGHTS` updated with ``weights`` (a curriculum stage)."""
+        self.weights = {**WEIGHTS, **weights}
+
     # --- pieces -------------------------------------------------------------------------------
 
     def _draw_command(self) -> np.ndarray:
@@ -167,9 +177,15 @@ class WalkEnv(gym.Env):
         v_fwd, v_lat = cy * lin[0] + sy * lin[1], -sy * lin[0] + cy * lin[1]
         g = gravity_in_base(s.quat_wxyz)
         contacts = pybullet.getContactPoints(w.body, w.ground, physicsClientId=c)
-        links = {p[3] for p in contacts}
+        links = {p[3] for p in contacts if p[8] <= 1e-3}  # touching (Bullet also reports points up to 2 cm apart)
         foot = np.array([w.wheel_links[0] in links, w.wheel_links[1] in links])
         other = bool(links - self._wheel_links)
+        slip = 0.0  # a foot on the ground should stand: its wheel centre's horizontal speed
+        if self.weights["foot_slip"]:
+            for on, link in zip(foot, w.wheel_links):
+                if on:
+                    v = pybullet.getLinkState(w.body, link, computeLinkVelocity=1, physicsClientId=c)[6]
+                    slip += v[0] ** 2 + v[1] ** 2
         fallen = other or g[2] > -math.cos(math.radians(50)) or pos[2] < 0.6 * self.h0
         cmd = self.command
         moving = float(np.linalg.norm(cmd) > 0.05)
@@ -183,6 +199,12 @@ class WalkEnv(gym.Env):
         left_stance = math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S) >= 0.0
         expected = np.array([left_stance, not left_stance])
         gait = float(np.mean(foot == expected))
+        swing_height = 0.0  # the swing foot's wheel off the ground as a half sine of SWING_HEIGHT_M
+        if self.weights["swing_height"]:
+            swing = 1 if left_stance else 0
+            z = pybullet.getLinkState(w.body, w.wheel_links[swing], physicsClientId=c)[0][2] - self.robot.wheel_radius_m
+            ref = SWING_HEIGHT_M * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
+            swing_height = math.exp(-((z - ref) / 0.05) ** 2)
         q = s.q
         excess = float(np.sum(np.maximum(self.soft_lower - q, 0) + np.maximum(q - self.soft_upper, 0)))
         terms = {
@@ -192,7 +214,13 @@ class WalkEnv(gym.Env):
             "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
             "orientation": g[0] ** 2 + g[1] ** 2, "base_height": (pos[2] - self.h0) ** 2,
             "torque": tau_sq, "action_rate": float(np.sum((action - self.last_action) ** 2)),
-            "joint_limit": excess, "termination": float(fallen),
+            "joint_limit": excess, "termination": float(fallen), "foot_slip": slip, "swing_height": swing_height,
         }
         self.reward_terms = terms
-        return float(sum(WEIGHTS[k] * v for k, v in terms.items())), fallen
+        return float(sum(self.weights[k] * v for k, v in terms.items())), fallen
+
+
+def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None):
+    """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
+    from stable_baselines3.common.monitor import Monitor
+    return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights))

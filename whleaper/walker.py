@@ -4,7 +4,7 @@ sliding and walking.
 SLIDE → WALK goes through a safe intermediate pose: the LQR keeps balancing while the teleop's pose
 and speeds are replaced by the walking stance (the standing pose the policy acts around, hips
 neutral, legs together) at standstill; once the pendulum is still there (``settle``), the wheels
-are braked and the policy takes over (its wheel targets stay within half a radian of the braked
+are braked and the policy takes over (its wheel targets stay within a radian of the braked
 angle: ankles, not drive). WALK → SLIDE: the policy is commanded to stand for
 ``stop_s`` (it steps in place), then the legs are brought to the stance with the wheels braked
 for ``handback_s`` and the LQR takes over, its references from the first estimate.

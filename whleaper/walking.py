@@ -1,8 +1,8 @@
 """The walking policy's interface, shared by the training environment and the controller: what
-the policy sees (the observation, built from what the real robot measures), what it outputs (joint-
-position targets about the standing pose; the wheels' about the angle they were braked at, so a
-wheel can act as an ankle and roll the robot a few centimetres, not drive it), and the policy itself, a small
-MLP evaluated with numpy alone (the weights exported from training to a ``.npz``).
+the policy sees (the observation, built from what the real robot measures), what it outputs
+(joint-position targets about the standing pose; the wheels' about the angle they were braked at,
+so a wheel acts as an ankle that can roll its foot up to 9 cm, not as a drive), and the policy
+itself, a small MLP evaluated with numpy alone (the weights exported from training to a ``.npz``).
 
 One definition of each, so the policy the controller runs sees exactly what it was trained on.
 
@@ -41,7 +41,7 @@ POLICY_DECIMATION = 20
 POLICY_DT_S = 0.02
 GAIT_PERIOD_S = 0.6
 ACTION_SCALE_RAD = 0.25
-WHEEL_ACTION_SCALE_RAD = 0.5
+WHEEL_ACTION_SCALE_RAD = 1.0
 OBS_SIZE = 41
 ACTION_SIZE = 10
 #: The stance the policy acts around: hip pitch −30°, knee 60° (the standing pose), hips neutral.
