@@ -46,7 +46,7 @@ from .manoeuvres import Manoeuvre, ManoeuvreRunner
 from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
                        Mode, State, Teleop)
 from .model import RobotModel
-from .walker import Walker, WalkPhase
+from .walker import Walker, WalkPhase, stance_pose
 from .walking import MlpPolicy, robot_config
 from .teleop import TeleopFilter, TeleopLimits
 
@@ -91,6 +91,8 @@ class Controller:
         self.robot, self.settings = robot, settings or ControllerSettings()
         self.walk_policies = dict(walk_policies or {})
         self.walker: Walker | None = None
+        # Set up once (an IK problem), not in the tick that accepts a WALK request.
+        self._walk_stance = stance_pose(robot) if self.walk_policies else None
         s = self.settings
         self.core = BalanceCore(robot, schedule=schedule, dt=s.dt)
         self.teleop = TeleopFilter(s.limits)
@@ -214,7 +216,7 @@ class Controller:
                 return False, (f"WALK needs a walking policy for the {config} robot (loaded: "
                                f"{', '.join(sorted(self.walk_policies)) or 'none'}); "
                                "train one with 'python -m training.train_walk' and give it with --walk-policy")
-            self.walker = Walker(self.robot, policy)
+            self.walker = Walker(self.robot, policy, stance=self._walk_stance)
             self.walker.begin(self.t_s, self._pose, self._command["speed_m_s"], self._command["yaw_rate_rad_s"])
             self._enter(Mode.WALK, f"requested by {source}: to the stance, then the {config} policy")
             return True, "WALK"
@@ -357,7 +359,7 @@ class Controller:
         return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
 
     def _walk(self, state: State) -> MotorCommand:
-        walker, s = self.walker, self.settings
+        walker = self.walker
         if walker.phase == WalkPhase.SETTLE:
             pose, speed, yaw_rate = walker.settle_command(state.t_s)
             values = dict(self.teleop.values, speed_m_s=speed, yaw_rate_rad_s=yaw_rate)

@@ -49,14 +49,16 @@ class WalkSettings:
 class Walker:
     """One walk: from the SLIDE it starts in, through the policy, back to SLIDE."""
 
-    def __init__(self, robot: RobotModel, policy: MlpPolicy, settings: WalkSettings | None = None):
+    def __init__(self, robot: RobotModel, policy: MlpPolicy, settings: WalkSettings | None = None,
+                 stance: PoseCommand | None = None):
+        """``stance``: :func:`stance_pose` of ``robot``, when the caller has it (it costs an IK set-up)."""
         self.robot, self.policy = robot, policy
         self.settings = settings or WalkSettings()
         self.joints = LegJoints.for_robot(robot)
         self.q_stand = stand_pose(robot)
         self.kp, self.kd = walk_gains(robot, self.joints)
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
-        self.stance = PoseCommand(base_height_m=_stance_height(robot, self.q_stand))
+        self.stance = stance or stance_pose(robot)
         self.phase = WalkPhase.SETTLE
         self.t_phase = 0.0
         self.still_since: float | None = None
@@ -136,9 +138,11 @@ class Walker:
         return self.phase == WalkPhase.HANDBACK and t_s - self.t_phase >= self.settings.handback_s
 
 
-def _stance_height(robot: RobotModel, q: np.ndarray) -> float:
-    """Base height above flat ground at the joint angles ``q`` with the base level."""
+def stance_pose(robot: RobotModel) -> PoseCommand:
+    """The SLIDE pose of the walking stance: the base at the height the standing pose puts it,
+    level, the legs together."""
     from .ik import LegIK
+    q = stand_pose(robot)
     legs = np.concatenate([q[robot.legs[s].pose_idx] for s in ("left", "right")])
     centres = LegIK(robot).forward(legs)
-    return float(-min(c[0][2] for c in centres.values()) + robot.wheel_radius_m)
+    return PoseCommand(base_height_m=float(-min(c[0][2] for c in centres.values()) + robot.wheel_radius_m))
