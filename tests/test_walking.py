@@ -17,8 +17,9 @@ from whleaper.messages import Mode, decode_state, encode_state
 from whleaper.model import load_whleaper
 from whleaper.motors import clamp_command
 from whleaper.walker import WalkPhase
-from whleaper.walking import (ACTION_SIZE, OBS_SIZE, WHEEL_ACTION_SCALE_RAD, LegJoints, MlpPolicy, PolicyFileError,
-                              gravity_in_base, joint_targets, observation, robot_config, stand_pose)
+from whleaper.walking import (ACTION_SIZE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M, WHEEL_ACTION_SCALE_RAD,
+                              LegJoints, MlpPolicy, PolicyFileError, gravity_in_base, joint_targets, observation,
+                              reference_offsets, robot_config, stand_pose)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,6 +68,29 @@ def test_joint_targets_stay_in_the_joint_ranges_and_the_wheels_near_their_brake(
         legs = joints.legs
         assert np.all(q[legs] >= robot.lower_rad[legs]) and np.all(q[legs] <= robot.upper_rad[legs])
         assert np.all(np.abs(q[joints.wheels] - brake) <= WHEEL_ACTION_SCALE_RAD + 1e-12)
+
+
+def wheel_centres(robot, q):
+    from whleaper.ik import LegIK
+    legs = np.concatenate([q[robot.legs[s].pose_idx] for s in ("left", "right")])
+    return {side: np.asarray(c[0]) for side, c in LegIK(robot).forward(legs).items()}
+
+
+def test_the_reference_gait_lifts_each_swing_foot_straight_up_by_its_clearance_in_turn(robot):
+    joints = LegJoints.for_robot(robot)
+    q_stand = stand_pose(robot)
+    stand = wheel_centres(robot, q_stand)
+    lift = SWING_LIFT_M
+    for t, swing, stance in ((0.25 * GAIT_PERIOD_S, "right", "left"), (0.75 * GAIT_PERIOD_S, "left", "right")):
+        q = joint_targets(joints, q_stand, np.zeros(2), robot.lower_rad, robot.upper_rad, np.zeros(ACTION_SIZE),
+                          reference_offsets(joints, t, lift))
+        c = wheel_centres(robot, q)
+        assert c[swing][2] - stand[swing][2] == pytest.approx(lift, abs=1e-6)  # mid-swing: the full 6 cm
+        assert np.linalg.norm(c[swing][:2] - stand[swing][:2]) < 1e-6  # straight up, under the hip
+        assert np.linalg.norm(c[stance] - stand[stance]) < 1e-9  # the stance leg stands
+    for t in (0.0, 0.5 * GAIT_PERIOD_S, GAIT_PERIOD_S):  # between two swings both feet are down
+        assert np.abs(reference_offsets(joints, t, lift)).max() < 1e-9
+    assert not reference_offsets(joints, 0.1, 0.0).any()  # a policy trained without a reference
 
 
 def test_policy_file_round_trips_and_bad_files_are_refused(tmp_path):
@@ -171,6 +195,30 @@ def test_a_slide_request_while_settling_returns_to_slide_without_a_fall(robot):
     loop.world.close()
 
 
+def test_walk_to_slide_hands_back_only_between_two_swings_of_the_reference_gait(robot):
+    from whleaper.walker import Walker
+    policy = random_policy(scale=0.0)
+    policy.meta["swing_lift_m"] = SWING_LIFT_M
+    walker = Walker(robot, policy)
+    q = stand_pose(robot)
+    walker.start_policy(0.0, q)
+    t = 0.0
+    while t < 0.47:  # the policy at 50 Hz; the stop request lands at 0.47 s, in the second swing
+        walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.zeros(3))
+        t = round(t + 0.001, 6)
+    walker.stop(t)
+    knee = robot.legs["left"].pose_idx[3]
+    last_swing_knee = 0.0
+    while walker.phase != WalkPhase.HANDBACK:
+        q_des, _, _ = walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.zeros(3))
+        last_swing_knee = max(last_swing_knee, q_des[knee] - q[knee]) if t > 0.9 else 0.0
+        t = round(t + 0.001, 6)
+    # Not at 0.47 + stop_s (1.07 s, mid-swing) but at the next touch-down, 1.2 s (four half periods):
+    # the left foot's last swing (0.9 to 1.2 s) ran to its end.
+    assert t - 0.001 == pytest.approx(4 * 0.5 * GAIT_PERIOD_S, abs=0.0015)
+    assert last_swing_knee > 0.3  # the knee bent by 2δ ≈ 0.38 rad at mid-swing
+
+
 # --- the training environment and command (PyTorch and stable-baselines3: the 'train' extra) ----
 
 
@@ -192,13 +240,15 @@ def test_training_environment_steps_observes_and_ends_on_a_fall():
     env.close()
 
 
-def test_the_curriculum_first_balances_then_steps_and_overrides_hold_in_every_stage():
+def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
     from training.train_walk import CURRICULUM, stage_weights
-    assert stage_weights(0, {}) == (0, {})
+    assert stage_weights(0, {}) == (0, {}, 0.0)
     start = CURRICULUM[1][0]
-    index, weights = stage_weights(start + 1, {"alive": 2.0})
+    index, weights, lift = stage_weights(start + 1, {"alive": 2.0})
     assert index == 1 and weights["gait"] > 0 and weights["swing_height"] > 0 and weights["foot_slip"] < 0
-    assert weights["alive"] == 2.0 and stage_weights(5, {"alive": 2.0}) == (0, {"alive": 2.0})
+    assert lift == 0.0 and weights["alive"] == 2.0 and stage_weights(5, {"alive": 2.0}) == (0, {"alive": 2.0}, 0.0)
+    lifts = [stage_weights(s, {})[2] for s, _, _ in CURRICULUM]
+    assert lifts == sorted(lifts) and lifts[-1] == pytest.approx(SWING_LIFT_M)  # the lift only grows, to 6 cm
 
 
 def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_resumes(tmp_path):

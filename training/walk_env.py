@@ -27,8 +27,9 @@ import pybullet
 
 from services.sim_world import Sensors, SimWorld
 from whleaper.model import load_whleaper
-from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, LegJoints,
-                              gravity_in_base, joint_targets, observation, stand_pose, walk_gains)
+from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
+                              LegJoints, gravity_in_base, joint_targets, observation, reference_offsets, stand_pose,
+                              walk_gains)
 
 #: Reward weights (per policy step).
 WEIGHTS = {
@@ -37,7 +38,6 @@ WEIGHTS = {
     "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
     "foot_slip": 0.0, "swing_height": 0.0,
 }
-SWING_HEIGHT_M = 0.06  # the swing foot's clearance at mid-swing
 
 
 class WalkEnv(gym.Env):
@@ -47,13 +47,16 @@ class WalkEnv(gym.Env):
     ``command``: a fixed command, else one drawn every ``command_every_s`` from
     :data:`whleaper.walking.COMMAND_RANGE` (a fifth of them zero: standing still, stepping);
     ``randomize``: friction, mass and pushes; ``episode_s``: the time limit; ``weights``: reward
-    weights other than :data:`WEIGHTS`'s."""
+    weights other than :data:`WEIGHTS`'s; ``reference_lift_m``: the reference gait's swing-foot
+    lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none)."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
-                 command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None):
+                 command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
+                 reference_lift_m: float = 0.0):
         self.weights = {**WEIGHTS, **(weights or {})}
+        self.reference_lift_m = float(reference_lift_m)
         self.robot = load_whleaper()
         self.world = SimWorld(self.robot, dt=physics_dt, seed=seed)
         self.substeps = max(1, round(POLICY_DT_S / physics_dt))
@@ -113,7 +116,8 @@ class WalkEnv(gym.Env):
     def step(self, action):
         w, c = self.world, self.world.client
         action = np.clip(np.asarray(action, float), -1.0, 1.0)
-        q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action)
+        q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
+                              reference_offsets(self.joints, self.phase_t, self.reference_lift_m))
         command = (q_des, self._zero, self.kp, self.kd, self._zero)
         tau_sq = 0.0
         for _ in range(self.substeps):
@@ -143,6 +147,11 @@ class WalkEnv(gym.Env):
     def set_weights(self, weights: dict) -> None:
         """Reward weights from now on: :data:`WEIGHTS` updated with ``weights`` (a curriculum stage)."""
         self.weights = {**WEIGHTS, **weights}
+
+    def set_stage(self, weights: dict, reference_lift_m: float) -> None:
+        """A curriculum stage: reward weights (as :meth:`set_weights`) and the reference gait's lift."""
+        self.set_weights(weights)
+        self.reference_lift_m = float(reference_lift_m)
 
     # --- pieces -------------------------------------------------------------------------------
 
@@ -199,11 +208,11 @@ class WalkEnv(gym.Env):
         left_stance = math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S) >= 0.0
         expected = np.array([left_stance, not left_stance])
         gait = float(np.mean(foot == expected))
-        swing_height = 0.0  # the swing foot's wheel off the ground as a half sine of SWING_HEIGHT_M
+        swing_height = 0.0  # the swing foot's wheel off the ground as a half sine of SWING_LIFT_M
         if self.weights["swing_height"]:
             swing = 1 if left_stance else 0
             z = pybullet.getLinkState(w.body, w.wheel_links[swing], physicsClientId=c)[0][2] - self.robot.wheel_radius_m
-            ref = SWING_HEIGHT_M * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
+            ref = SWING_LIFT_M * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
             swing_height = math.exp(-((z - ref) / 0.05) ** 2)
         q = s.q
         excess = float(np.sum(np.maximum(self.soft_lower - q, 0) + np.maximum(q - self.soft_upper, 0)))
@@ -220,7 +229,9 @@ class WalkEnv(gym.Env):
         return float(sum(self.weights[k] * v for k, v in terms.items())), fallen
 
 
-def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None):
+def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
+                  reference_lift_m: float = 0.0):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
-    return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights))
+    return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
+                           reference_lift_m=reference_lift_m))

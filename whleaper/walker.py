@@ -6,8 +6,9 @@ and speeds are replaced by the walking stance (the standing pose the policy acts
 neutral, legs together) at standstill; once the pendulum is still there (``settle``), the wheels
 are braked and the policy takes over (its wheel targets stay within a radian of the braked
 angle: ankles, not drive). WALK → SLIDE: the policy is commanded to stand for
-``stop_s`` (it steps in place), then the legs are brought to the stance with the wheels braked
-for ``handback_s`` and the LQR takes over, its references from the first estimate.
+``stop_s`` (it steps in place) and until its reference gait is between two swings (both feet
+down), then the legs are brought to the stance with the wheels braked for ``handback_s`` and the
+LQR takes over, its references from the first estimate.
 
 The policy runs every :data:`whleaper.walking.POLICY_DECIMATION` ticks (50 Hz) on the observation
 of :func:`whleaper.walking.observation`; between two evaluations the leg targets hold. Its joint
@@ -24,8 +25,8 @@ import numpy as np
 
 from .ik import PoseCommand
 from .model import RobotModel
-from .walking import (ACTION_SIZE, COMMAND_RANGE, POLICY_DT_S, LegJoints, MlpPolicy, joint_targets, observation,
-                      stand_pose, walk_gains)
+from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, joint_targets,
+                      observation, reference_offsets, stand_pose, walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
@@ -59,6 +60,7 @@ class Walker:
         self.kp, self.kd = walk_gains(robot, self.joints)
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
+        self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
         self.phase = WalkPhase.SETTLE
         self.t_phase = 0.0
         self.still_since: float | None = None
@@ -112,19 +114,21 @@ class Walker:
     def tick(self, t_s: float, quat_wxyz, gyro, q, dq, command) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_des, kp, kd) for all ten joints while the policy acts (WALK, STOP, HANDBACK)."""
         s = self.settings
-        if self.phase == WalkPhase.STOP and t_s - self.t_phase >= s.stop_s:
+        due = t_s >= self.next_policy_t - 1e-6
+        if self.phase == WalkPhase.STOP and t_s - self.t_phase >= s.stop_s and due and self._double_support():
             self.phase, self.t_phase = WalkPhase.HANDBACK, t_s
         if self.phase == WalkPhase.HANDBACK:
             q_des = self.q_stand.copy()
             q_des[self.joints.wheels] = np.asarray(q, float)[self.joints.wheels]  # braked where they are
         else:
-            if t_s >= self.next_policy_t - 1e-6:
+            if due:
                 cmd = np.zeros(3) if self.phase == WalkPhase.STOP else np.clip(command, COMMAND_RANGE[:, 0],
                                                                                 COMMAND_RANGE[:, 1])
                 obs = observation(self.joints, self.q_stand, self.wheel_hold, quat_wxyz, gyro, q, dq, self.last_action,
                                   cmd, self.policy_t)
                 action = np.clip(self.policy(obs), -1.0, 1.0)
-                self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action)
+                self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
+                                           reference_offsets(self.joints, self.policy_t, self.lift_m))
                 self.last_action = action
                 self.policy_t += POLICY_DT_S
                 self.next_policy_t += POLICY_DT_S
@@ -133,6 +137,15 @@ class Walker:
                 self.evaluations += 1
             q_des = self.q_des.copy()
         return q_des, self.kp, self.kd
+
+    def _double_support(self) -> bool:
+        """Whether the reference gait is between two swings (always, without a reference): the
+        policy step now due would start a swing, so the last one has just touched down."""
+        if self.lift_m <= 0.0:
+            return True
+        half = 0.5 * GAIT_PERIOD_S
+        into = self.policy_t % half
+        return into < 0.5 * POLICY_DT_S or half - into < 0.5 * POLICY_DT_S
 
     def handed_back(self, t_s: float) -> bool:
         return self.phase == WalkPhase.HANDBACK and t_s - self.t_phase >= self.settings.handback_s

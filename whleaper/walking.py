@@ -21,9 +21,12 @@ gait phase            2     sin, cos of 2π t / GAIT_PERIOD_S
 ====================  ====  ===================================================================
 
 Action: 10 values in [-1, 1], the legs' 8 (wire order, wheels left out) then the wheels' 2: leg
-target = q_stand + ``ACTION_SCALE_RAD`` × action, clamped to the joint ranges (and, in the
+target = q_stand + reference + ``ACTION_SCALE_RAD`` × action, clamped to the joint ranges (and, in the
 controller, by every limit the command path applies); wheel target = q_brake +
-``WHEEL_ACTION_SCALE_RAD`` × action."""
+``WHEEL_ACTION_SCALE_RAD`` × action. The reference (:func:`reference_offsets`) is a gait clock's
+stepping in place: the swing foot lifted by a half sine, the feet alternating every half
+``GAIT_PERIOD_S``; the policy's actions are residuals about it (a policy file states its
+reference's lift in its metadata, ``swing_lift_m``; 0, no reference, when absent)."""
 
 from __future__ import annotations
 
@@ -47,6 +50,10 @@ ACTION_SIZE = 10
 #: The stance the policy acts around: hip pitch −30°, knee 60° (the standing pose), hips neutral.
 STAND_HIP_PITCH_RAD = -math.pi / 6
 STAND_KNEE_RAD = math.pi / 3
+#: Thigh and shank length [m] (the URDF's: hip pitch to knee, knee to wheel centre).
+LEG_LINK_M = 0.25
+#: The swing foot's clearance at mid-swing [m] of the reference gait (and of the swing-height reward).
+SWING_LIFT_M = 0.06
 #: Command scales (the observation divides by them) and the ranges trained on.
 COMMAND_SCALE = np.array([0.5, 0.2, 1.0])
 COMMAND_RANGE = np.array([[-0.2, 0.4], [-0.15, 0.15], [-0.5, 0.5]])
@@ -110,13 +117,42 @@ def observation(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarray,
     return out
 
 
+def swing_foot(phase_t_s: float) -> tuple[int, float]:
+    """(swing leg: 0 left, 1 right; progress through its swing in [0, 1)) at gait time
+    ``phase_t_s``: the right foot swings in the first half period (while sin(phase) ≥ 0), the left
+    in the second."""
+    phi = (phase_t_s / GAIT_PERIOD_S) % 1.0
+    return (1, 2.0 * phi) if phi < 0.5 else (0, 2.0 * phi - 1.0)
+
+
+def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float) -> np.ndarray:
+    """The reference gait the policy's leg actions are added to: the swing leg shortened by a half
+    sine of ``lift_m`` (hip pitch −δ, knee +2δ, which keeps the wheel under the hip: thigh and shank
+    are both ``LEG_LINK_M``), the stance leg as it stands. Eight offsets [rad], the legs' order of
+    :class:`LegJoints`. Zero when ``lift_m`` is 0 (a policy trained without a reference)."""
+    out = np.zeros(len(joints.legs))
+    if lift_m <= 0.0:
+        return out
+    swing, s = swing_foot(phase_t_s)
+    h = lift_m * math.sin(math.pi * s)
+    a0 = -STAND_HIP_PITCH_RAD  # the stance's half knee angle
+    delta = math.acos(max(-1.0, math.cos(a0) - h / (2.0 * LEG_LINK_M))) - a0
+    per_leg = len(joints.legs) // 2
+    out[swing * per_leg + 2] = -delta  # hip pitch
+    out[swing * per_leg + 3] = 2.0 * delta  # knee
+    return out
+
+
 def joint_targets(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarray, lower: np.ndarray,
-                  upper: np.ndarray, action) -> np.ndarray:
-    """Ten joint-position targets from ``action`` (clipped to [-1, 1]; the legs' clamped to the
-    joint ranges)."""
+                  upper: np.ndarray, action, reference: np.ndarray | None = None) -> np.ndarray:
+    """Ten joint-position targets from ``action`` (clipped to [-1, 1]) added to ``reference`` (the
+    legs' eight offsets of :func:`reference_offsets`, none by default), the legs' clamped to the
+    joint ranges."""
     a = np.clip(np.asarray(action, float), -1.0, 1.0)
     q = q_stand.copy()
     q[joints.legs] += ACTION_SCALE_RAD * a[:8]
+    if reference is not None:
+        q[joints.legs] += reference
     q = np.clip(q, lower, upper)
     q[joints.wheels] = wheel_brake + WHEEL_ACTION_SCALE_RAD * a[8:]
     return q
