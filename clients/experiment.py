@@ -16,7 +16,11 @@
 
 Each run is a scenario played by the scripted teleop client code against a lockstep stack (so
 runs are repeatable); each writes its ground-truth CSV, each experiment a figures CSV and a PNG.
-The walking variant of the stability experiment (``--gait walk``) needs the walking policy.
+- **stability, walking** (``--gait walk``): the same RMS figures while walking forward at 0.3 m/s
+  (``scenarios/walk_forward.toml``, the window from 5 s to 25 s) for each configuration that has a
+  walking policy in ``policies/`` (``walk_10dof.npz``, ``walk_8dof.npz``, ``walk_6dof.npz``: one
+  policy per configuration, the locks are not an input of the policy); a configuration without
+  one is left out and said so, and none at all is an error.
 """
 
 from __future__ import annotations
@@ -46,6 +50,9 @@ NAME = "experiment"
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 TWIST_START_S = 3.0  # when twist.toml starts its twist
 STABILITY_WINDOW_S = (2.3, 12.5)  # the obstacle course: spreading/steering begins → stop
+WALK_WINDOW_S = (5.0, 25.0)  # walk_forward.toml: 0.3 m/s forward
+POLICIES = Path(__file__).resolve().parents[1] / "policies"
+WALK_CONFIGS = {"10 DOF": ("10dof", ()), "8 DOF": ("8dof", ("hip_yaw",)), "6 DOF": ("6dof", ("hip_roll", "hip_yaw"))}
 
 
 def _with_manoeuvre(timeline: Timeline, **params) -> Timeline:
@@ -59,11 +66,28 @@ def twist_runs() -> dict[str, Timeline]:
     return {"10 DOF": twist, "8 DOF": _with_manoeuvre(with_locks(twist, ("hip_yaw",)), by="wheels")}
 
 
-def stability_runs(gait: str = "slide") -> dict[str, Timeline]:
-    """The stability course per DOF for ``gait`` (``slide``; ``walk`` comes with the walking policy)."""
+def walk_stability_runs(policies: Path = POLICIES) -> dict[str, Timeline]:
+    """Forward walking per DOF, for the configurations with a policy file in ``policies``."""
+    walk = load_timeline(SCENARIOS / "walk_forward.toml")
+    runs, missing = {}, []
+    for config, (name, locks) in WALK_CONFIGS.items():
+        if (policies / f"walk_{name}.npz").is_file():
+            runs[config] = with_locks(walk, locks) if locks else walk
+        else:
+            missing.append(f"{config} (no {policies.name}/walk_{name}.npz)")
+    if not runs:
+        raise InvalidInputError(f"the walking stability experiment needs a walking policy in {policies}: none found")
+    if missing:
+        log(NAME, "walking stability: left out " + ", ".join(missing) + "; train one with python -m "
+            "training.train_walk --lock …")
+    return runs
+
+
+def stability_runs(gait: str = "slide", policies: Path = POLICIES) -> dict[str, Timeline]:
+    """The stability course per DOF for ``gait`` (``slide``: the obstacle course; ``walk``:
+    :func:`walk_stability_runs`)."""
     if gait == "walk":
-        raise InvalidInputError("the walking variant of the stability experiment needs the walking policy "
-                                "(WALK mode), which this controller does not have yet")
+        return walk_stability_runs(policies)
     if gait != "slide":
         raise InvalidInputError(f"gait {gait!r}: expected slide or walk")
     course = load_timeline(SCENARIOS / "obstacle_avoidance.toml")
@@ -104,6 +128,13 @@ def stability_figures(run: Run) -> dict[str, float]:
              "max_x_m", "fell")}
 
 
+def walk_stability_figures(run: Run) -> dict[str, float]:
+    a, b = WALK_WINDOW_S
+    return {name: run.metric(name, a, b) for name in
+            ("roll_rms_deg", "pitch_rms_deg", "roll_rate_rms_deg_s", "pitch_rate_rms_deg_s", "forward_m",
+             "walk_s", "fell")}
+
+
 def _write_figures(path: Path, figures: dict[str, dict[str, float]]) -> None:
     names = list(next(iter(figures.values())))
     with open(path, "w", newline="") as f:
@@ -132,7 +163,7 @@ def _plot_twist(path: Path, runs: dict[str, Run], figures) -> None:
     plot_panels(path, [yaw_panel, rate_panel], ncols=2, figsize=(11, 4))
 
 
-def _plot_stability(path: Path, runs: dict[str, Run], figures) -> None:
+def _plot_stability(path: Path, runs: dict[str, Run], figures, walking: bool = False) -> None:
     from whleaper.plots import Panel, Series, draw_panel, pyplot, save_figure
     fig, (ax, bx) = pyplot().subplots(1, 2, figsize=(12, 4.2))
     names = ("roll_rms_deg", "pitch_rms_deg", "roll_rate_rms_deg_s", "pitch_rate_rms_deg_s")
@@ -142,10 +173,11 @@ def _plot_stability(path: Path, runs: dict[str, Run], figures) -> None:
     for i, config in enumerate(configs):
         ax.bar(np.arange(len(names)) + i * width, [figures[config][n] for n in names], width, label=config)
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, labels)
-    ax.set(ylabel="RMS", title="Base stability over the obstacle course (sliding, 0.5 m/s)")
+    ax.set(ylabel="RMS", title="Base stability walking forward (0.3 m/s)" if walking else
+           "Base stability over the obstacle course (sliding, 0.5 m/s)")
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
-    a, b = STABILITY_WINDOW_S
+    a, b = WALK_WINDOW_S if walking else STABILITY_WINDOW_S
     roll = Panel("Base roll over the course", "base roll [°]", [])
     for config, run in runs.items():
         tab = run.table()
@@ -156,18 +188,24 @@ def _plot_stability(path: Path, runs: dict[str, Run], figures) -> None:
     save_figure(fig, path)
 
 
-def run_experiments(out: Path, only: str | None = None, gait: str = "slide", timing: str = "lockstep") -> dict:
-    """Runs the experiments into ``out``; returns {experiment: {configuration: figures}}."""
+def run_experiments(out: Path, only: str | None = None, gait: str = "slide", timing: str = "lockstep",
+                    policies: Path = POLICIES) -> dict:
+    """Runs the experiments into ``out``; returns {experiment: {configuration: figures}}.
+    ``policies``: the walking policies' directory (the controller's ``--policy-dir``)."""
     out.mkdir(parents=True, exist_ok=True)
     plans = {}
     if only in (None, "twist"):
         plans["twist"] = (twist_runs(), twist_figures, _plot_twist)
     if only in (None, "stability"):
-        plans["stability"] = (stability_runs(gait), stability_figures, _plot_stability)
+        if gait == "walk":
+            plans["stability_walk"] = (stability_runs(gait, policies), walk_stability_figures,
+                                       lambda path, runs, figures: _plot_stability(path, runs, figures, walking=True))
+        else:
+            plans["stability"] = (stability_runs(gait), stability_figures, _plot_stability)
     robot = load_whleaper()
     limits = (robot.lower_rad, robot.upper_rad)
     results = {}
-    with Stack(timing=timing) as stack, StackClient(stack.robot_id, [stack.connect], telemetry=True,
+    with Stack(timing=timing, controller_args=["--policy-dir", str(policies)]) as stack, StackClient(stack.robot_id, [stack.connect], telemetry=True,
                                                      truth=True) as client:
         for name, (timelines, figures_of, plot) in plans.items():
             runs, figures = {}, {}
@@ -190,9 +228,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("experiments"), help="directory for the CSVs and PNGs")
     parser.add_argument("--only", choices=("twist", "stability"))
     parser.add_argument("--gait", choices=("slide", "walk"), default="slide", help="stability experiment's gait")
+    parser.add_argument("--policy-dir", type=Path, default=POLICIES, help="walking policies (walk_<config>.npz)")
     args = parser.parse_args(argv)
     try:
-        results = run_experiments(args.out, args.only, args.gait)
+        results = run_experiments(args.out, args.only, args.gait, policies=args.policy_dir)
     except InvalidInputError as exc:
         log(NAME, str(exc))
         return 2

@@ -37,7 +37,12 @@ def test_dof_experiments_write_their_figures_and_plots(tmp_path):
     assert len(list(tmp_path.glob("*dof.csv"))) == 5  # the ground truth of every run
 
 
-def test_the_walking_variant_says_it_needs_the_policy():
-    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "experiment", "--only", "stability", "--gait", "walk"],
+def test_the_walking_variant_needs_a_policy_and_says_which_configurations_it_leaves_out(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "experiment", "--only", "stability", "--gait", "walk",
+                          "--policy-dir", str(tmp_path), "--out", str(tmp_path / "out")],
                          capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "needs the walking policy" in out.stderr + out.stdout
+    assert out.returncode == 2 and "needs a walking policy" in out.stderr + out.stdout
+    from clients.experiment import walk_stability_runs
+    (tmp_path / "walk_10dof.npz").write_bytes(b"")
+    runs = walk_stability_runs(tmp_path)  # 10 DOF only; the 8- and 6-DOF walks are left out
+    assert set(runs) == {"10 DOF"} and all(e.lock in (None, ()) for e in runs["10 DOF"].entries)

@@ -272,8 +272,13 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
         normalized = np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + norm.epsilon), -10, 10)
         action, _ = model.predict(normalized.astype(np.float32), deterministic=True)
         assert np.clip(policy(obs), -1, 1) == pytest.approx(action, abs=1e-5)
-    again = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3"], capture_output=True, text=True, timeout=300,
+                           cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
+    # Exploration reset to a standard deviation of e^-2.3 ≈ 0.10 (from the initial e^-1.5 ≈ 0.22),
+    # then one update of 1024 steps: it stays near 0.10.
+    std = PPO.load(str(run / "model.zip"), device="cpu").policy.log_std.exp().detach().numpy()
+    assert np.all(np.abs(std - math.exp(-2.3)) < 0.02), std
     rows = (run / "progress.csv").read_text().splitlines()
     assert rows[0] == "steps,ep_reward,ep_len_s,wall_s" and int(rows[-1].split(",")[0]) == 2048

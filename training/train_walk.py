@@ -110,6 +110,8 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=int, default=10, help="passes over each rollout")
     p.add_argument("--batch", type=int, default=512, help="minibatch size")
     p.add_argument("--log-std-init", type=float, default=-1.5, help="initial log standard deviation of the actions")
+    p.add_argument("--reset-log-std", type=float, metavar="LOG_STD",
+                   help="with --resume: set the actions' log standard deviation (more exploration for a new stage)")
     p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
                    help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
@@ -143,6 +145,9 @@ def main(argv=None) -> int:
             return 2
         venv = VecNormalize.load(str(norm_file), venv)
         model = PPO.load(str(ckpt), env=venv, device="cpu")
+        if args.reset_log_std is not None:
+            with torch.no_grad():
+                model.policy.log_std.fill_(args.reset_log_std)
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=0.99)
         model = PPO("MlpPolicy", venv, learning_rate=3e-4, n_steps=args.n_steps, batch_size=args.batch,
