@@ -93,6 +93,29 @@ def test_the_reference_gait_lifts_each_swing_foot_straight_up_by_its_clearance_i
     assert not reference_offsets(joints, 0.1, 0.0).any()  # a policy trained without a reference
 
 
+def test_the_striding_reference_places_the_swing_foot_ahead_by_the_commanded_speed(robot):
+    """Each wheel goes from v T/4 behind its hip to v T/4 ahead over its swing and back over its
+    stance: the base moves at v over the standing foot (0.3 m/s forward, 0.1 m/s left)."""
+    joints = LegJoints.for_robot(robot)
+    q_stand = stand_pose(robot)
+    stand = wheel_centres(robot, q_stand)
+    v = np.array([0.3, 0.1])
+    quarter = 0.25 * GAIT_PERIOD_S * v  # 4.5 cm forward, 1.5 cm sideways
+
+    def offsets(t):
+        q = joint_targets(joints, q_stand, np.zeros(2), robot.lower_rad, robot.upper_rad, np.zeros(ACTION_SIZE),
+                          reference_offsets(joints, t, 0.04, (v[0], v[1], 0.0)))
+        return {side: c - stand[side] for side, c in wheel_centres(robot, q).items()}
+
+    start, mid, end = offsets(0.0), offsets(0.25 * GAIT_PERIOD_S), offsets(0.5 * GAIT_PERIOD_S - 1e-9)
+    assert start["right"][:2] == pytest.approx(-quarter, abs=1e-3)  # the right foot swings: from behind
+    assert end["right"][:2] == pytest.approx(quarter, abs=1e-3)  # to ahead
+    assert start["left"][:2] == pytest.approx(quarter, abs=1e-3) and end["left"][:2] == pytest.approx(-quarter, abs=1e-3)
+    assert mid["right"][2] == pytest.approx(0.04, abs=1e-6) and abs(mid["left"][2]) < 1e-9  # mid-swing: lifted
+    still = reference_offsets(joints, 0.1, 0.04, (0.0, 0.0, 0.5))  # no speed: in place, as without a stride
+    assert still == pytest.approx(reference_offsets(joints, 0.1, 0.04), abs=1e-12)
+
+
 def test_policy_file_round_trips_and_bad_files_are_refused(tmp_path):
     policy = random_policy()
     path = tmp_path / "p.npz"
@@ -242,13 +265,15 @@ def test_training_environment_steps_observes_and_ends_on_a_fall():
 
 def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
     from training.train_walk import CURRICULUM, stage_weights
-    assert stage_weights(0, {}) == (0, {}, 0.0)
+    assert stage_weights(0, {}) == (0, {}, 0.0, False)
     start = CURRICULUM[1][0]
-    index, weights, lift = stage_weights(start + 1, {"alive": 2.0})
+    index, weights, lift, stride = stage_weights(start + 1, {"alive": 2.0})
     assert index == 1 and weights["gait"] > 0 and weights["swing_height"] > 0 and weights["foot_slip"] < 0
-    assert lift == 0.0 and weights["alive"] == 2.0 and stage_weights(5, {"alive": 2.0}) == (0, {"alive": 2.0}, 0.0)
-    lifts = [stage_weights(s, {})[2] for s, _, _ in CURRICULUM]
-    assert lifts == sorted(lifts) and lifts[-1] == pytest.approx(SWING_LIFT_M)  # the lift only grows, to 6 cm
+    assert (lift, stride) == (0.0, False) and weights["alive"] == 2.0
+    assert stage_weights(5, {"alive": 2.0}) == (0, {"alive": 2.0}, 0.0, False)
+    lifts = [stage_weights(s, {})[2] for s, *_ in CURRICULUM]
+    assert lifts == sorted(lifts) and 0.03 <= lifts[-1] <= SWING_LIFT_M  # the lift only grows, to 3–6 cm
+    assert stage_weights(CURRICULUM[-1][0], {})[3]  # the last stage strides
 
 
 def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_resumes(tmp_path):

@@ -27,22 +27,24 @@ ROOT = Path(__file__).resolve().parents[1]
 POLICIES = ROOT / "policies"
 _STEP = {"gait": 1.0, "air_time": 1.0, "foot_slip": -5.0, "swing_height": 2.0}
 #: The curriculum: (from this many steps, reward weights over training.walk_env.WEIGHTS, the
-#: reference gait's swing lift [m]). First balance and track the command (a robot that cannot stand
+#: reference gait's swing lift [m], whether the reference strides with the command). First balance and track the command (a robot that cannot stand
 #: yet falls when made to step); then step: the gait and air-time rewards up, the swing foot
 #: rewarded for following its clearance profile (a dense signal: a little lift earns a little), and
 #: a foot that rolls or slides on the ground penalised. By 2 M steps the first stage's policy
 #: shuffled itself along on its braked wheels, feet down; 2.5 M steps of the stepping rewards
 #: alone stopped the shuffle but lifted no foot. So from 4.5 M steps the actions become residuals
 #: about a reference gait that steps in place (:func:`whleaper.walking.reference_offsets`), its lift
-#: raised in three steps so that the balancing policy is never far from what it can recover.
-CURRICULUM = [(0, {}, 0.0), (2_000_000, _STEP, 0.0), (4_500_000, _STEP, 0.02), (5_500_000, _STEP, 0.04),
-              (6_500_000, _STEP, 0.06)]
+#: raised in steps so that the balancing policy is never far from what it can recover; then the
+#: reference also strides (the feet placed ahead and behind by the commanded speed).
+CURRICULUM = [(0, {}, 0.0, False), (2_000_000, _STEP, 0.0, False), (4_500_000, _STEP, 0.02, False),
+              (5_500_000, _STEP, 0.04, False), (6_500_000, _STEP, 0.04, True)]
 
 
-def stage_weights(steps: int, overrides: dict) -> tuple[int, dict, float]:
-    """(stage index, reward weights, reference lift [m]) in force at ``steps``."""
-    index = max(i for i, (start, _, _) in enumerate(CURRICULUM) if steps >= start)
-    return index, {**CURRICULUM[index][1], **overrides}, CURRICULUM[index][2]
+def stage_weights(steps: int, overrides: dict) -> tuple[int, dict, float, bool]:
+    """(stage index, reward weights, reference lift [m], reference stride) in force at ``steps``."""
+    index = max(i for i, (start, *_) in enumerate(CURRICULUM) if steps >= start)
+    _, weights, lift, stride = CURRICULUM[index]
+    return index, {**weights, **overrides}, lift, stride
 
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict):
@@ -79,7 +81,7 @@ def plot_curve(rows: list[dict], path: Path, title: str) -> None:
     ax[1].plot(steps, [float(r["ep_len_s"]) for r in rows])
     ax[1].set_xlabel("environment steps [M]"), ax[1].set_ylabel("mean episode length [s] (limit 20)"), ax[1].grid(alpha=0.3)
     for a in ax:
-        for start, _, _ in CURRICULUM[1:]:
+        for start, *_ in CURRICULUM[1:]:
             a.axvline(start / 1e6, color="0.5", ls="--", lw=1)
     ax[0].text(CURRICULUM[1][0] / 1e6, ax[0].get_ylim()[1], " step", va="top", fontsize=8, color="0.35")
     ax[0].text(CURRICULUM[2][0] / 1e6, ax[0].get_ylim()[1], " reference gait", va="top", fontsize=8, color="0.35")
@@ -160,13 +162,13 @@ def main(argv=None) -> int:
     stage = [-1]
 
     def apply_stage() -> None:
-        index, w, lift = stage_weights(model.num_timesteps, overrides)
+        index, w, lift, stride = stage_weights(model.num_timesteps, overrides)
         if index != stage[0]:
             stage[0] = index
-            venv.env_method("set_stage", w, lift)
-            meta.update(stage=index, weights=w, swing_lift_m=lift)
+            venv.env_method("set_stage", w, lift, stride)
+            meta.update(stage=index, weights=w, swing_lift_m=lift, stride=stride)
             print(f"curriculum stage {index} from {model.num_timesteps} steps: weights {w or 'as WEIGHTS'}, "
-                  f"reference lift {lift * 100:.0f} cm", flush=True)
+                  f"reference lift {lift * 100:.0f} cm{', striding' if stride else ''}", flush=True)
 
     def save() -> None:
         model.save(str(ckpt))

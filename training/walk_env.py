@@ -48,15 +48,17 @@ class WalkEnv(gym.Env):
     :data:`whleaper.walking.COMMAND_RANGE` (a fifth of them zero: standing still, stepping);
     ``randomize``: friction, mass and pushes; ``episode_s``: the time limit; ``weights``: reward
     weights other than :data:`WEIGHTS`'s; ``reference_lift_m``: the reference gait's swing-foot
-    lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none)."""
+    lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
+    ``reference_stride``: whether the reference also strides with the command."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
-                 reference_lift_m: float = 0.0):
+                 reference_lift_m: float = 0.0, reference_stride: bool = False):
         self.weights = {**WEIGHTS, **(weights or {})}
         self.reference_lift_m = float(reference_lift_m)
+        self.reference_stride = bool(reference_stride)
         self.robot = load_whleaper()
         self.world = SimWorld(self.robot, dt=physics_dt, seed=seed)
         self.substeps = max(1, round(POLICY_DT_S / physics_dt))
@@ -117,7 +119,8 @@ class WalkEnv(gym.Env):
         w, c = self.world, self.world.client
         action = np.clip(np.asarray(action, float), -1.0, 1.0)
         q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
-                              reference_offsets(self.joints, self.phase_t, self.reference_lift_m))
+                              reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
+                                                self.command if self.reference_stride else None))
         command = (q_des, self._zero, self.kp, self.kd, self._zero)
         tau_sq = 0.0
         for _ in range(self.substeps):
@@ -148,10 +151,11 @@ class WalkEnv(gym.Env):
         """Reward weights from now on: :data:`WEIGHTS` updated with ``weights`` (a curriculum stage)."""
         self.weights = {**WEIGHTS, **weights}
 
-    def set_stage(self, weights: dict, reference_lift_m: float) -> None:
-        """A curriculum stage: reward weights (as :meth:`set_weights`) and the reference gait's lift."""
+    def set_stage(self, weights: dict, reference_lift_m: float, reference_stride: bool = False) -> None:
+        """A curriculum stage: reward weights (as :meth:`set_weights`) and the reference gait."""
         self.set_weights(weights)
         self.reference_lift_m = float(reference_lift_m)
+        self.reference_stride = bool(reference_stride)
 
     # --- pieces -------------------------------------------------------------------------------
 

@@ -61,6 +61,7 @@ class Walker:
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
+        self.stride = bool(policy.meta.get("stride", False))
         self.phase = WalkPhase.SETTLE
         self.t_phase = 0.0
         self.still_since: float | None = None
@@ -128,7 +129,8 @@ class Walker:
                                   cmd, self.policy_t)
                 action = np.clip(self.policy(obs), -1.0, 1.0)
                 self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
-                                           reference_offsets(self.joints, self.policy_t, self.lift_m))
+                                           reference_offsets(self.joints, self.policy_t, self.lift_m,
+                                                             cmd if self.stride else None))
                 self.last_action = action
                 self.policy_t += POLICY_DT_S
                 self.next_policy_t += POLICY_DT_S

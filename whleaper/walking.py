@@ -52,6 +52,8 @@ STAND_HIP_PITCH_RAD = -math.pi / 6
 STAND_KNEE_RAD = math.pi / 3
 #: Thigh and shank length [m] (the URDF's: hip pitch to knee, knee to wheel centre).
 LEG_LINK_M = 0.25
+#: Hip to wheel centre [m] in the stance (2 × LEG_LINK_M × cos 30°).
+STANCE_LEG_M = 2.0 * LEG_LINK_M * math.cos(math.pi / 6)
 #: The swing foot's clearance at mid-swing [m] of the reference gait (and of the swing-height reward).
 SWING_LIFT_M = 0.06
 #: Command scales (the observation divides by them) and the ranges trained on.
@@ -125,11 +127,16 @@ def swing_foot(phase_t_s: float) -> tuple[int, float]:
     return (1, 2.0 * phi) if phi < 0.5 else (0, 2.0 * phi - 1.0)
 
 
-def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float) -> np.ndarray:
-    """The reference gait the policy's leg actions are added to: the swing leg shortened by a half
-    sine of ``lift_m`` (hip pitch −δ, knee +2δ, which keeps the wheel under the hip: thigh and shank
-    are both ``LEG_LINK_M``), the stance leg as it stands. Eight offsets [rad], the legs' order of
-    :class:`LegJoints`. Zero when ``lift_m`` is 0 (a policy trained without a reference)."""
+def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, command=None) -> np.ndarray:
+    """The reference gait the policy's leg actions are added to. Eight offsets [rad], the legs'
+    order of :class:`LegJoints`; zero when ``lift_m`` is 0 (a policy trained without a reference).
+
+    - Lift: the swing leg shortened by a half sine of ``lift_m`` (hip pitch −δ, knee +2δ, which
+      keeps the wheel under the hip: thigh and shank are both ``LEG_LINK_M``).
+    - Stride, when ``command`` (forward, lateral m/s, …) is given: each wheel's position under its
+      hip goes from ``v T/4`` ahead to ``v T/4`` behind over its stance (so the base moves at ``v``
+      over the standing foot) and back over its swing, by a cosine: hip pitch (forward) and hip roll
+      (sideways) turn the whole leg about the hip."""
     out = np.zeros(len(joints.legs))
     if lift_m <= 0.0:
         return out
@@ -140,6 +147,14 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float) -> np.
     per_leg = len(joints.legs) // 2
     out[swing * per_leg + 2] = -delta  # hip pitch
     out[swing * per_leg + 3] = 2.0 * delta  # knee
+    if command is not None:
+        half = 0.25 * GAIT_PERIOD_S * np.clip(np.asarray(command, float)[:2], COMMAND_RANGE[:2, 0], COMMAND_RANGE[:2, 1])
+        for leg in (0, 1):
+            # Where the wheel is under the hip, in units of ``half``: −1 (behind) → +1 (ahead) in swing.
+            where = -math.cos(math.pi * s) if leg == swing else math.cos(math.pi * s)
+            dx, dy = where * half / STANCE_LEG_M
+            out[leg * per_leg + 2] += -math.asin(dx)  # hip pitch about +y: a positive angle swings the wheel back
+            out[leg * per_leg + 0] += (-1.0 if leg == 0 else 1.0) * math.asin(dy)  # hip roll: left axis −x, right +x
     return out
 
 
