@@ -91,6 +91,8 @@ def main(argv=None) -> int:
                         "MCAP file (the recorder starts before the teleop client and stops first)")
     parser.add_argument("--lock", metavar="KINDS", help="scenario: lock these joint kinds instead (e.g. hip_yaw: 8 DOF; "
                         "hip_roll,hip_yaw: 6 DOF)")
+    parser.add_argument("--policy-dir", type=Path, help="the controller's walking policies (walk_<config>.npz; default "
+                        "policies/)")
     args = parser.parse_args(argv)
     if args.list:
         for path in sorted(SCENARIOS.glob("*.toml")):
@@ -108,7 +110,7 @@ def main(argv=None) -> int:
     if hardware and not (args.gamepad or args.keyboard or args.no_teleop):
         args.no_teleop, args.keep = True, True  # the scripts drive the simulator (its support, its terrain)
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
-                  config=args.config, router_listen=args.router_listen,
+                  controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [], config=args.config, router_listen=args.router_listen,
                   robot_side=args.robot, bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C

@@ -242,6 +242,40 @@ def test_walk_to_slide_hands_back_only_between_two_swings_of_the_reference_gait(
     assert last_swing_knee > 0.3  # the knee bent by 2δ ≈ 0.38 rad at mid-swing
 
 
+
+def test_walk_to_slide_waits_for_a_still_base_before_handing_back_and_not_forever(robot):
+    """The LQR is handed a pendulum near rest: at a touch-down with the base pitching at 0.5 rad/s
+    the hand-back waits; once the rate is under 0.3 rad/s it goes at the next touch-down; a base
+    that never stills is handed back after stop_max_s all the same."""
+    from whleaper.walker import Walker
+    policy = random_policy(scale=0.0)
+    policy.meta["swing_lift_m"] = SWING_LIFT_M
+    q = stand_pose(robot)
+
+    def handback_time(rate_at) -> float:
+        walker = Walker(robot, policy)
+        walker.start_policy(0.0, q)
+        walker.stop(0.0)
+        t = 0.0
+        while walker.phase != WalkPhase.HANDBACK:
+            walker.tick(t, (1, 0, 0, 0), np.array([0.0, rate_at(t), 0.0]), q, np.zeros(10), np.zeros(3))
+            t = round(t + 0.001, 6)
+            assert t < 10.0
+        return t - 0.001
+
+    half = 0.5 * GAIT_PERIOD_S
+    assert handback_time(lambda t: 0.0) == pytest.approx(2 * half, abs=0.0015)  # the touch-down at stop_s (0.6 s)
+    # rocking until 1.45 s: not at 0.6, 0.9 or 1.2 s but at the touch-down after it stilled (1.5 s)
+    assert handback_time(lambda t: 0.5 if t < 1.45 else 0.1) == pytest.approx(5 * half, abs=0.0015)
+    never = handback_time(lambda t: 0.5)
+    stop_max = walker_settings().stop_max_s
+    assert stop_max <= never <= stop_max + half + 0.002  # the first touch-down after stop_max_s
+
+
+def walker_settings():
+    from whleaper.walker import WalkSettings
+    return WalkSettings()
+
 # --- the training environment and command (PyTorch and stable-baselines3: the 'train' extra) ----
 
 
@@ -274,6 +308,10 @@ def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait
     lifts = [stage_weights(s, {})[2] for s, *_ in CURRICULUM]
     assert lifts == sorted(lifts) and 0.03 <= lifts[-1] <= SWING_LIFT_M  # the lift only grows, to 3–6 cm
     assert stage_weights(CURRICULUM[-1][0], {})[3]  # the last stage strides
+    first_reference = next(st for st in CURRICULUM if st.lift > 0)
+    # entering the reference gait re-opens exploration (the spread had collapsed) and keeps it open
+    assert first_reference.log_std is not None and math.exp(first_reference.log_std) >= 0.05
+    assert first_reference.ent_coef > 0
 
 
 def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_resumes(tmp_path):
@@ -307,3 +345,24 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     assert np.all(np.abs(std - math.exp(-2.3)) < 0.02), std
     rows = (run / "progress.csv").read_text().splitlines()
     assert rows[0] == "steps,ep_reward,ep_len_s,wall_s" and int(rows[-1].split(",")[0]) == 2048
+
+
+def test_entering_a_curriculum_stage_resets_exploration_and_sets_the_entropy_bonus_and_step_size(tmp_path, monkeypatch, capsys):
+    """A stage with ``log_std`` / ``ent_coef`` (the reference gait's first) kicks PPO's action
+    spread back up when training enters it: a run from scratch gets the same kick the committed
+    run got by hand when it was resumed with --reset-log-std."""
+    import training.train_walk as tw
+    from stable_baselines3 import PPO
+    monkeypatch.setattr(tw, "CURRICULUM", [tw.Stage(0, {}, 0.0, False),
+                                           tw.Stage(300, tw._GAIT, 0.02, False, log_std=-0.5, ent_coef=0.01,
+                                                    learning_rate=1e-4)])
+    run = tmp_path / "run"
+    assert tw.main(["--steps", "1024", "--envs", "1", "--run-dir", str(run), "--policy-out", str(tmp_path / "p.npz"),
+                    "--no-progress-bar"]) == 0
+    printed = capsys.readouterr().out
+    assert "curriculum stage 1: actions' log std reset to -0.5" in printed
+    model = PPO.load(str(run / "model.zip"), device="cpu")
+    # from e^-1.5 ≈ 0.22 up to e^-0.5 ≈ 0.61 at 512 steps, then two updates that barely move it
+    assert np.all(np.abs(model.policy.log_std.detach().numpy() + 0.5) < 0.05)
+    assert model.ent_coef == pytest.approx(0.01) and model.lr_schedule(1.0) == pytest.approx(1e-4)
+    assert json.loads(printed.strip().splitlines()[-1])["swing_lift_m"] == 0.02  # the stage's reference

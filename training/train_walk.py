@@ -22,29 +22,63 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICIES = ROOT / "policies"
 _STEP = {"gait": 1.0, "air_time": 1.0, "foot_slip": -5.0, "swing_height": 2.0}
-#: The curriculum: (from this many steps, reward weights over training.walk_env.WEIGHTS, the
-#: reference gait's swing lift [m], whether the reference strides with the command). First balance and track the command (a robot that cannot stand
-#: yet falls when made to step); then step: the gait and air-time rewards up, the swing foot
-#: rewarded for following its clearance profile (a dense signal: a little lift earns a little), and
-#: a foot that rolls or slides on the ground penalised. By 2 M steps the first stage's policy
-#: shuffled itself along on its braked wheels, feet down; 2.5 M steps of the stepping rewards
-#: alone stopped the shuffle but lifted no foot. So from 4.5 M steps the actions become residuals
-#: about a reference gait that steps in place (:func:`whleaper.walking.reference_offsets`), its lift
-#: raised in steps so that the balancing policy is never far from what it can recover; then the
-#: reference also strides (the feet placed ahead and behind by the commanded speed).
-CURRICULUM = [(0, {}, 0.0, False), (2_000_000, _STEP, 0.0, False), (4_500_000, _STEP, 0.02, False),
-              (5_500_000, _STEP, 0.04, False), (6_500_000, _STEP, 0.04, True)]
+_GAIT = {**_STEP, "gait": 2.0, "air_time": 2.0, "swing_height": 4.0}
+
+
+class Stage(NamedTuple):
+    """A curriculum stage: from ``start`` environment steps, reward ``weights`` over
+    training.walk_env.WEIGHTS, the reference gait's swing ``lift`` [m] and whether it ``stride``s
+    with the command; ``log_std``: the actions' log standard deviation reset to this when training
+    enters the stage (more exploration for a new task); ``ent_coef``: PPO's entropy bonus from
+    the stage on; ``learning_rate``: Adam's step size from the stage on (smaller to fine-tune)."""
+
+    start: int
+    weights: dict
+    lift: float
+    stride: bool
+    log_std: float | None = None
+    ent_coef: float | None = None
+    learning_rate: float | None = None
+
+
+#: The curriculum. First balance and track the command (a robot that cannot stand yet falls when
+#: made to step); then step: the gait and air-time rewards up, the swing foot rewarded for
+#: following its clearance profile (a dense signal: a little lift earns a little), and a foot
+#: that rolls or slides on the ground penalised. By 2 M steps the first stage's policy shuffled
+#: itself along on its braked wheels, feet down; 2.5 M steps of the stepping rewards alone stopped
+#: the shuffle but lifted no foot. So from 4.5 M steps the actions become residuals about a
+#: reference gait that steps in place (:func:`whleaper.walking.reference_offsets`), its lift
+#: raised in steps so that the balancing policy is never far from what it can recover, with the
+#: gait rewards doubled and an exploration kick: by then PPO's action spread had collapsed to
+#: about 0.02 (no entropy bonus), so the stage resets it to e^-2.3 = 0.1 and keeps a small
+#: entropy bonus. Then the reference also strides (the feet placed ahead and behind by the
+#: commanded speed). At 9 M steps the stepping policy walked at a third of the commanded speed and
+#: its training episodes swung between 8 and 13 s: the last stage weighs command tracking more,
+#: with smaller steps and no entropy bonus.
+CURRICULUM = [
+    Stage(0, {}, 0.0, False),
+    Stage(2_000_000, _STEP, 0.0, False),
+    Stage(4_500_000, _GAIT, 0.02, False, log_std=-2.3, ent_coef=0.003),
+    Stage(5_500_000, _GAIT, 0.04, False),
+    Stage(6_500_000, _GAIT, 0.04, True),
+    Stage(9_000_000, {**_GAIT, "track_lin": 4.0}, 0.04, True, ent_coef=0.0, learning_rate=1e-4),
+]
 
 
 def stage_weights(steps: int, overrides: dict) -> tuple[int, dict, float, bool]:
     """(stage index, reward weights, reference lift [m], reference stride) in force at ``steps``."""
-    index = max(i for i, (start, *_) in enumerate(CURRICULUM) if steps >= start)
-    _, weights, lift, stride = CURRICULUM[index]
-    return index, {**weights, **overrides}, lift, stride
+    index = current_stage(steps)
+    stage = CURRICULUM[index]
+    return index, {**stage.weights, **overrides}, stage.lift, stage.stride
+
+
+def current_stage(steps: int) -> int:
+    return max(i for i, stage in enumerate(CURRICULUM) if steps >= stage.start)
 
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict):
@@ -83,8 +117,10 @@ def plot_curve(rows: list[dict], path: Path, title: str) -> None:
     for a in ax:
         for start, *_ in CURRICULUM[1:]:
             a.axvline(start / 1e6, color="0.5", ls="--", lw=1)
-    ax[0].text(CURRICULUM[1][0] / 1e6, ax[0].get_ylim()[1], " step", va="top", fontsize=8, color="0.35")
-    ax[0].text(CURRICULUM[2][0] / 1e6, ax[0].get_ylim()[1], " reference gait", va="top", fontsize=8, color="0.35")
+    for stage in CURRICULUM[1:]:
+        label = f" lift {stage.lift * 100:.0f} cm" if stage.lift else " step"
+        ax[0].text(stage.start / 1e6, ax[0].get_ylim()[1], label + (", stride" if stage.stride else ""), va="top",
+                   fontsize=7, color="0.35", rotation=90)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -114,9 +150,16 @@ def main(argv=None) -> int:
     p.add_argument("--log-std-init", type=float, default=-1.5, help="initial log standard deviation of the actions")
     p.add_argument("--reset-log-std", type=float, metavar="LOG_STD",
                    help="with --resume: set the actions' log standard deviation (more exploration for a new stage)")
+    p.add_argument("--learning-rate", type=float, help="Adam's step size (default 3e-4, or the curriculum stage's; "
+                   "also on --resume: a smaller one to fine-tune)")
+    p.add_argument("--ent-coef", type=float, help="entropy bonus (PPO's ent_coef; 0 from scratch), also on --resume: "
+                   "without one the actions' spread collapsed to about 0.02 within 2.5 M steps")
     p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
                    help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
+    args.learning_rate_given = args.learning_rate is not None
+    if args.learning_rate is None:
+        args.learning_rate = 3e-4
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
     import torch
@@ -146,25 +189,40 @@ def main(argv=None) -> int:
             print(f"no checkpoint in {run} to resume from", file=sys.stderr)
             return 2
         venv = VecNormalize.load(str(norm_file), venv)
-        model = PPO.load(str(ckpt), env=venv, device="cpu")
+        lr = args.learning_rate
+        model = PPO.load(str(ckpt), env=venv, device="cpu", custom_objects={"learning_rate": lr, "lr_schedule": lambda _: lr})
         if args.reset_log_std is not None:
             with torch.no_grad():
                 model.policy.log_std.fill_(args.reset_log_std)
+        if args.ent_coef is not None:
+            model.ent_coef = args.ent_coef
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=0.99)
-        model = PPO("MlpPolicy", venv, learning_rate=3e-4, n_steps=args.n_steps, batch_size=args.batch,
+        model = PPO("MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps, batch_size=args.batch,
                     n_epochs=args.epochs, gamma=0.99,
-                    gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
+                    gae_lambda=0.95, clip_range=0.2, ent_coef=args.ent_coef or 0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
                     policy_kwargs=dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=args.log_std_init),
                     verbose=0)
         progress.unlink(missing_ok=True)
     meta = {"config": name, "locked": sorted(args.lock), "physics_dt": args.physics_dt, "algorithm": "PPO (stable-baselines3)"}
     stage = [-1]
 
-    def apply_stage() -> None:
+    def apply_stage(entering: bool = True) -> None:
         index, w, lift, stride = stage_weights(model.num_timesteps, overrides)
         if index != stage[0]:
             stage[0] = index
+            kick = CURRICULUM[index]
+            if entering and kick.log_std is not None and args.reset_log_std is None:
+                with torch.no_grad():
+                    model.policy.log_std.fill_(kick.log_std)
+                print(f"curriculum stage {index}: actions' log std reset to {kick.log_std}", flush=True)
+            # the entropy bonus of the latest stage that sets one, unless --ent-coef says otherwise
+            if args.ent_coef is None:
+                model.ent_coef = next((st.ent_coef for st in reversed(CURRICULUM[:index + 1]) if st.ent_coef is not None), 0.0)
+            if not args.learning_rate_given:
+                lr = next((st.learning_rate for st in reversed(CURRICULUM[:index + 1]) if st.learning_rate is not None),
+                          args.learning_rate)
+                model.learning_rate, model.lr_schedule = lr, (lambda _: lr)
             venv.env_method("set_stage", w, lift, stride)
             meta.update(stage=index, weights=w, swing_lift_m=lift, stride=stride)
             print(f"curriculum stage {index} from {model.num_timesteps} steps: weights {w or 'as WEIGHTS'}, "
@@ -208,7 +266,7 @@ def main(argv=None) -> int:
                 self.last_save = self.model.num_timesteps
                 save()
 
-    apply_stage()
+    apply_stage(entering=False)  # a run resumed inside a stage does not redo its exploration kick
     if not args.export_only:
         print(f"training {name}: {args.steps:.3g} steps, {args.envs} environments "
               f"({'in worker processes' if args.subproc else 'in this process'}), run {run}", flush=True)

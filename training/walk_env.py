@@ -212,11 +212,12 @@ class WalkEnv(gym.Env):
         left_stance = math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S) >= 0.0
         expected = np.array([left_stance, not left_stance])
         gait = float(np.mean(foot == expected))
-        swing_height = 0.0  # the swing foot's wheel off the ground as a half sine of SWING_LIFT_M
+        swing_height = 0.0  # the swing foot's wheel off the ground as a half sine of the lift
         if self.weights["swing_height"]:
             swing = 1 if left_stance else 0
             z = pybullet.getLinkState(w.body, w.wheel_links[swing], physicsClientId=c)[0][2] - self.robot.wheel_radius_m
-            ref = SWING_LIFT_M * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
+            lift = self.reference_lift_m or SWING_LIFT_M  # the reference's own lift where there is one
+            ref = lift * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
             swing_height = math.exp(-((z - ref) / 0.05) ** 2)
         q = s.q
         excess = float(np.sum(np.maximum(self.soft_lower - q, 0) + np.maximum(q - self.soft_upper, 0)))

@@ -7,7 +7,8 @@ neutral, legs together) at standstill; once the pendulum is still there (``settl
 are braked and the policy takes over (its wheel targets stay within a radian of the braked
 angle: ankles, not drive). WALK → SLIDE: the policy is commanded to stand for
 ``stop_s`` (it steps in place) and until its reference gait is between two swings (both feet
-down), then the legs are brought to the stance with the wheels braked for ``handback_s`` and the
+down) with the base level and not rocking (at most ``stop_max_s``: the LQR catches a pendulum
+near rest), then the legs are brought to the stance with the wheels braked for ``handback_s`` and the
 LQR takes over, its references from the first estimate.
 
 The policy runs every :data:`whleaper.walking.POLICY_DECIMATION` ticks (50 Hz) on the observation
@@ -43,6 +44,9 @@ class WalkSettings:
     settle_rate_rad_s: float = 0.15  # pitch rate under which the pendulum counts as still
     settle_speed_m_s: float = 0.05  # forward speed under which the robot counts as stopped
     stop_s: float = 0.6  # [s] the policy at a zero command before the hand-back
+    stop_max_s: float = 3.0  # [s] hand back by then even if the base never was still
+    handback_rate_rad_s: float = 0.3  # roll and pitch rate under which the base counts as still
+    handback_tilt_rad: float = math.radians(4.0)  # and tilt
     handback_s: float = 0.1  # [s] stance, wheels braked, before the LQR
     fall_tilt_rad: float = math.radians(45.0)  # tilt beyond which WALK has fallen
 
@@ -116,7 +120,8 @@ class Walker:
         """(q_des, kp, kd) for all ten joints while the policy acts (WALK, STOP, HANDBACK)."""
         s = self.settings
         due = t_s >= self.next_policy_t - 1e-6
-        if self.phase == WalkPhase.STOP and t_s - self.t_phase >= s.stop_s and due and self._double_support():
+        if self.phase == WalkPhase.STOP and t_s - self.t_phase >= s.stop_s and due and self._double_support() \
+                and (self._still(quat_wxyz, gyro) or t_s - self.t_phase >= s.stop_max_s):
             self.phase, self.t_phase = WalkPhase.HANDBACK, t_s
         if self.phase == WalkPhase.HANDBACK:
             q_des = self.q_stand.copy()
@@ -139,6 +144,13 @@ class Walker:
                 self.evaluations += 1
             q_des = self.q_des.copy()
         return q_des, self.kp, self.kd
+
+    def _still(self, quat_wxyz, gyro) -> bool:
+        """Whether the base is level and not rocking: the LQR is handed a pendulum near rest."""
+        w, x, y, z = (float(v) for v in quat_wxyz)
+        cos_tilt = 1.0 - 2.0 * (x * x + y * y)  # the body z axis against the world's
+        s = self.settings
+        return cos_tilt > math.cos(s.handback_tilt_rad) and max(abs(float(gyro[0])), abs(float(gyro[1]))) < s.handback_rate_rad_s
 
     def _double_support(self) -> bool:
         """Whether the reference gait is between two swings (always, without a reference): the
