@@ -110,7 +110,8 @@ def main(argv=None) -> int:
     if hardware and not (args.gamepad or args.keyboard or args.no_teleop):
         args.no_teleop, args.keep = True, True  # the scripts drive the simulator (its support, its terrain)
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
-                  controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [], config=args.config, router_listen=args.router_listen,
+                  controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [],
+                  config=args.config, router_listen=args.router_listen,
                   robot_side=args.robot, bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C

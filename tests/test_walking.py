@@ -242,12 +242,11 @@ def test_walk_to_slide_hands_back_only_between_two_swings_of_the_reference_gait(
     assert last_swing_knee > 0.3  # the knee bent by 2δ ≈ 0.38 rad at mid-swing
 
 
-
 def test_walk_to_slide_waits_for_a_still_base_before_handing_back_and_not_forever(robot):
     """The LQR is handed a pendulum near rest: at a touch-down with the base pitching at 0.5 rad/s
     the hand-back waits; once the rate is under 0.3 rad/s it goes at the next touch-down; a base
     that never stills is handed back after stop_max_s all the same."""
-    from whleaper.walker import Walker
+    from whleaper.walker import Walker, WalkSettings
     policy = random_policy(scale=0.0)
     policy.meta["swing_lift_m"] = SWING_LIFT_M
     q = stand_pose(robot)
@@ -268,13 +267,9 @@ def test_walk_to_slide_waits_for_a_still_base_before_handing_back_and_not_foreve
     # rocking until 1.45 s: not at 0.6, 0.9 or 1.2 s but at the touch-down after it stilled (1.5 s)
     assert handback_time(lambda t: 0.5 if t < 1.45 else 0.1) == pytest.approx(5 * half, abs=0.0015)
     never = handback_time(lambda t: 0.5)
-    stop_max = walker_settings().stop_max_s
+    stop_max = WalkSettings().stop_max_s
     assert stop_max <= never <= stop_max + half + 0.002  # the first touch-down after stop_max_s
 
-
-def walker_settings():
-    from whleaper.walker import WalkSettings
-    return WalkSettings()
 
 # --- the training environment and command (PyTorch and stable-baselines3: the 'train' extra) ----
 

@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICIES = ROOT / "policies"
+DEFAULT_LR = 3e-4  # Adam's step size where no stage and no --learning-rate says otherwise
 _STEP = {"gait": 1.0, "air_time": 1.0, "foot_slip": -5.0, "swing_height": 2.0}
 _GAIT = {**_STEP, "gait": 2.0, "air_time": 2.0, "swing_height": 4.0}
 
@@ -72,13 +73,15 @@ CURRICULUM = [
 
 def stage_weights(steps: int, overrides: dict) -> tuple[int, dict, float, bool]:
     """(stage index, reward weights, reference lift [m], reference stride) in force at ``steps``."""
-    index = current_stage(steps)
+    index = max(i for i, stage in enumerate(CURRICULUM) if steps >= stage.start)
     stage = CURRICULUM[index]
     return index, {**stage.weights, **overrides}, stage.lift, stage.stride
 
 
-def current_stage(steps: int) -> int:
-    return max(i for i, stage in enumerate(CURRICULUM) if steps >= stage.start)
+def stage_setting(index: int, name: str, default: float) -> float:
+    """A PPO setting (``ent_coef``, ``learning_rate``) in force in stage ``index``: the latest
+    stage up to it that sets one, else ``default``."""
+    return next((getattr(st, name) for st in reversed(CURRICULUM[:index + 1]) if getattr(st, name) is not None), default)
 
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict):
@@ -150,16 +153,13 @@ def main(argv=None) -> int:
     p.add_argument("--log-std-init", type=float, default=-1.5, help="initial log standard deviation of the actions")
     p.add_argument("--reset-log-std", type=float, metavar="LOG_STD",
                    help="with --resume: set the actions' log standard deviation (more exploration for a new stage)")
-    p.add_argument("--learning-rate", type=float, help="Adam's step size (default 3e-4, or the curriculum stage's; "
+    p.add_argument("--learning-rate", type=float, help="Adam's step size (default the curriculum stage's, else 3e-4; "
                    "also on --resume: a smaller one to fine-tune)")
     p.add_argument("--ent-coef", type=float, help="entropy bonus (PPO's ent_coef; 0 from scratch), also on --resume: "
                    "without one the actions' spread collapsed to about 0.02 within 2.5 M steps")
     p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
                    help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
-    args.learning_rate_given = args.learning_rate is not None
-    if args.learning_rate is None:
-        args.learning_rate = 3e-4
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
     import torch
@@ -189,18 +189,15 @@ def main(argv=None) -> int:
             print(f"no checkpoint in {run} to resume from", file=sys.stderr)
             return 2
         venv = VecNormalize.load(str(norm_file), venv)
-        lr = args.learning_rate
-        model = PPO.load(str(ckpt), env=venv, device="cpu", custom_objects={"learning_rate": lr, "lr_schedule": lambda _: lr})
+        model = PPO.load(str(ckpt), env=venv, device="cpu")
         if args.reset_log_std is not None:
             with torch.no_grad():
                 model.policy.log_std.fill_(args.reset_log_std)
-        if args.ent_coef is not None:
-            model.ent_coef = args.ent_coef
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=0.99)
-        model = PPO("MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps, batch_size=args.batch,
+        model = PPO("MlpPolicy", venv, learning_rate=args.learning_rate or DEFAULT_LR, n_steps=args.n_steps, batch_size=args.batch,
                     n_epochs=args.epochs, gamma=0.99,
-                    gae_lambda=0.95, clip_range=0.2, ent_coef=args.ent_coef or 0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
+                    gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
                     policy_kwargs=dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=args.log_std_init),
                     verbose=0)
         progress.unlink(missing_ok=True)
@@ -216,13 +213,10 @@ def main(argv=None) -> int:
                 with torch.no_grad():
                     model.policy.log_std.fill_(kick.log_std)
                 print(f"curriculum stage {index}: actions' log std reset to {kick.log_std}", flush=True)
-            # the entropy bonus of the latest stage that sets one, unless --ent-coef says otherwise
-            if args.ent_coef is None:
-                model.ent_coef = next((st.ent_coef for st in reversed(CURRICULUM[:index + 1]) if st.ent_coef is not None), 0.0)
-            if not args.learning_rate_given:
-                lr = next((st.learning_rate for st in reversed(CURRICULUM[:index + 1]) if st.learning_rate is not None),
-                          args.learning_rate)
-                model.learning_rate, model.lr_schedule = lr, (lambda _: lr)
+            # the stage's entropy bonus and step size, unless the command line gives them
+            model.ent_coef = args.ent_coef if args.ent_coef is not None else stage_setting(index, "ent_coef", 0.0)
+            lr = args.learning_rate or stage_setting(index, "learning_rate", DEFAULT_LR)
+            model.learning_rate, model.lr_schedule = lr, (lambda _: lr)
             venv.env_method("set_stage", w, lift, stride)
             meta.update(stage=index, weights=w, swing_lift_m=lift, stride=stride)
             print(f"curriculum stage {index} from {model.num_timesteps} steps: weights {w or 'as WEIGHTS'}, "

@@ -26,8 +26,8 @@ import numpy as np
 
 from .ik import PoseCommand
 from .model import RobotModel
-from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, joint_targets,
-                      observation, reference_offsets, stand_pose, walk_gains)
+from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, gravity_in_base,
+                      joint_targets, observation, reference_offsets, stand_pose, walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
@@ -147,9 +147,8 @@ class Walker:
 
     def _still(self, quat_wxyz, gyro) -> bool:
         """Whether the base is level and not rocking: the LQR is handed a pendulum near rest."""
-        w, x, y, z = (float(v) for v in quat_wxyz)
-        cos_tilt = 1.0 - 2.0 * (x * x + y * y)  # the body z axis against the world's
         s = self.settings
+        cos_tilt = -gravity_in_base(quat_wxyz)[2]
         return cos_tilt > math.cos(s.handback_tilt_rad) and max(abs(float(gyro[0])), abs(float(gyro[1]))) < s.handback_rate_rad_s
 
     def _double_support(self) -> bool:
