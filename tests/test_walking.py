@@ -271,6 +271,92 @@ def test_walk_to_slide_waits_for_a_still_base_before_handing_back_and_not_foreve
     assert stop_max <= never <= stop_max + half + 0.002  # the first touch-down after stop_max_s
 
 
+def yaw_quat(yaw_rad: float) -> tuple:
+    return (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
+
+
+def test_heading_hold_turns_the_policy_back_to_its_heading_within_its_authority(robot):
+    """A base yawed 0.2 rad left of where the policy started is asked to turn right: the heading
+    PI's proportional part (0.5/s × 0.2 rad = 0.1 rad/s), growing with the integral, never more
+    than 0.25 rad/s beyond the teleop's yaw rate; a policy without ``tracking_loops`` is asked
+    the teleop's command unchanged."""
+    from whleaper.walker import Walker, WalkSettings
+    q = stand_pose(robot)
+    policy = random_policy(scale=0.0)
+    policy.meta["tracking_loops"] = True
+    walker = Walker(robot, policy)
+    walker.start_policy(0.0, q)
+    walker.tick(0.0, yaw_quat(0.0), np.zeros(3), q, np.zeros(10), np.zeros(3))  # the reference: heading 0
+    asked = []
+    for k in range(1, 200):  # 4 s yawed 0.2 rad to the left
+        walker.tick(0.02 * k, yaw_quat(0.2), np.zeros(3), q, np.zeros(10), np.zeros(3))
+        asked.append(walker.policy_command[2])
+    s = WalkSettings()
+    assert asked[0] == pytest.approx(-s.heading_kp * 0.2, abs=0.01)
+    assert asked[-1] < asked[0] - 0.05  # the integral adds to it
+    assert min(asked) >= -s.heading_max_rate_rad_s - 1e-12
+    plain = Walker(robot, random_policy(scale=0.0))
+    plain.start_policy(0.0, q)
+    for k in range(50):
+        plain.tick(0.02 * k, yaw_quat(0.2 if k else 0.0), np.zeros(3), q, np.zeros(10), np.array([0.3, 0.0, 0.1]))
+    assert plain.policy_command == pytest.approx([0.3, 0.0, 0.1])
+
+
+def test_speed_loop_raises_the_command_of_a_robot_that_does_not_move_but_never_past_its_bound(robot):
+    """Asked 0.2 m/s, a robot standing still (odometry: 0): after a gait period the policy is
+    asked more, up to 0.2 + 0.15 m/s and never more; asked to walk sideways, the policy gets the
+    teleop's command unchanged."""
+    from whleaper.walker import Walker, WalkSettings
+    q = stand_pose(robot)
+    policy = random_policy(scale=0.0)
+    policy.meta["tracking_loops"] = True
+    walker = Walker(robot, policy)
+    walker.start_policy(0.0, q)
+    asked = []
+    for k in range(400):
+        walker.tick(0.02 * k, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.array([0.2, 0.0, 0.0]))
+        asked.append(walker.policy_command[0])
+    window = round(GAIT_PERIOD_S / POLICY_DT_S)
+    assert asked[:window - 1] == pytest.approx([0.2] * (window - 1))  # waits for a full gait period
+    bound = 0.2 + WalkSettings().speed_loop_max_m_s
+    assert asked[window + 10] > 0.2 and bound - 0.01 < max(asked) <= bound + 1e-12 and asked[-1] > bound - 0.01
+    walker.tick(8.0, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.array([0.2, 0.1, 0.0]))
+    assert walker.policy_command == pytest.approx([0.2, 0.1, 0.0])
+
+
+def test_leg_odometry_follows_the_simulated_base_velocity_while_the_policy_walks():
+    """The committed policy walking at 0.3 m/s in the training environment (pybullet, no
+    randomisation): the odometry's forward and lateral speed (median over a gait period) against
+    pybullet's base velocity averaged over the same period, from 2 s to 10 s: bias under
+    0.03 m/s and RMS error under 0.05 m/s (measured: forward bias −0.007, RMS 0.018)."""
+    import pybullet
+    from training.walk_env import WalkEnv
+    from whleaper.walker import LegOdometry
+    policy = MlpPolicy.load(ROOT / "policies" / "walk_10dof.npz")
+    env = WalkEnv(seed=3, randomize=False, command=(0.3, 0.0, 0.0), reference_lift_m=policy.meta["swing_lift_m"],
+                  reference_stride=True)
+    obs, _ = env.reset()
+    odometry = LegOdometry(env.robot)
+    window = round(GAIT_PERIOD_S / POLICY_DT_S)
+    truth, errors = [], []
+    for k in range(500):
+        obs, _, fallen, _, _ = env.step(policy(obs))
+        assert not fallen
+        s = env.sensors
+        v = odometry.update(s.quat_wxyz, s.gyro, s.q, s.dq)
+        lin, _ = pybullet.getBaseVelocity(env.world.body, physicsClientId=env.world.client)
+        _, orn = pybullet.getBasePositionAndOrientation(env.world.body, physicsClientId=env.world.client)
+        yaw = pybullet.getEulerFromQuaternion(orn)[2]
+        truth.append((math.cos(yaw) * lin[0] + math.sin(yaw) * lin[1], -math.sin(yaw) * lin[0] + math.cos(yaw) * lin[1]))
+        if k >= 100:
+            errors.append(v - np.mean(truth[-window:], axis=0))
+    env.close()
+    errors = np.array(errors)
+    assert np.mean(truth[100:], axis=0)[0] > 0.1  # it does walk forward
+    assert np.all(np.abs(errors.mean(axis=0)) < 0.03), errors.mean(axis=0)
+    assert np.all(np.sqrt((errors ** 2).mean(axis=0)) < 0.05), np.sqrt((errors ** 2).mean(axis=0))
+
+
 # --- the training environment and command (PyTorch and stable-baselines3: the 'train' extra) ----
 
 

@@ -12,18 +12,25 @@ near rest), then the legs are brought to the stance with the wheels braked for `
 LQR takes over, its references from the first estimate.
 
 The policy runs every :data:`whleaper.walking.POLICY_DECIMATION` ticks (50 Hz) on the observation
-of :func:`whleaper.walking.observation`; between two evaluations the leg targets hold. Its joint
-targets are clamped to the joint ranges here and, like every command, by the robot side's limits.
+of :func:`whleaper.walking.observation`; between two evaluations the leg targets hold. For a policy
+file that asks for them (``tracking_loops`` in its metadata), two loops close around the policy
+walking forward or turning: a heading hold on the IMU's yaw and a forward-speed PI on
+:class:`LegOdometry`; they change only the command the policy sees, within its trained range.
+The policy's joint targets are clamped to the joint ranges here and, like every command, by the
+robot side's limits.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
+from .estimation import _skew_mul, quat_wxyz_to_matrix
 from .ik import PoseCommand
 from .model import RobotModel
 from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, gravity_in_base,
@@ -49,6 +56,89 @@ class WalkSettings:
     handback_tilt_rad: float = math.radians(4.0)  # and tilt
     handback_s: float = 0.1  # [s] stance, wheels braked, before the LQR
     fall_tilt_rad: float = math.radians(45.0)  # tilt beyond which WALK has fallen
+    heading_kp: float = 0.5  # [1/s] heading error → yaw-rate command to the policy
+    heading_ki: float = 0.1  # [1/s²] its integral (the policy's own yaw drift)
+    heading_max_rate_rad_s: float = 0.25  # the most it adds to the commanded yaw rate
+    heading_max_error_rad: float = 0.5  # the reference waits for a base that lags it by more
+    speed_kp: float = 0.5  # forward speed error [m/s] → speed command [m/s]
+    speed_ki: float = 0.5  # [1/s] its integral (the policy walks slower than it is asked)
+    speed_loop_min_m_s: float = 0.05  # the speed loop acts when asked at least this fast (forward)
+    speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
+
+
+class _PI:
+    """``base + kp e + ki ∫e`` clipped to [lo, hi]; the integral holds while the output saturates
+    the way the error pushes it (no wind-up)."""
+
+    def __init__(self, kp: float, ki: float, lo: float, hi: float):
+        self.kp, self.ki, self.lo, self.hi = kp, ki, float(lo), float(hi)
+        self.integral = 0.0
+
+    def __call__(self, base: float, error: float, dt: float) -> float:
+        integral = self.integral + error * dt
+        out = base + self.kp * error + self.ki * integral
+        if self.lo < out < self.hi or out * error < 0.0:
+            self.integral = integral
+        return float(min(self.hi, max(self.lo, base + self.kp * error + self.ki * self.integral)))
+
+
+class LegOdometry:
+    """The base's velocity over the ground while walking, from the IMU and the encoders.
+
+    A wheel on the ground rolls, so its centre moves at ``ω_wheel × (c − p_contact)``
+    (``ω_wheel`` absolute: encoder, leg joints and base rates), and the base at that less the
+    centre's velocity relative to the base (Pinocchio, the base placed at the origin turning at
+    the gyro's rate). Each policy step gives one such estimate per wheel on the ground (the lower
+    one; both when within ``double_m`` of each other); the velocity is their median over a gait
+    period, in the heading frame: (forward, left) [m/s]. The median, not the mean: a braked wheel
+    that touches down or is pushed over spins for a step or two (estimates of −1 m/s walking at
+    +0.2 were seen), which biased a mean by −0.08 m/s; the median's bias was −0.007 m/s, RMS
+    0.018 m/s, against pybullet's base velocity over 10 s of walking at 0.3 m/s."""
+
+    def __init__(self, robot: RobotModel, window_s: float = GAIT_PERIOD_S, double_m: float = 0.003):
+        self.robot = robot
+        self.data = robot.model.createData()  # its own: the controller's estimator keeps robot.data
+        self._base_r_imu = robot.imu_placement().rotation.copy()
+        self._wheels = [(leg.wheel_center_frame_id, leg.wheel_joint_id) for leg in robot.legs.values()]
+        self.double_m = double_m
+        self._window: deque[list] = deque(maxlen=max(1, round(window_s / POLICY_DT_S)))
+        self.velocity = np.zeros(2)  # the last median, heading frame [m/s]
+
+    def reset(self) -> None:
+        self._window.clear()
+        self.velocity = np.zeros(2)
+
+    @property
+    def full(self) -> bool:
+        """Whether a whole gait period is in the median (before it, the speed loops wait)."""
+        return len(self._window) == self._window.maxlen
+
+    def update(self, quat_wxyz, gyro, q, dq) -> np.ndarray:
+        robot, model, data = self.robot, self.robot.model, self.data
+        r_base = quat_wxyz_to_matrix(np.asarray(quat_wxyz, float)) @ self._base_r_imu.T
+        omega = self._base_r_imu @ np.asarray(gyro, float)
+        pin.forwardKinematics(model, data, robot.configuration(q), robot.velocity(dq, omega))
+        up = r_base[2]  # the world's up axis in base axes
+        rn = (robot.wheel_radius_m * up).tolist()
+        psi = math.atan2(r_base[1, 0], r_base[0, 0])
+        cos, sin = math.cos(psi), math.sin(psi)
+        to_heading = (np.array([[cos, sin, 0.0], [-sin, cos, 0.0]]) @ r_base).tolist()
+        heights, estimates = [], []
+        for frame_id, joint_id in self._wheels:
+            c = pin.updateFramePlacement(model, data, frame_id).translation
+            v_rel = pin.getFrameVelocity(model, data, frame_id, _LWA).linear.tolist()
+            w_abs = pin.getVelocity(model, data, joint_id, _LWA).angular.tolist()
+            heights.append(float(up @ c))
+            roll = _skew_mul(w_abs, rn)  # the centre's velocity over the ground, base axes
+            v = [roll[i] - v_rel[i] for i in range(3)]  # the base's
+            estimates.append(tuple(sum(row[i] * v[i] for i in range(3)) for row in to_heading))
+        low = min(heights)
+        self._window.append([v for h, v in zip(heights, estimates) if h - low <= self.double_m])
+        self.velocity = np.median(np.array([v for step in self._window for v in step]), axis=0)
+        return self.velocity
+
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 class Walker:
@@ -66,6 +156,9 @@ class Walker:
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
         self.stride = bool(policy.meta.get("stride", False))
+        # The speed and heading loops of _track, for a policy checked with them through the
+        # processes (its file's metadata says so; the 8- and 6-DOF policies fell with them).
+        self.loops = bool(policy.meta.get("tracking_loops", False))
         self.phase = WalkPhase.SETTLE
         self.t_phase = 0.0
         self.still_since: float | None = None
@@ -75,6 +168,10 @@ class Walker:
         self.policy_t = 0.0
         self.next_policy_t = 0.0
         self.evaluations = 0
+        self.odometry = LegOdometry(robot)
+        self.policy_command = np.zeros(3)  # what the policy was last asked (forward, left m/s, yaw rad/s)
+        self.heading_ref: float | None = None  # [rad] where the heading hold points the base
+        self._loops()
 
     def begin(self, t_s: float, pose: PoseCommand, speed_m_s: float, yaw_rate_rad_s: float) -> None:
         """Starts settling from the SLIDE command in force (``pose``, speeds)."""
@@ -111,10 +208,19 @@ class Walker:
         self.last_action = np.zeros(ACTION_SIZE)
         self.policy_t, self.next_policy_t = 0.0, t_s
         self.q_des = np.asarray(q, float).copy()
+        self.heading_ref = None  # the first policy step's heading
+        self.odometry.reset()
+        self._loops()
+
+    def _loops(self) -> None:
+        s = self.settings
+        self._speed = _PI(s.speed_kp, s.speed_ki, *COMMAND_RANGE[0])
+        self._heading = _PI(s.heading_kp, s.heading_ki, *COMMAND_RANGE[2])
 
     def stop(self, t_s: float) -> None:
         if self.phase == WalkPhase.WALK:
             self.phase, self.t_phase = WalkPhase.STOP, t_s
+            self._speed.integral = 0.0  # stopping: no push left over
 
     def tick(self, t_s: float, quat_wxyz, gyro, q, dq, command) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_des, kp, kd) for all ten joints while the policy acts (WALK, STOP, HANDBACK)."""
@@ -130,6 +236,7 @@ class Walker:
             if due:
                 cmd = np.zeros(3) if self.phase == WalkPhase.STOP else np.clip(command, COMMAND_RANGE[:, 0],
                                                                                 COMMAND_RANGE[:, 1])
+                cmd = self._track(cmd, quat_wxyz, gyro, q, dq)
                 obs = observation(self.joints, self.q_stand, self.wheel_hold, quat_wxyz, gyro, q, dq, self.last_action,
                                   cmd, self.policy_t)
                 action = np.clip(self.policy(obs), -1.0, 1.0)
@@ -144,6 +251,52 @@ class Walker:
                 self.evaluations += 1
             q_des = self.q_des.copy()
         return q_des, self.kp, self.kd
+
+    def _track(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
+        """The command asked of the policy, still in its trained range: the teleop's, with two
+        loops closed around the policy while no lateral speed is asked.
+
+        - **Forward speed**, PI on :class:`LegOdometry`'s, while a forward speed is asked: the
+          policy walks slower than it is asked (2.9 m in 20 s at 0.3 m/s, median of 10 runs,
+          without this). It adds at most ``speed_loop_max_m_s`` and never reverses the command.
+        - **Heading**, PI on the IMU's yaw; its reference is the heading at the policy's first
+          step, turned at the commanded yaw rate: the policy drifts on its own (70-170° in 20 s
+          walking forward, without this).
+
+        Walking sideways the policy turns as it goes (its lateral gait is also a turn: 160-230°
+        in 10 s at 0.1 m/s to the left): holding the heading against it (and a lateral speed PI
+        with it) took the lateral distance from 0.5-0.9 m to 0.1-0.2 m, so both loops leave a
+        lateral command alone. A policy without ``tracking_loops`` gets the command unchanged."""
+        s, dt = self.settings, POLICY_DT_S
+        out = np.array(cmd, float)
+        if not self.loops:
+            self.policy_command = out
+            return out
+        v = self.odometry.update(quat_wxyz, gyro, q, dq)
+        heading = heading_of(quat_wxyz)
+        if abs(cmd[1]) >= s.speed_loop_min_m_s:  # sideways: the policy as trained
+            self.heading_ref, self._heading.integral, self._speed.integral = heading, 0.0, 0.0
+            self.policy_command = out
+            return out
+        c = float(cmd[0])
+        if self.phase == WalkPhase.WALK and self.odometry.full and abs(c) >= s.speed_loop_min_m_s:
+            lo, hi = COMMAND_RANGE[0]
+            bound = s.speed_loop_max_m_s
+            self._speed.lo, self._speed.hi = (0.0, min(hi, c + bound)) if c > 0 else (max(lo, c - bound), 0.0)
+            out[0] = self._speed(c, c - v[0], dt)
+        if self.heading_ref is None:
+            self.heading_ref = heading
+        self.heading_ref += float(cmd[2]) * dt  # turned at the commanded rate
+        error = (self.heading_ref - heading + math.pi) % (2.0 * math.pi) - math.pi
+        if abs(error) > s.heading_max_error_rad:  # the reference waits for a base lagging it
+            error = math.copysign(s.heading_max_error_rad, error)
+            self.heading_ref = heading + error
+        lo, hi = COMMAND_RANGE[2]
+        yaw_rate, bound = float(cmd[2]), s.heading_max_rate_rad_s
+        self._heading.lo, self._heading.hi = max(lo, yaw_rate - bound), min(hi, yaw_rate + bound)
+        out[2] = self._heading(yaw_rate, error, dt)
+        self.policy_command = out
+        return out
 
     def _still(self, quat_wxyz, gyro) -> bool:
         """Whether the base is level and not rocking: the LQR is handed a pendulum near rest."""
@@ -162,6 +315,12 @@ class Walker:
 
     def handed_back(self, t_s: float) -> bool:
         return self.phase == WalkPhase.HANDBACK and t_s - self.t_phase >= self.settings.handback_s
+
+
+def heading_of(quat_wxyz) -> float:
+    """The heading [rad] (ZYX yaw) of an attitude quaternion (w, x, y, z)."""
+    r = quat_wxyz_to_matrix(np.asarray(quat_wxyz, float))
+    return math.atan2(r[1, 0], r[0, 0])
 
 
 def stance_pose(robot: RobotModel) -> PoseCommand:
