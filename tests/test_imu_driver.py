@@ -25,10 +25,14 @@ def test_configures_and_receives_the_1khz_stream():
         try:
             imu.configure()
             assert emu.streaming and emu.commands == 4
-            n0 = imu.samples
+            n0, sent0 = imu.samples, emu.sent
             _poll_for(imu, 1.0)
-            rate = imu.samples - n0
-            assert rate >= 900, rate  # 1 kHz, allowing for this shared machine's scheduling
+            imu.poll()
+            received, sent = imu.samples - n0, emu.sent - sent0
+            # Every packet the emulator streamed in that second reached the driver (a few may be
+            # in flight), at a rate near 1 kHz: at least half of it on this shared machine, whose
+            # scheduling slows the emulator's thread (839 packets in a loaded CI run).
+            assert received >= sent - 5 and sent >= 500, (received, sent)
             s = imu.latest
             assert s.gyro_rad_s == pytest.approx((0.1, -0.2, 0.3), abs=1e-6)
             assert s.accel_m_s2 == pytest.approx((0.5, 0.0, 9.7), abs=1e-5)
