@@ -35,9 +35,10 @@ def test_slide_walk_slide_switching_succeeds_in_9_of_10_seeded_runs(noisy):
 
 def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(noisy):
     """0.3 m/s for 20 s, then zero: 25 s in WALK without a fall, at least 2 m forward along its
-    first heading (measured 2.1–5.5 m, median 4.8 m, over 25 runs; 0.9–4.1 m without the heading
-    and speed loops; the scenario asks 4), and within 0.3 m of standing still over the last 1.5 s
-    (it steps in place; measured 0.04–0.27 m, the scenario asks 0.15)."""
+    first heading (measured 3.4–5.4 m, median 4.6 m, in 10 seeds, and 2.1–5.5 m in 25 runs of an
+    earlier version; 0.9–4.1 m without the heading and speed loops; the scenario asks 4), and
+    within 0.3 m of standing still over the last 1.5 s (it steps in place; measured 0.04–0.28 m,
+    the scenario asks 0.15)."""
     code, fig, out = run_scenario(noisy, "walk_forward", "--seed", "7", timeout_s=300.0)
     assert figure(fig, "fell") == 0.0 and figure(fig, "walk_s") >= 24.0, out[-3000:]
     assert figure(fig, "forward_m") >= 2.0, fig
@@ -46,7 +47,7 @@ def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(
 
 
 def test_the_policy_walks_sideways_with_hip_roll_and_yaw(noisy):
-    """0.1 m/s to the left for 10 s: no fall, at least 0.3 m to the left (measured 0.34–0.49 m in
+    """0.1 m/s to the left for 10 s: no fall, at least 0.3 m to the left (measured 0.51–0.95 m in
     3 seeds; the scenario asks 0.6, the command makes 1 m)."""
     code, fig, out = run_scenario(noisy, "walk_sideways", "--seed", "0", timeout_s=300.0)
     assert figure(fig, "fell") == 0.0, out[-3000:]

@@ -278,19 +278,22 @@ def yaw_quat(yaw_rad: float) -> tuple:
 def test_heading_hold_turns_the_policy_back_to_its_heading_within_its_authority(robot):
     """A base yawed 0.2 rad left of where the policy started is asked to turn right: the heading
     PI's proportional part (0.5/s × 0.2 rad = 0.1 rad/s), growing with the integral, never more
-    than 0.25 rad/s beyond the teleop's yaw rate; a policy without ``tracking_loops`` is asked
-    the teleop's command unchanged."""
+    than 0.25 rad/s beyond the teleop's yaw rate; standing, and for a policy without
+    ``tracking_loops``, the policy is asked the teleop's command unchanged."""
     from whleaper.walker import Walker, WalkSettings
     q = stand_pose(robot)
     policy = random_policy(scale=0.0)
     policy.meta["tracking_loops"] = True
     walker = Walker(robot, policy)
     walker.start_policy(0.0, q)
-    walker.tick(0.0, yaw_quat(0.0), np.zeros(3), q, np.zeros(10), np.zeros(3))  # the reference: heading 0
+    forward = np.array([0.2, 0.0, 0.0])  # the loops act walking forward (or turning)
+    walker.tick(0.0, yaw_quat(0.0), np.zeros(3), q, np.zeros(10), forward)  # the reference: heading 0
     asked = []
     for k in range(1, 200):  # 4 s yawed 0.2 rad to the left
-        walker.tick(0.02 * k, yaw_quat(0.2), np.zeros(3), q, np.zeros(10), np.zeros(3))
+        walker.tick(0.02 * k, yaw_quat(0.2), np.zeros(3), q, np.zeros(10), forward)
         asked.append(walker.policy_command[2])
+    walker.tick(4.0, yaw_quat(0.2), np.zeros(3), q, np.zeros(10), np.zeros(3))
+    assert walker.policy_command == pytest.approx([0.0, 0.0, 0.0])  # standing: the policy as trained
     s = WalkSettings()
     assert asked[0] == pytest.approx(-s.heading_kp * 0.2, abs=0.01)
     assert asked[-1] < asked[0] - 0.05  # the integral adds to it

@@ -64,6 +64,7 @@ class WalkSettings:
     speed_ki: float = 0.5  # [1/s] its integral (the policy walks slower than it is asked)
     speed_loop_min_m_s: float = 0.05  # the speed loop acts when asked at least this fast (forward)
     speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
+    turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
 
 
 class _PI:
@@ -259,9 +260,11 @@ class Walker:
         - **Forward speed**, PI on :class:`LegOdometry`'s, while a forward speed is asked: the
           policy walks slower than it is asked (2.9 m in 20 s at 0.3 m/s, median of 10 runs,
           without this). It adds at most ``speed_loop_max_m_s`` and never reverses the command.
-        - **Heading**, PI on the IMU's yaw; its reference is the heading at the policy's first
-          step, turned at the commanded yaw rate: the policy drifts on its own (70-170° in 20 s
-          walking forward, without this).
+        - **Heading**, PI on the IMU's yaw; its reference is the heading when the loops start
+          (a forward speed or a yaw rate asked), turned at the commanded yaw rate: the policy
+          drifts on its own (70-170° in 20 s walking forward, without this).
+
+        Standing (stepping in place), stopping and walking sideways, neither loop acts.
 
         Walking sideways the policy turns as it goes (its lateral gait is also a turn: 160-230°
         in 10 s at 0.1 m/s to the left): holding the heading against it (and a lateral speed PI
@@ -274,12 +277,14 @@ class Walker:
             return out
         v = self.odometry.update(quat_wxyz, gyro, q, dq)
         heading = heading_of(quat_wxyz)
-        if abs(cmd[1]) >= s.speed_loop_min_m_s:  # sideways: the policy as trained
-            self.heading_ref, self._heading.integral, self._speed.integral = heading, 0.0, 0.0
+        c = float(cmd[0])
+        moving = abs(c) >= s.speed_loop_min_m_s or abs(float(cmd[2])) >= s.turn_loop_min_rad_s
+        if self.phase != WalkPhase.WALK or not moving or abs(cmd[1]) >= s.speed_loop_min_m_s:
+            # standing, stopping or sideways: the policy as trained; the loops start afresh
+            self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
             self.policy_command = out
             return out
-        c = float(cmd[0])
-        if self.phase == WalkPhase.WALK and self.odometry.full and abs(c) >= s.speed_loop_min_m_s:
+        if self.odometry.full and abs(c) >= s.speed_loop_min_m_s:
             lo, hi = COMMAND_RANGE[0]
             bound = s.speed_loop_max_m_s
             self._speed.lo, self._speed.hi = (0.0, min(hi, c + bound)) if c > 0 else (max(lo, c - bound), 0.0)
