@@ -172,7 +172,9 @@ class Walker:
         self.odometry = LegOdometry(robot)
         self.policy_command = np.zeros(3)  # what the policy was last asked (forward, left m/s, yaw rad/s)
         self.heading_ref: float | None = None  # [rad] where the heading hold points the base
-        self._loops()
+        st = self.settings
+        self._speed = _PI(st.speed_kp, st.speed_ki, *COMMAND_RANGE[0])
+        self._heading = _PI(st.heading_kp, st.heading_ki, *COMMAND_RANGE[2])
 
     def begin(self, t_s: float, pose: PoseCommand, speed_m_s: float, yaw_rate_rad_s: float) -> None:
         """Starts settling from the SLIDE command in force (``pose``, speeds)."""
@@ -209,19 +211,11 @@ class Walker:
         self.last_action = np.zeros(ACTION_SIZE)
         self.policy_t, self.next_policy_t = 0.0, t_s
         self.q_des = np.asarray(q, float).copy()
-        self.heading_ref = None  # the first policy step's heading
         self.odometry.reset()
-        self._loops()
-
-    def _loops(self) -> None:
-        s = self.settings
-        self._speed = _PI(s.speed_kp, s.speed_ki, *COMMAND_RANGE[0])
-        self._heading = _PI(s.heading_kp, s.heading_ki, *COMMAND_RANGE[2])
 
     def stop(self, t_s: float) -> None:
         if self.phase == WalkPhase.WALK:
             self.phase, self.t_phase = WalkPhase.STOP, t_s
-            self._speed.integral = 0.0  # stopping: no push left over
 
     def tick(self, t_s: float, quat_wxyz, gyro, q, dq, command) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_des, kp, kd) for all ten joints while the policy acts (WALK, STOP, HANDBACK)."""
