@@ -78,6 +78,20 @@ class ControllerService(Service):
         self.kinematics_rpc = self.session.declare_queryable(k.kinematics("*"), zenoh.handlers.FifoChannel(256))
         self.worker = threading.Thread(target=self._serve_kinematics, name="kinematics-rpc", daemon=True)
 
+    def close(self) -> None:
+        """Closes the session, then waits for the RPC thread: closing ends its blocked ``recv``.
+        A daemon thread still inside zenoh when the interpreter finalises is unwound by
+        ``pthread_exit`` through zenoh's frames, which aborts the process ("FATAL: exception not
+        rethrown", seen once on Ctrl-C)."""
+        self.stop.set()
+        try:
+            super().close()
+        finally:
+            if self.worker.is_alive():
+                self.worker.join(timeout=2.0)
+            if self.worker.is_alive():
+                log("controller", "kinematics RPC thread still in zenoh after the session closed")
+
     def _current_gain(self):
         last = self.ctl.last
         return last.gain if last is not None else None
