@@ -228,7 +228,9 @@ def test_plot_writes_the_figures_and_a_summary_with_plausible_numbers(recorded, 
     assert number(r"duration ([\d.]+) s") == pytest.approx(RECORD_S + 0.5, abs=1.5)
     assert re.search(rf"state: \d+ messages .* missing {summarize(recorded.path)['state'].missing}\b", summary)
     assert number(r"pitch RMS ([\d.]+)°") < 3.0 and number(r"roll RMS ([\d.]+)°") < 1.0
-    assert number(r"pendulum tilt about its reference RMS ([\d.]+)°") < 1.0
+    # balancing, not falling (tens of degrees); a realtime run on a loaded machine rocks more
+    # (0.3-0.6° here, 2.06° once in CI)
+    assert number(r"pendulum tilt about its reference RMS ([\d.]+)°") < 3.0
     p50, p99 = number(r"latency: p50 ([\d.]+) ms"), number(r"p99 ([\d.]+) ms")
     assert 0.0 < p50 < 10.0 and p50 <= p99
     assert 2.0 < number(r"left_knee ([\d.]+)% of") < 100.0  # the knees carry the body
