@@ -79,7 +79,7 @@ def _describe(entry: Entry) -> str:
 def _play_controller(client: StackClient, entry: Entry) -> None:
     """The entry's requests to the controller's mode RPC (a lock, a manoeuvre), said when refused."""
     if entry.lock is not None:
-        client.sim("lock", kinds=list(entry.lock))
+        client.sim("lock", joints=list(entry.lock))
         client.mode(lock=list(entry.lock))
     if entry.controller is not None:
         client.mode(**entry.controller)

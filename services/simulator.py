@@ -167,7 +167,11 @@ class Simulator(Service):
             spec = {k: v for k, v in request.items() if k != "op"}
             return world.set_terrain(**spec)
         if op == "lock":
-            return {"locked": world.lock(request.get("joints", []))}
+            unknown = set(request) - {"op", "joints"}
+            if unknown or not isinstance(request.get("joints"), list):
+                raise InvalidInputError("lock: expected {\"joints\": [joint kinds]} ([] unlocks)"
+                                        + (f"; unknown fields {sorted(unknown)}" if unknown else ""))
+            return {"locked": world.lock(request["joints"])}
         if op == "status":
             return {"t_s": world.t, "seq": self.seq, "timing": self.args.timing,
                     "damping": self.damping,

@@ -49,6 +49,18 @@ def test_twist_with_hip_yaw_locked_is_refused_and_the_base_does_not_yaw(stack):
     code, fig, out = run_scenario(stack, "twist", "--lock", "hip_yaw")
     assert code == 1 and "twist needs hip_yaw, which this robot has locked" in out, out
     assert figure(fig, "fell") == 0.0 and figure(fig, "yaw_max_deg") < 1.0
+    # The script locked the simulated joints too, not only told the controller (a lock request
+    # with a misnamed field once left the simulator's robot whole): both hip yaws still at zero.
+    from clients.api import RpcError, StackClient
+    from whleaper.model import load_whleaper
+    with StackClient(stack.robot_id, [stack.connect]) as client:
+        truth = client.sim("status")["truth"]
+        assert truth["locked"] == ["hip_yaw"], truth["locked"]
+        names = load_whleaper().joint_names
+        yaws = [truth["q_rad"][names.index(f"{side}_hip_yaw")] for side in ("left", "right")]
+        assert max(abs(a) for a in yaws) < 1e-3, yaws
+        with pytest.raises(RpcError, match="InvalidInputError: lock: expected"):
+            client.sim("lock", kinds=["hip_yaw"])  # the old misnamed field: refused, not an unlock
 
 
 def test_obstacle_avoidance_spreads_the_wheels_either_side_of_the_box_and_closes_them(stack):
