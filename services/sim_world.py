@@ -57,8 +57,11 @@ def _quat_mul(a, b):
 class SimWorld:
     def __init__(self, robot: RobotModel, dt: float = 1e-3, gui: bool = False, wheel_friction: float = 1.0,
                  ground_friction: float = 1.0, imu_noise: ImuNoise = ImuNoise(), seed: int = 0,
-                 limits: CommandLimits | None = None):
+                 limits: CommandLimits | None = None, lock_kp: float = 400.0, lock_kd: float = 0.5):
+        """``lock_kp``, ``lock_kd``: the gains [N m/rad], [N m s/rad] a locked joint's motor holds
+        it with (:meth:`lock`)."""
         self.robot, self.dt, self.imu_noise = robot, dt, imu_noise
+        self.lock_kp, self.lock_kd = float(lock_kp), float(lock_kd)
         self.limits = limits or CommandLimits.for_robot(robot)
         self.rng = np.random.default_rng(seed)
         self.client = pybullet.connect(pybullet.GUI if gui else pybullet.DIRECT)
@@ -235,7 +238,14 @@ class SimWorld:
 
     def lock(self, kinds) -> list[str]:
         """Locks the named joint kinds (``hip_roll``, ``hip_yaw``, ``hip_pitch``) of both legs at
-        their current angle (a 6-DOF robot: hip roll and yaw; 8-DOF: hip yaw). ``[]`` unlocks."""
+        their current angle (a 6-DOF robot: hip roll and yaw; 8-DOF: hip yaw). ``[]`` unlocks.
+
+        A locked joint is held as one would lock it on the robot: the command no longer reaches its
+        motor, which holds the angle at ``lock_kp`` (the stiffest gain a motor accepts,
+        :class:`whleaper.motors.CommandLimits`' ``kp_max``) within its torque limit. Not a rigid
+        constraint: with pybullet's (a joint motor, or any gain above ~10⁴ N m/rad) a 6-DOF robot
+        could not turn on its wheels: 0.6 rad/s asked for 0.87 s turned it 0.1° (22° on 10 DOF, and
+        with this lock), the legs splaying fore and aft instead; the cause was not found."""
         kinds = list(kinds)
         for k in kinds:
             if k not in LOCKABLE:
@@ -249,15 +259,8 @@ class SimWorld:
         c, robot = self.client, self.robot
         self._lock_flags = np.array([name.split("_", 1)[1] in self.locked for name in robot.joint_names])
         self._locked_idx = [i for i in range(robot.num_joints) if self._lock_flags[i]]
-        self._free_idx = [i for i in range(robot.num_joints) if not self._lock_flags[i]]
-        self._free_joints = [self.idx[i] for i in self._free_idx]
-        for i, j in enumerate(self.idx):
-            if self._lock_flags[i]:
-                # A locked joint is held by the engine's implicit (stable) position motor, stiff as a bolt.
-                pybullet.setJointMotorControl2(self.body, j, pybullet.POSITION_CONTROL, targetPosition=float(self._lock_targets[i]),
-                                               force=500.0, positionGain=1.0, velocityGain=1.0, physicsClientId=c)
-            else:
-                pybullet.setJointMotorControl2(self.body, j, pybullet.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
+        for j in self.idx:  # every joint torque-driven (a locked one by its holding motor, in step)
+            pybullet.setJointMotorControl2(self.body, j, pybullet.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
 
     # --- the tick -----------------------------------------------------------------------------
 
@@ -305,13 +308,15 @@ class SimWorld:
             tau, self.derated = damping_torque(limits, sensors.dq), np.zeros(len(self.idx), bool)
         else:
             tau, self.derated = impedance_torque(limits, sensors.q, sensors.dq, *command)
-        if self._locked_idx:
+        if self._locked_idx:  # the command does not reach a locked joint: its motor holds it
+            i = self._locked_idx
             tau = tau.copy()
-            tau[self._locked_idx] = 0.0
+            hold = self.lock_kp * (self._lock_targets[i] - sensors.q[i]) - self.lock_kd * sensors.dq[i]
+            tau[i] = np.clip(hold, -limits.effort_nm[i], limits.effort_nm[i])
         self.applied_tau = tau
         c = self.client
-        pybullet.setJointMotorControlArray(self.body, self._free_joints, pybullet.TORQUE_CONTROL,
-                                           forces=tau[self._free_idx].tolist(), physicsClientId=c)
+        pybullet.setJointMotorControlArray(self.body, self.idx, pybullet.TORQUE_CONTROL, forces=tau.tolist(),
+                                           physicsClientId=c)
         if self._push is not None:
             force, until = self._push
             if self.t < until:
