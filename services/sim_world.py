@@ -256,11 +256,10 @@ class SimWorld:
         return sorted(self.locked)
 
     def _apply_locks(self) -> None:
-        c, robot = self.client, self.robot
+        # (pybullet's own motors stay off, as the constructor left them: step drives a locked joint too)
+        robot = self.robot
         self._lock_flags = np.array([name.split("_", 1)[1] in self.locked for name in robot.joint_names])
         self._locked_idx = [i for i in range(robot.num_joints) if self._lock_flags[i]]
-        for j in self.idx:  # every joint torque-driven (a locked one by its holding motor, in step)
-            pybullet.setJointMotorControl2(self.body, j, pybullet.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
 
     # --- the tick -----------------------------------------------------------------------------
 

@@ -106,52 +106,27 @@ def test_locked_joints_do_not_move_whatever_the_command(robot, world):
 
 
 @pytest.mark.parametrize("locks", [(), ("hip_yaw",), ("hip_roll", "hip_yaw")])
-def test_a_robot_with_locked_hips_still_turns_on_its_wheels_while_sliding(robot, world, locks):
+def test_a_robot_with_locked_hips_still_turns_on_its_wheels_while_sliding(robot, locks):
     """0.6 rad/s asked for 0.87 s while sliding at 0.5 m/s (the detour's steer): every
     configuration turns more than 15° (measured 22-23°, 10, 8 and 6 DOF alike), the locked joints
     within a degree of where they were locked. A rigid lock (pybullet's joint motor) turned the
     6-DOF robot 0.1°."""
-    from whleaper.controller import Controller
-    from whleaper.messages import Mode, Teleop, decode_state, encode_state
-    from whleaper.motors import clamp_command
-    ctl = Controller(robot)
-    world.reset(hold=True)
-    world.lock(list(locks))
-    ctl.lock(list(locks))
-    seq = [0]
-
-    def run(seconds, **teleop):
-        for k in range(int(round(seconds * 1000))):
-            if k % 50 == 0:
-                ctl.on_teleop(Teleop(client_id=1, seq=seq[0] + 1, take_control=True, **teleop))
-            s = world.read()
-            seq[0] += 1
-            state = decode_state(encode_state(seq[0], world.t, s.quat_wxyz, s.gyro, s.accel, s.q, s.dq,
-                                              world.applied_tau, None, world.faults()))
-            ctl.accept(state)
-            cmd = ctl.step(state)
-            world.step(s, clamp_command(world.limits, cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff)
-                       if cmd.enable else None)
-
-    def yaw():
-        return world.truth()["base_rpy_rad"][2]
-
-    run(0.01)
-    assert ctl.request_mode(Mode.STAND)[0]
-    run(0.3)
-    assert ctl.request_mode(Mode.SLIDE)[0]
-    run(0.2)
-    world.release()
-    run(1.0)
-    run(1.5, speed_m_s=0.5)
-    yaw0 = yaw()
-    run(0.87, speed_m_s=0.5, yaw_rate_rad_s=0.6)
-    assert ctl.mode == Mode.SLIDE
-    assert math.degrees(yaw() - yaw0) > 15.0
-    q = world.read().q
+    from conftest import Loop
+    from whleaper.messages import Mode
+    loop = Loop(robot)
+    loop.world.lock(list(locks))
+    loop.ctl.lock(list(locks))
+    loop.balance()
+    loop.run(1.5, speed_m_s=0.5)
+    yaw0 = loop.world.truth()["base_rpy_rad"][2]
+    loop.run(0.87, speed_m_s=0.5, yaw_rate_rad_s=0.6)
+    assert loop.ctl.mode == Mode.SLIDE
+    assert math.degrees(loop.world.truth()["base_rpy_rad"][2] - yaw0) > 15.0
+    q = loop.world.read().q
     for kind in locks:
         for side in ("left", "right"):
             assert abs(q[robot.joint_index(f"{side}_{kind}")]) < math.radians(1.0)
+    loop.world.close()
 
 
 def test_support_holds_the_base_and_a_push_moves_it_once_released(robot, world):

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import Loop
+
 from whleaper.controller import Controller
-from whleaper.messages import Mode, decode_state, encode_state
+from whleaper.messages import Mode
 from whleaper.model import load_whleaper
-from whleaper.motors import clamp_command
 from whleaper.walker import WalkPhase
 from whleaper.walking import (ACTION_SIZE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M, WHEEL_ACTION_SCALE_RAD,
                               LegJoints, MlpPolicy, PolicyFileError, gravity_in_base, joint_targets, observation,
@@ -140,42 +141,6 @@ def test_configurations_are_named_by_their_locks():
 # --- WALK in the controller (in-process, over the simulator's world) ------------------------------
 
 
-class Loop:
-    """The simulator's world and the controller in one process, the state through its codec."""
-
-    def __init__(self, robot, policies):
-        from services.sim_world import SimWorld
-        self.world, self.ctl, self.seq = SimWorld(robot), Controller(robot, walk_policies=policies), 0
-        self.world.reset(hold=True)
-        self.max_excess = 0.0
-        self.events, self.event_times = [], []
-
-    def run(self, seconds: float):
-        w, ctl = self.world, self.ctl
-        for _ in range(int(round(seconds * 1000))):
-            s = w.read()
-            self.seq += 1
-            state = decode_state(encode_state(self.seq, w.t, s.quat_wxyz, s.gyro, s.accel, s.q, s.dq, w.applied_tau,
-                                              None, w.faults()))
-            ctl.accept(state)
-            cmd = ctl.step(state)
-            if cmd.enable:
-                excess = np.maximum(cmd.q_des - w.limits.upper_rad, 0) + np.maximum(w.limits.lower_rad - cmd.q_des, 0)
-                self.max_excess = max(self.max_excess, float(excess.max()))
-            self.events += [e["message"] for e in ctl.events]
-            self.event_times += [(e["t_s"], e["message"]) for e in ctl.events]
-            ctl.events.clear()
-            w.step(s, clamp_command(w.limits, cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff) if cmd.enable else None)
-
-    def balance(self):
-        self.run(0.01)  # a state first: STAND needs one
-        assert self.ctl.request_mode(Mode.STAND)[0]
-        self.run(0.5)
-        assert self.ctl.request_mode(Mode.SLIDE)[0]
-        self.world.release()
-        self.run(1.0)
-
-
 def test_walk_is_refused_without_a_policy_for_the_configuration_and_outside_slide(robot):
     ctl = Controller(robot, walk_policies={"8dof": random_policy()})
     ok, reason = ctl.request_mode(Mode.WALK)
@@ -271,6 +236,17 @@ def test_walk_to_slide_waits_for_a_still_base_before_handing_back_and_not_foreve
     assert stop_max <= never <= stop_max + half + 0.002  # the first touch-down after stop_max_s
 
 
+def looped_walker(robot):
+    """A Walker of a still policy whose file asks for the loops, started in the standing pose."""
+    from whleaper.walker import Walker
+    q = stand_pose(robot)
+    policy = random_policy(scale=0.0)
+    policy.meta["tracking_loops"] = True
+    walker = Walker(robot, policy)
+    walker.start_policy(0.0, q)
+    return walker, q
+
+
 def yaw_quat(yaw_rad: float) -> tuple:
     return (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
 
@@ -281,11 +257,7 @@ def test_heading_hold_turns_the_policy_back_to_its_heading_within_its_authority(
     than 0.25 rad/s beyond the teleop's yaw rate; standing, and for a policy without
     ``tracking_loops``, the policy is asked the teleop's command unchanged."""
     from whleaper.walker import Walker, WalkSettings
-    q = stand_pose(robot)
-    policy = random_policy(scale=0.0)
-    policy.meta["tracking_loops"] = True
-    walker = Walker(robot, policy)
-    walker.start_policy(0.0, q)
+    walker, q = looped_walker(robot)
     forward = np.array([0.2, 0.0, 0.0])  # the loops act walking forward (or turning)
     walker.tick(0.0, yaw_quat(0.0), np.zeros(3), q, np.zeros(10), forward)  # the reference: heading 0
     asked = []
@@ -309,12 +281,8 @@ def test_speed_loop_raises_the_command_of_a_robot_that_does_not_move_but_never_p
     """Asked 0.2 m/s, a robot standing still (odometry: 0): after a gait period the policy is
     asked more, up to 0.2 + 0.15 m/s and never more; asked to walk sideways, the policy gets the
     teleop's command unchanged."""
-    from whleaper.walker import Walker, WalkSettings
-    q = stand_pose(robot)
-    policy = random_policy(scale=0.0)
-    policy.meta["tracking_loops"] = True
-    walker = Walker(robot, policy)
-    walker.start_policy(0.0, q)
+    from whleaper.walker import WalkSettings
+    walker, q = looped_walker(robot)
     asked = []
     for k in range(400):
         walker.tick(0.02 * k, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.array([0.2, 0.0, 0.0]))
@@ -332,16 +300,12 @@ def test_standing_the_policy_is_asked_back_against_the_drift_of_its_base_within_
     after a gait period, asked to walk backwards: the hold PI's proportional part (0.5 × the
     speed) growing with the integral to at most 0.1 m/s; never sideways; and the command is
     the teleop's again when one comes (the policy alone drifted 0.4-0.7 m in 10 s standing)."""
-    from whleaper.walker import LegOdometry, Walker, WalkSettings
-    q = stand_pose(robot)
+    from whleaper.walker import LegOdometry, WalkSettings
+    walker, q = looped_walker(robot)
     dq = np.zeros(10)
     dq[[robot.legs[s].wheel_idx for s in ("left", "right")]] = 1.0
     v = LegOdometry(robot).update((1, 0, 0, 0), np.zeros(3), q, dq)[0]
     assert v > 0.05  # rolling forward
-    policy = random_policy(scale=0.0)
-    policy.meta["tracking_loops"] = True
-    walker = Walker(robot, policy)
-    walker.start_policy(0.0, q)
     asked = []
     for k in range(300):
         walker.tick(0.02 * k, (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
