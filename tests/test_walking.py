@@ -295,32 +295,6 @@ def test_speed_loop_raises_the_command_of_a_robot_that_does_not_move_but_never_p
     assert walker.policy_command == pytest.approx([0.2, 0.1, 0.0])
 
 
-def test_standing_the_policy_is_asked_back_against_the_drift_of_its_base_within_its_bound(robot):
-    """Asked to stand, a robot whose odometry says it rolls forward (both wheels turning) is,
-    after a gait period, asked to walk backwards: the hold PI's proportional part (0.5 × the
-    speed) growing with the integral to at most 0.1 m/s; never sideways; and the command is
-    the teleop's again when one comes (the policy alone drifted 0.4-0.7 m in 10 s standing)."""
-    from whleaper.walker import LegOdometry, WalkSettings
-    walker, q = looped_walker(robot)
-    dq = np.zeros(10)
-    dq[[robot.legs[s].wheel_idx for s in ("left", "right")]] = 1.0
-    v = LegOdometry(robot).update((1, 0, 0, 0), np.zeros(3), q, dq)[0]
-    assert v > 0.05  # rolling forward
-    asked = []
-    for k in range(300):
-        walker.tick(0.02 * k, (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
-        asked.append(walker.policy_command.copy())
-    asked = np.array(asked)
-    window = round(GAIT_PERIOD_S / POLICY_DT_S)
-    s = WalkSettings()
-    assert np.all(asked[:window - 1] == 0.0)  # waits for a full gait period of odometry
-    assert asked[window - 1, 0] == pytest.approx(-(s.hold_kp + s.hold_ki * POLICY_DT_S) * v, rel=0.05)
-    assert asked[-1, 0] == pytest.approx(-s.hold_max_m_s, abs=1e-3) and asked[:, 0].min() >= -s.hold_max_m_s - 1e-12
-    assert np.all(asked[:, 1:] == 0.0)
-    walker.tick(6.0, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.0, 0.1, 0.0]))
-    assert walker.policy_command == pytest.approx([0.0, 0.1, 0.0])
-
-
 def test_leg_odometry_follows_the_simulated_base_velocity_while_the_policy_walks():
     """The committed policy walking at 0.3 m/s in the training environment (pybullet, no
     randomisation): the odometry's forward and lateral speed (median over a gait period) against

@@ -15,8 +15,7 @@ The policy runs every :data:`whleaper.walking.POLICY_DECIMATION` ticks (50 Hz) o
 of :func:`whleaper.walking.observation`; between two evaluations the leg targets hold. For a policy
 file that asks for them (``tracking_loops`` in its metadata), two loops close around the policy
 walking forward or turning: a heading hold on the IMU's yaw and a forward-speed PI on
-:class:`LegOdometry`; standing, a PI holding it against its forward drift. They change only the
-command the policy sees, within its trained range.
+:class:`LegOdometry`; they change only the command the policy sees, within its trained range.
 The policy's joint targets are clamped to the joint ranges here and, like every command, by the
 robot side's limits.
 """
@@ -66,9 +65,6 @@ class WalkSettings:
     speed_loop_min_m_s: float = 0.05  # the speed loop acts when asked at least this fast (forward)
     speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
     turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
-    hold_kp: float = 0.5  # standing (a zero command): forward speed [m/s] → speed command [m/s]
-    hold_ki: float = 0.5  # [1/s] its integral (the displacement since the hold began)
-    hold_max_m_s: float = 0.1  # the most it asks, either way
 
 
 class _PI:
@@ -179,7 +175,6 @@ class Walker:
         st = self.settings
         self._speed = _PI(st.speed_kp, st.speed_ki, *COMMAND_RANGE[0])
         self._heading = _PI(st.heading_kp, st.heading_ki, *COMMAND_RANGE[2])
-        self._hold = _PI(st.hold_kp, st.hold_ki, -st.hold_max_m_s, st.hold_max_m_s)
 
     def begin(self, t_s: float, pose: PoseCommand, speed_m_s: float, yaw_rate_rad_s: float) -> None:
         """Starts settling from the SLIDE command in force (``pose``, speeds)."""
@@ -253,7 +248,7 @@ class Walker:
         return q_des, self.kp, self.kd
 
     def _track(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
-        """The command asked of the policy, still in its trained range: the teleop's, with
+        """The command asked of the policy, still in its trained range: the teleop's, with two
         loops closed around the policy while no lateral speed is asked.
 
         - **Forward speed**, PI on :class:`LegOdometry`'s, while a forward speed is asked: the
@@ -263,14 +258,7 @@ class Walker:
           (a forward speed or a yaw rate asked), turned at the commanded yaw rate: the policy
           drifts on its own (70-170° in 20 s walking forward, without this).
 
-        - **Standing** (a zero command, in WALK): a PI on the odometry's forward speed asks the
-          policy back against its drift, at most ``hold_max_m_s`` either way (stepping in place
-          the policy alone drifted 0.4-0.7 m in 10 s; 1.5-3 s after a stop, 0.10 m median over
-          1.5 s with this, 0.16 m without, 8 in-process runs each). Not sideways: asked to,
-          the policy turns; nor the heading, which it could not hold standing (a median of 86°
-          in 10 s with the hold, 47° without).
-
-        Stopping (before the hand-back to SLIDE) and walking sideways, no loop acts.
+        Standing (stepping in place), stopping and walking sideways, neither loop acts.
 
         Walking sideways the policy turns as it goes (its lateral gait is also a turn: 160-230°
         in 10 s at 0.1 m/s to the left): holding the heading against it (and a lateral speed PI
@@ -285,14 +273,8 @@ class Walker:
         heading = heading_of(quat_wxyz)
         c = float(cmd[0])
         moving = abs(c) >= s.speed_loop_min_m_s or abs(float(cmd[2])) >= s.turn_loop_min_rad_s
-        sideways = abs(cmd[1]) >= s.speed_loop_min_m_s
-        standing = self.phase == WalkPhase.WALK and not moving and not sideways
-        if not standing:
-            self._hold.integral = 0.0
-        elif self.odometry.full:  # standing: back against the forward drift
-            out[0] = self._hold(float(cmd[0]), -float(v[0]), dt)
-        if not moving or sideways or self.phase != WalkPhase.WALK:
-            # standing, stopping or sideways: no heading hold or speed loop; they start afresh
+        if self.phase != WalkPhase.WALK or not moving or abs(cmd[1]) >= s.speed_loop_min_m_s:
+            # standing, stopping or sideways: the policy as trained; the loops start afresh
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
             self.policy_command = out
             return out
