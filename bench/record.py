@@ -9,6 +9,10 @@ Prints one JSON line:
 - ``file_mb``, ``bytes_per_message``; ``recorder_cpu_share``: the recorder's CPU time over the
   recording's wall time (1.0 = one core);
 - ``ok``: true only if nothing is missing or dropped (exit status 1 otherwise).
+
+``--busy N`` runs N busy-looping processes beside the stack for the whole run (the stalls of a
+shared machine, made on purpose): with zenoh's default transmit queue, one of them on 2 cores made
+the simulator's zenoh drop states at the sender.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import argparse
 import json
 import os
 import re
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -40,15 +46,29 @@ def _logged(lines, pattern: str) -> int | None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--busy", type=int, default=0, metavar="N",
+                        help="busy-looping processes beside the stack (default 0)")
     parser.add_argument("--out", type=Path, help="keep the recording here (default: a temporary file)")
     args = parser.parse_args()
+    tmp = tempfile.TemporaryDirectory()
+    path = args.out or Path(tmp.name) / "bench.mcap"
+    progress(f"starting the stack (real time), recording {args.seconds:g} s of balancing into {path}"
+             f"{f', {args.busy} busy processes beside it' if args.busy else ''} ...")
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy)]
+    try:
+        return _run(args, path)
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
+        tmp.cleanup()
+
+
+def _run(args, path: Path) -> int:
     from clients.api import StackClient
     from services.processes import Stack
     from whleaper.recording import BINARY_TOPICS, read_metadata, summarize
 
-    tmp = tempfile.TemporaryDirectory()
-    path = args.out or Path(tmp.name) / "bench.mcap"
-    progress(f"starting the stack (real time), recording {args.seconds:g} s of balancing into {path} ...")
     with Stack(timing="realtime") as stack:
         with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
             client.start_balancing()
@@ -78,7 +98,7 @@ def main() -> int:
     complete = (state is not None and command is not None and state.last_seq == ticks and command.last_seq == states)
     missing = sum(summaries[t].missing or 0 for t in BINARY_TOPICS if t in summaries)
     ok = bool(recorder_code == 0 and rec.get("dropped_total", 1) == 0 and missing == 0 and complete)
-    result = {"seconds": args.seconds, "channels": channels,
+    result = {"seconds": args.seconds, "busy_processes": args.busy, "channels": channels,
               "publishers": {"simulator_ticks": ticks, "controller_states": states,
                              "state_last_seq": state.last_seq if state else None,
                              "command_last_seq": command.last_seq if command else None},
@@ -87,7 +107,6 @@ def main() -> int:
               "file_mb": round(size / 1e6, 2), "bytes_per_message": round(size / max(total, 1), 1),
               "recorder_cpu_share": round(cpu_share, 3), "controller_mode_at_end": mode, "ok": ok}
     print(json.dumps(result))
-    tmp.cleanup()
     return 0 if ok else 1
 
 

@@ -177,14 +177,15 @@ def test_the_recorded_run_has_every_message_the_publishers_sent(recorded):
     for topic in BINARY_TOPICS:
         assert (s[topic].repeated, s[topic].backwards) == (0, 0), topic
         assert s[topic].messages == s[topic].last_seq - s[topic].first_seq + 1 - s[topic].missing, topic
-    # No seq gap. Tolerated: a stall of this shared 2-core machine (another session's tests) can
-    # make a publisher's zenoh drop a few messages (congestion control "drop", which a robot's
-    # 1 kHz loop wants: it never blocks on a slow receiver), which no receiver can recover. At most
-    # 50 ms of each stream may be missing (state and command 50 of ~10 500, telemetry 5 of ~1050);
-    # bench/record.py is the strict check (ok only with none missing).
+    # No seq gap. Tolerated: at most 10 ms of each stream (state and command 10 of ~10 500,
+    # telemetry 1 of ~1050) for a stall of this shared 2-core machine longer than zenoh's transmit
+    # queue (16 batches, services/config/local.json5) rides out, which congestion control "drop"
+    # (what a 1 kHz loop wants: it never blocks on a slow receiver) turns into a loss at the sender
+    # that no receiver can recover. With zenoh's default queue (2 batches) one busy process beside
+    # the stack lost 139 states in 30 s. bench/record.py is the strict check (ok only with none missing).
     assert s["teleop"].missing == 0
     for topic, rate_hz in (("state", 1000.0), ("command", 1000.0), ("telemetry", 100.0)):
-        assert s[topic].missing <= 0.05 * rate_hz, (topic, s[topic].missing)
+        assert s[topic].missing <= 0.01 * rate_hz, (topic, s[topic].missing)
     # The last state and command in the file are the last ones sent: the simulator's tick count
     # and the controller's (one command per state handled).
     assert s["state"].last_seq == recorded.sim_ticks

@@ -150,6 +150,16 @@ def test_default_zenoh_configuration_stays_on_this_machine():
     assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
 
 
+def test_both_zenoh_configurations_give_the_1khz_messages_a_deep_transmit_queue():
+    """zenoh's default data queue (2 batches) dropped express states at the sender in a stall of a
+    few ms; 16 batches (zenoh's maximum) rode out a busy machine in bench/record.py."""
+    from services.transport import CONFIG_DIR
+
+    for name in ("local.json5", "network.json5"):
+        config = make_config(CONFIG_DIR / name)
+        assert json.loads(config.get_json("transport/link/tx/queue/size"))["data"] == 16, name
+
+
 def test_latency_stats_count_a_late_answer_as_late_and_a_missing_one_against_on_time():
     """The loop benchmark's figures: an answer arriving after the next state went out is in the
     latency (2.5 ms here, not on time); a state never answered lowers the on-time ratio; repeated,
