@@ -24,13 +24,14 @@ def progress(message: str) -> None:
 
 
 @contextmanager
-def balancing_stack(timing: str, settle_s: float, with_stack: bool = False):
+def balancing_stack(timing: str, settle_s: float, with_stack: bool = False, control_cpus=None):
     """A stack (simulator and controller processes) with the robot balancing for ``settle_s`` of
     robot time, and the simulator's latency statistics cleared: yields a telemetry client (and
-    first the :class:`~services.processes.Stack`, ``with_stack``)."""
+    first the :class:`~services.processes.Stack`, ``with_stack``). ``control_cpus``: see
+    :class:`~services.processes.Stack`."""
     from clients.api import StackClient
     from services.processes import Stack
-    with Stack(timing=timing) as stack:
+    with Stack(timing=timing, control_cpus=control_cpus) as stack:
         with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
             client.start_balancing()
             client.wait_robot_time(settle_s)

@@ -4,6 +4,11 @@ no browser, then with the dashboard serving its page to a headless Chromium that
 below the loop as an operator's browser on the robot's computer should be), for ``--seconds``
 each (default 20), in one run on one machine.
 
+``--control-cpus`` (default: the first CPU, where there are two or more) pins the router,
+simulator and controller to those CPUs and the dashboard and the browser to the others, as
+``whleaper up --control-cpus`` does; ``--control-cpus none`` runs everything unpinned (on 2 cores
+the browser then took the loop's p99 from 0.7 to 3.8 ms).
+
 Prints one JSON line: per phase the simulator's state→command latency (p50, p99, max) and on-time
 ratio; the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
 telemetry it received against the span of telemetry sequence numbers it saw in that time (target:
@@ -14,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import time
 
@@ -32,18 +38,26 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--window", type=int, nargs=2, default=(1400, 1000), metavar=("W", "H"),
                         help="the browser window [px] (its 3D view renders in software: cost grows with the pixels)")
+    parser.add_argument("--control-cpus", metavar="LIST|none",
+                        help="CPUs of the control processes (default: the first one, with two or more CPUs)")
     args = parser.parse_args()
     from clients.browser import headless_chromium
-    from services.processes import free_port
-    progress(f"balancing loop alone for {args.seconds:g} s ...")
-    with balancing_stack("realtime", 1.0, with_stack=True) as (stack, client):
+    from services.processes import free_port, other_cpus, parse_cpus
+    allowed = sorted(os.sched_getaffinity(0))
+    if args.control_cpus is None:
+        control = frozenset(allowed[:1]) if len(allowed) > 1 else None
+    else:
+        control = None if args.control_cpus == "none" else parse_cpus(args.control_cpus)
+    pinned = f"control processes on CPUs {sorted(control)}, the rest on {sorted(other_cpus(control))}" if control else "no pinning"
+    progress(f"balancing loop alone for {args.seconds:g} s ({pinned}) ...")
+    with balancing_stack("realtime", 1.0, with_stack=True, control_cpus=control) as (stack, client):
         alone = _phase(client, args.seconds)
         port = free_port()
         dash = stack.start_child("dashboard", "clients.dashboard", stack.common() + ["--port", str(port), "--report-every", "1"])
         dash.wait_ready(60.0)
         progress(f"with the dashboard process, no browser, for {args.seconds:g} s ...")
         served = _phase(client, args.seconds)
-        with headless_chromium(f"http://127.0.0.1:{port}", args.window[0], args.window[1]):
+        with headless_chromium(f"http://127.0.0.1:{port}", args.window[0], args.window[1], cpus=other_cpus(control)):
             time.sleep(5.0)  # the page loaded and rendering
             progress(f"with the dashboard and a browser on it for {args.seconds:g} s ...")
             before = _dash_counters(dash)
@@ -53,7 +67,9 @@ def main() -> int:
     received, published = after["received"] - before["received"], after["seq"] - before["seq"]
     lat = {name: phase["latency_us"] for name, phase in (("alone", alone), ("served", served), ("opened", opened))}
     result = {
-        "seconds": args.seconds, "window_px": list(args.window), "alone": alone, "dashboard_no_browser": served, "with_dashboard": opened,
+        "seconds": args.seconds, "window_px": list(args.window),
+        "control_cpus": sorted(control) if control else None, "other_cpus": sorted(other_cpus(control)) if control else None,
+        "alone": alone, "dashboard_no_browser": served, "with_dashboard": opened,
         "p50_ratio": round(lat["opened"]["p50"] / lat["alone"]["p50"], 2),
         "p99_ratio": round(lat["opened"]["p99"] / lat["alone"]["p99"], 2),
         "no_browser_p99_ratio": round(lat["served"]["p99"] / lat["alone"]["p99"], 2),

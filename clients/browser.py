@@ -33,10 +33,13 @@ def find_chromium() -> tuple[str, str]:
 
 
 @contextmanager
-def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int = 19):
+def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int = 19,
+                      cpus: frozenset[int] | None = None):
     """``nice``: the browser's scheduling niceness. The page renders its 3D view in software here
     (SwiftShader) at the display's frame rate, which on a small machine would take the cores from
-    the control loop; niced, it gets what the loop leaves."""
+    the control loop; niced, it gets what the loop leaves, but it still delays the loop's wake-ups
+    (p99 3.8 ms on 2 cores). ``cpus``: run every browser process on these CPUs only (``taskset``),
+    e.g. :func:`services.processes.other_cpus` of a stack with ``control_cpus``."""
     try:
         from selenium import webdriver
         from selenium.webdriver.chrome.service import Service
@@ -49,7 +52,13 @@ def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int
     # CAP_SYS_NICE it cannot, and the niceness holds for all its processes.
     setpriv = shutil.which("setpriv")
     drop = f'"{setpriv}" --bounding-set -sys_nice --inh-caps -sys_nice ' if setpriv and os.geteuid() == 0 else ""
-    wrapper.write_text(f'#!/bin/sh\nexec {drop}nice -n {int(nice)} "{browser}" "$@"\n')
+    pin = ""
+    if cpus is not None:
+        taskset = shutil.which("taskset")
+        if taskset is None:
+            raise BrowserNotFoundError("taskset not found (util-linux): needed to keep the browser off the control CPUs")
+        pin = f'"{taskset}" -c {",".join(str(c) for c in sorted(cpus))} '
+    wrapper.write_text(f'#!/bin/sh\nexec {pin}{drop}nice -n {int(nice)} "{browser}" "$@"\n')
     wrapper.chmod(0o755)
     options = webdriver.ChromeOptions()
     options.binary_location = str(wrapper)

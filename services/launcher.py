@@ -27,7 +27,7 @@ from pathlib import Path
 
 from whleaper.keys import check_robot_id
 
-from .processes import ChildProcess, Stack
+from .processes import ChildProcess, Stack, other_cpus, parse_cpus
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -81,6 +81,9 @@ def main(argv=None) -> int:
     parser.add_argument("--router-listen", action="append", metavar="ENDPOINT",
                         help="router endpoints (default tcp/127.0.0.1:PORT; e.g. tcp/0.0.0.0:7447 for an operator station)")
     parser.add_argument("--config", type=Path, help="zenoh configuration of the services")
+    parser.add_argument("--control-cpus", metavar="LIST", help="pin the router, simulator or bridge and controller to "
+                        "these CPUs (e.g. 0, or 2-3) and every other process to the rest, so a dashboard or browser "
+                        "cannot take the control loop's core (default: no pinning)")
     parser.add_argument("--keep", action="store_true", help="keep the stack running after the script ends")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
     parser.add_argument("--csv", type=Path, help="scenario: write its recorded ground truth to this CSV")
@@ -105,6 +108,11 @@ def main(argv=None) -> int:
             print(f"[up] no scenario {args.scenario!r}; scenarios are {names}", file=sys.stderr)
             return 2
     check_robot_id(args.robot_id)
+    try:
+        control_cpus = parse_cpus(args.control_cpus) if args.control_cpus is not None else None
+    except ValueError as exc:
+        print(f"[up] --control-cpus: {exc}", file=sys.stderr)
+        return 2
     sim_args = ["--report-every", "5"] + (["--gui"] if args.gui else [])
     hardware = args.robot != "simulator"
     if hardware and not (args.gamepad or args.keyboard or args.no_teleop):
@@ -112,7 +120,7 @@ def main(argv=None) -> int:
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
                   controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [],
                   config=args.config, router_listen=args.router_listen,
-                  robot_side=args.robot, bridge_args=["--report-every", "5"] + (
+                  robot_side=args.robot, control_cpus=control_cpus, bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
     t0 = time.monotonic()
@@ -125,6 +133,10 @@ def main(argv=None) -> int:
               f"robot id {args.robot_id!r}", flush=True)
         stack.__enter__()
         print(f"[up] stack live in {time.monotonic() - t0:.1f} s", flush=True)
+        if control_cpus is not None:
+            rest = ",".join(map(str, sorted(other_cpus(control_cpus))))
+            print(f"[up] control processes on CPUs {','.join(map(str, sorted(control_cpus)))}, the others on {rest}"
+                  f" (a browser on this machine: taskset -c {rest} chromium)", flush=True)
         if hardware:
             devices = "emulated devices" if args.robot == "emulated-hardware" else "the robot's devices"
             print(f"[up] hardware bridge on {devices}; the motors stay out of motor mode until "

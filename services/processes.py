@@ -6,6 +6,11 @@ marks it live (no sleeping), and every other line is kept (and echoed with a pre
 :class:`Stack` starts a router, the simulator and the controller on a free loopback port with a
 robot id of its own, and always tears them down: SIGINT first (the services close their zenoh
 sessions), SIGKILL after a grace period.
+
+``control_cpus`` pins the control processes (router, simulator or bridge, controller) to those CPUs
+and every other child (dashboard, recorder, teleop) to the rest, from before exec so that every
+thread a child makes (zenoh's, pybullet's) inherits it: a dashboard, or a browser started with
+:func:`other_cpus`, then cannot take the control loop's core.
 """
 
 from __future__ import annotations
@@ -32,6 +37,36 @@ def _die_with_parent() -> None:
         pass
 
 
+def parse_cpus(text: str) -> frozenset[int]:
+    """``"0"``, ``"0,2"``, ``"0-3"`` → CPU numbers; each must be one this process may run on."""
+    cpus: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            cpus.update(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise ValueError(f"CPU list {text!r}: expected e.g. 0, 0,2 or 0-3") from None
+    allowed = os.sched_getaffinity(0)
+    if not cpus or not cpus <= allowed:
+        raise ValueError(f"CPU list {text!r}: this process may run on CPUs {sorted(allowed)} only")
+    return frozenset(cpus)
+
+
+def other_cpus(control_cpus: frozenset[int] | None) -> frozenset[int] | None:
+    """The CPUs left to everything but the control processes (all of them if none are left)."""
+    if control_cpus is None:
+        return None
+    return frozenset(os.sched_getaffinity(0) - control_cpus) or frozenset(control_cpus)
+
+
+def _child_setup(cpus: frozenset[int] | None):
+    def setup() -> None:
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
+        _die_with_parent()
+    return setup
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -42,10 +77,11 @@ class ChildProcess:
     """One child process; ``ready`` is set when it prints ``READY <name>``."""
 
     def __init__(self, name: str, module: str, args: list[str], echo: bool = False, env: dict | None = None,
-                 capture: bool = True, stdin: bool = False):
+                 capture: bool = True, stdin: bool = False, cpus: frozenset[int] | None = None):
         """``capture=False``: the child writes to this terminal itself (an interactive client
         drawing a status line); it counts as ready at once. ``stdin``: a pipe to the child's
-        standard input (:meth:`send_line`)."""
+        standard input (:meth:`send_line`). ``cpus``: the child and all its threads run on these
+        CPUs only (Linux)."""
         self.name, self.echo = name, echo
         self.lines: deque[str] = deque(maxlen=5000)
         self.ready = threading.Event()
@@ -55,7 +91,7 @@ class ChildProcess:
                                       stdin=subprocess.PIPE if stdin else None,
                                       stderr=subprocess.STDOUT if capture else None, text=True, bufsize=1,
                                       env={**os.environ, **(env or {})}, cwd=Path(__file__).resolve().parents[1],
-                                      preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+                                      preexec_fn=_child_setup(cpus) if sys.platform.startswith("linux") else None)
         self._reader = threading.Thread(target=self._read, name=f"{name}-stdout", daemon=True)
         if capture:
             self._reader.start()
@@ -123,7 +159,8 @@ class Stack:
     def __init__(self, timing: str = "lockstep", robot_id: str | None = None, port: int | None = None,
                  sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
                  controller: bool = True, simulator: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
-                 router_listen: list[str] | None = None, robot_side: str = "simulator", bridge_args: list[str] = ()):
+                 router_listen: list[str] | None = None, robot_side: str = "simulator", bridge_args: list[str] = (),
+                 control_cpus: frozenset[int] | None = None):
         if robot_side not in ("simulator", "emulated-hardware", "hardware"):
             raise ValueError(f"robot_side {robot_side!r}: expected simulator, emulated-hardware or hardware")
         self.robot_side, self.bridge_args = robot_side, list(bridge_args)
@@ -136,6 +173,10 @@ class Stack:
         self.config = config
         self.router_listen = router_listen or [self.connect]
         self.children: dict[str, ChildProcess] = {}
+        self.control_cpus = frozenset(control_cpus) if control_cpus is not None else None
+        if self.control_cpus is not None and not self.control_cpus <= os.sched_getaffinity(0):
+            raise ValueError(f"control_cpus {sorted(self.control_cpus)}: this process may run on "
+                             f"CPUs {sorted(os.sched_getaffinity(0))} only")
 
     def common(self) -> list[str]:
         out = ["--robot-id", self.robot_id, "--connect", self.connect]
@@ -143,8 +184,11 @@ class Stack:
             out += ["--config", str(self.config)]
         return out
 
+    CONTROL = ("router", "simulator", "bridge", "controller")
+
     def start_child(self, name: str, module: str, args: list[str], capture: bool = True) -> ChildProcess:
-        child = ChildProcess(name, module, args, self.echo, capture=capture)
+        cpus = self.control_cpus if name in self.CONTROL else other_cpus(self.control_cpus)
+        child = ChildProcess(name, module, args, self.echo, capture=capture, cpus=cpus)
         self.children[name] = child
         return child
 

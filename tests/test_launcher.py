@@ -158,19 +158,52 @@ def test_up_on_the_robot_without_its_devices_names_the_missing_one_and_exits_non
     assert _pids(robot_id) == []
 
 
+def _affinities(pid: int) -> set[frozenset[int]]:
+    """The CPU sets of every thread of a process."""
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out.add(frozenset(os.sched_getaffinity(int(tid))))
+        except OSError:
+            pass  # a thread that just ended
+    return out
+
+
 def test_up_with_the_dashboard_serves_the_page_and_stops_it_with_the_stack():
+    """With ``--control-cpus``, every thread of the simulator and the controller (zenoh's and
+    pybullet's too) runs on those CPUs and the dashboard's on the others."""
     import urllib.request
+    allowed = sorted(os.sched_getaffinity(0))
+    control = frozenset(allowed[:1])
+    others = frozenset(allowed[1:]) or control
     robot_id, port, page_port = f"dash-{uuid.uuid4().hex[:6]}", free_port(), free_port()
     proc = _whleaper("up", "--no-teleop", "--keep", "--dashboard", "--dashboard-port", str(page_port), "--port", str(port),
-                     "--robot-id", robot_id)
+                     "--robot-id", robot_id, "--control-cpus", str(allowed[0]))
     try:
         lines = _wait_line(proc, "dashboard on http://", 120)
         assert f"http://127.0.0.1:{page_port}" in lines[-1]
+        assert any(f"control processes on CPUs {allowed[0]}," in line for line in lines)
         with urllib.request.urlopen(f"http://127.0.0.1:{page_port}", timeout=10) as page:
             assert page.status == 200 and b"<html" in page.read().lower()
+        seen = {}
+        for pid in _pids(robot_id):
+            cmdline = open(f"/proc/{pid}/cmdline").read()
+            for module in ("services.simulator", "services.controller", "clients.dashboard"):
+                if module in cmdline:
+                    seen[module] = _affinities(pid)
+        assert seen["services.simulator"] == seen["services.controller"] == {control}, seen
+        assert seen["clients.dashboard"] == {others}, seen
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 0, out
     finally:
         proc.kill()
     assert _pids(robot_id) == []
+
+
+def test_up_refuses_a_cpu_list_it_cannot_use():
+    bad = max(os.sched_getaffinity(0)) + 1
+    for cpus in (str(bad), "zero"):
+        out = subprocess.run([sys.executable, "-m", "whleaper.cli", "up", "--control-cpus", cpus],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and "--control-cpus" in out.stderr, (cpus, out.stderr)
