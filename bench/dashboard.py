@@ -10,7 +10,7 @@ simulator and controller to those CPUs and the dashboard and the browser to the 
 the browser then took the loop's p99 from 0.7 to 3.8 ms).
 
 Prints one JSON line: per phase the simulator's state→command latency (p50, p99, max) and on-time
-ratio; the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
+ratio, states sent and answered and the states the controller found superseded; the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
 telemetry it received against the span of telemetry sequence numbers it saw in that time (target:
 all of it, at 100 Hz) and its page refreshes.
 """
@@ -27,10 +27,16 @@ from common import balancing_stack, progress
 
 
 def _phase(client, seconds: float) -> dict:
+    """The loop's figures over ``seconds``: on-time share and latency of the answers at the
+    simulator, the states it sent and got answers to, and the states the controller found
+    superseded by a newer one (taken together, never answered)."""
     client.sim("stats", clear=True)
+    superseded = client.mode()["dropped_states"]
     time.sleep(seconds)
     stats = client.sim("stats")
-    return {"on_time_ratio": round(stats["on_time_ratio"], 5), "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()}}
+    superseded = client.mode()["dropped_states"] - superseded
+    return {"on_time_ratio": round(stats["on_time_ratio"], 5), "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
+            "states": stats["ticks"], "answered": stats["answered"], "superseded_at_controller": superseded}
 
 
 def main() -> int:
