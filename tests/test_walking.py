@@ -349,6 +349,22 @@ def test_training_environment_steps_observes_and_ends_on_a_fall():
     env.close()
 
 
+def test_the_sideways_curriculum_draws_pure_lateral_commands_in_its_share_and_none_without_hip_roll():
+    from training.walk_env import WalkEnv
+    env = WalkEnv(seed=5, lateral_share=0.5)
+    drawn = np.array([env._draw_command() for _ in range(2000)])
+    env.close()
+    sideways = (drawn[:, 0] == 0) & (drawn[:, 2] == 0) & (drawn[:, 1] != 0)
+    assert np.all((np.abs(drawn[sideways, 1]) >= 0.05) & (np.abs(drawn[sideways, 1]) <= 0.15))
+    assert 0.35 < sideways.mean() < 0.45  # half of the four fifths that are not standing
+    assert 0.4 < np.mean(drawn[sideways, 1] > 0) < 0.6  # either way
+    locked = WalkEnv(seed=5, locked=("hip_roll",), lateral_share=1.0)
+    assert not np.any([locked._draw_command()[1] for _ in range(200)])
+    locked.close()
+    with pytest.raises(ValueError, match="lateral_share"):
+        WalkEnv(lateral_share=1.5)
+
+
 def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
     from training.train_walk import CURRICULUM, stage_weights
     assert stage_weights(0, {}) == (0, {}, 0.0, False)

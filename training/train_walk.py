@@ -84,11 +84,11 @@ def stage_setting(index: int, name: str, default: float) -> float:
     return next((getattr(st, name) for st in reversed(CURRICULUM[:index + 1]) if getattr(st, name) is not None), default)
 
 
-def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict):
+def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0):
     """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
     from functools import partial
     from training.walk_env import monitored_env
-    return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights)
+    return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -157,6 +157,8 @@ def main(argv=None) -> int:
                    "also on --resume: a smaller one to fine-tune)")
     p.add_argument("--ent-coef", type=float, help="entropy bonus (PPO's ent_coef; 0 from scratch), also on --resume: "
                    "without one the actions' spread collapsed to about 0.02 within 2.5 M steps")
+    p.add_argument("--lateral-share", type=float, default=0.0, metavar="P",
+                   help="share of the drawn commands that are pure sideways walking (0.05-0.15 m/s, no turning; default 0)")
     p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
                    help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
@@ -181,7 +183,9 @@ def main(argv=None) -> int:
         if term not in WEIGHTS:
             p.error(f"--weight {item}: unknown term; terms are {sorted(WEIGHTS)}")
         weights[term] = float(value)
-    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights) for i in range(args.envs)]
+    if not 0.0 <= args.lateral_share <= 1.0:
+        p.error(f"--lateral-share {args.lateral_share}: expected a share in [0, 1]")
+    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share) for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
     if args.resume or args.export_only:
@@ -202,6 +206,8 @@ def main(argv=None) -> int:
                     verbose=0)
         progress.unlink(missing_ok=True)
     meta = {"config": name, "locked": sorted(args.lock), "physics_dt": args.physics_dt, "algorithm": "PPO (stable-baselines3)"}
+    if args.lateral_share:
+        meta["lateral_share"] = args.lateral_share
     stage = [-1]
 
     def apply_stage(entering: bool = True) -> None:

@@ -49,14 +49,19 @@ class WalkEnv(gym.Env):
     ``randomize``: friction, mass and pushes; ``episode_s``: the time limit; ``weights``: reward
     weights other than :data:`WEIGHTS`'s; ``reference_lift_m``: the reference gait's swing-foot
     lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
-    ``reference_stride``: whether the reference also strides with the command."""
+    ``reference_stride``: whether the reference also strides with the command; ``lateral_share``:
+    the share of the drawn commands that are pure sideways walking (0.05-0.15 m/s either way, no
+    forward speed, no turning), a curriculum for the sideways gait."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
-                 reference_lift_m: float = 0.0, reference_stride: bool = False):
+                 reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0):
         self.weights = {**WEIGHTS, **(weights or {})}
+        if not 0.0 <= lateral_share <= 1.0:
+            raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
+        self.lateral_share = float(lateral_share)
         self.reference_lift_m = float(reference_lift_m)
         self.reference_stride = bool(reference_stride)
         self.robot = load_whleaper()
@@ -164,6 +169,8 @@ class WalkEnv(gym.Env):
             return self.fixed_command.copy()
         if self.rng.random() < 0.2:
             return np.zeros(3)
+        if self.lateral_share > 0.0 and "hip_roll" not in self.locked and self.rng.random() < self.lateral_share:
+            return np.array([0.0, self.rng.choice((-1.0, 1.0)) * self.rng.uniform(0.05, 0.15), 0.0])
         cmd = self.rng.uniform(COMMAND_RANGE[:, 0], COMMAND_RANGE[:, 1])
         if "hip_roll" in self.locked:
             cmd[1] = 0.0  # lateral walking needs hip roll
@@ -235,8 +242,8 @@ class WalkEnv(gym.Env):
 
 
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
-                  reference_lift_m: float = 0.0):
+                  reference_lift_m: float = 0.0, lateral_share: float = 0.0):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
-                           reference_lift_m=reference_lift_m))
+                           reference_lift_m=reference_lift_m, lateral_share=lateral_share))
