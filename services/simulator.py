@@ -25,6 +25,7 @@ obstacles. Scenarios and experiments measure with it.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 import time
@@ -137,9 +138,23 @@ class Simulator(Service):
                 self.count_error(exc)
                 reply_error(query, exc)
 
+    #: The fields each op takes besides ``op``; any other is refused (a misnamed field would
+    #: otherwise be ignored silently: the lock request once was, so nothing was locked).
+    OP_FIELDS = {
+        "reset": {"seed", "pose", "q", "pitch_rad", "yaw_rad", "x_m", "y_m", "hold"},
+        "release": set(), "push": {"force_n", "duration_s"},
+        "terrain": set(inspect.signature(SimWorld.set_terrain).parameters) - {"self"},
+        "lock": {"joints"}, "status": set(), "stats": {"clear"},
+    }
+
     def handle(self, request: dict) -> dict:
         world = self.world
         op = request.get("op")
+        if op not in self.OP_FIELDS:
+            raise InvalidInputError(f"op {op!r}: expected reset, release, push, terrain, lock, status or stats")
+        unknown = set(request) - self.OP_FIELDS[op] - {"op"}
+        if unknown:
+            raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(self.OP_FIELDS[op]) or 'none'}")
         if op == "reset":
             if "seed" in request:  # the sensor noise's random sequence restarts from this seed
                 seed = request["seed"]
@@ -167,10 +182,8 @@ class Simulator(Service):
             spec = {k: v for k, v in request.items() if k != "op"}
             return world.set_terrain(**spec)
         if op == "lock":
-            unknown = set(request) - {"op", "joints"}
-            if unknown or not isinstance(request.get("joints"), list):
-                raise InvalidInputError("lock: expected {\"joints\": [joint kinds]} ([] unlocks)"
-                                        + (f"; unknown fields {sorted(unknown)}" if unknown else ""))
+            if not isinstance(request.get("joints"), list):
+                raise InvalidInputError("lock: expected {\"joints\": [joint kinds]} ([] unlocks)")
             return {"locked": world.lock(request["joints"])}
         if op == "status":
             return {"t_s": world.t, "seq": self.seq, "timing": self.args.timing,
@@ -183,7 +196,7 @@ class Simulator(Service):
             if request.get("clear"):
                 self.stats.clear()
             return out
-        raise InvalidInputError(f"op {op!r}: expected reset, release, push, terrain, lock, status or stats")
+        raise AssertionError(op)  # every op of OP_FIELDS is handled above
 
 
 def main(argv=None) -> int:

@@ -59,7 +59,7 @@ def test_twist_with_hip_yaw_locked_is_refused_and_the_base_does_not_yaw(stack):
         names = load_whleaper().joint_names
         yaws = [truth["q_rad"][names.index(f"{side}_hip_yaw")] for side in ("left", "right")]
         assert max(abs(a) for a in yaws) < 1e-3, yaws
-        with pytest.raises(RpcError, match="InvalidInputError: lock: expected"):
+        with pytest.raises(RpcError, match=r"InvalidInputError: lock: unknown fields \['kinds'\]"):
             client.sim("lock", kinds=["hip_yaw"])  # the old misnamed field: refused, not an unlock
 
 

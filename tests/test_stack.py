@@ -269,6 +269,25 @@ def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_re
     assert c.kinematics("com")["mass_kg"] == pytest.approx(robot.total_mass_kg)
 
 
+def test_simulator_rpc_refuses_unknown_ops_and_misnamed_fields_with_a_typed_error_and_keeps_running(run):
+    """A misnamed field is refused, never ignored (the scenario player's lock request once named its
+    field ``kinds`` and the simulator, reading ``joints``, locked nothing)."""
+    c = run.client
+    before = c.sim("status")["decode_errors"].get("InvalidInputError", 0)
+    bad = [("push", {"force": [10.0, 0.0, 0.0]}), ("terrain", {"kind": "slope", "angle": 5.0}),
+           ("reset", {"hold_support": True}), ("stats", {"reset": True}), ("release", {"now": True}),
+           ("status", {"verbose": True}), ("lock", {"joints": ["hip_yaw"], "kinds": ["hip_yaw"]})]
+    for op, fields in bad:
+        with pytest.raises(RpcError, match=rf"{op}: unknown fields") as info:
+            c.sim(op, **fields)
+        assert info.value.type == "InvalidInputError", (op, info.value)
+    with pytest.raises(RpcError, match="op 'fly': expected reset, release, push"):
+        c.sim("fly")
+    status = c.sim("status")
+    assert status["decode_errors"]["InvalidInputError"] == before + len(bad) + 1
+    assert status["terrain"]["kind"] == "flat" and c.sim("lock", joints=[])["locked"] == []  # nothing applied
+
+
 def test_mode_rpc_refuses_walk_with_a_reason(run):
     run.start_balancing()
     reply = run.client.mode("walk")
