@@ -219,8 +219,19 @@ class Bridge(Service):
                 self.count_error(exc)
                 reply_error(query, exc)
 
+    #: The fields each op takes besides ``op``; any other is refused, nothing applied.
+    OP_FIELDS = {"enable": set(), "disable": set(), "estop": set(), "clear_estop": set(), "clear_faults": set(),
+                 "status": set(), "stats": {"clear"},
+                 "emulate": {"imu_stall", "imu_garbage_bytes", "motor_silent", "motor_temperature_c", "stats"}}
+
     def handle(self, request: dict) -> dict:
         op = request.get("op")
+        if op not in self.OP_FIELDS:
+            raise InvalidInputError(f"op {op!r}: expected enable, disable, estop, clear_estop, clear_faults, "
+                                    "status, stats or emulate")
+        unknown = set(request) - self.OP_FIELDS[op] - {"op"}
+        if unknown:
+            raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(self.OP_FIELDS[op]) or 'none'}")
         if op == "enable":
             if self.estop:
                 raise InvalidInputError("enable: emergency stop latched (clear_estop first)")
@@ -250,9 +261,6 @@ class Bridge(Service):
                 self.stats.clear()
                 self.work_us.clear()
             return out
-        elif op != "status":
-            raise InvalidInputError(f"op {op!r}: expected enable, disable, estop, clear_estop, clear_faults, "
-                                    "status, stats or emulate")
         return self.status()
 
     def status(self) -> dict:
@@ -271,9 +279,6 @@ class Bridge(Service):
             raise InvalidInputError("emulate: the bridge runs real devices (start it with --emulate)")
         imu_emu, motor_emu = self.emulators
         by_joint = dict(zip(self.joints, self.hw.can_ids))
-        unknown = set(request) - {"op", "imu_stall", "imu_garbage_bytes", "motor_silent", "motor_temperature_c", "stats"}
-        if unknown:
-            raise InvalidInputError(f"emulate: unknown field(s) {sorted(unknown)}")
         if "imu_stall" in request:
             imu_emu.send_line("stall" if request["imu_stall"] else "resume")
         if "imu_garbage_bytes" in request:

@@ -92,6 +92,24 @@ def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(
     assert "bridge" not in stack.dead()
 
 
+def test_the_bridge_rpc_refuses_unknown_ops_and_fields_and_applies_nothing(rig):
+    """``{"op": "enable", "joints": [...]}`` must not enable every motor: a field an op does not
+    take is refused (typed, counted), as is an unknown op, and the motors stay as they were."""
+    from clients.api import RpcError
+    stack, client = rig
+    before = bridge(client, "status")
+    for op, fields in (("enable", {"joints": ["left_knee"]}), ("stats", {"reset": True}),
+                       ("emulate", {"imu_stal": True}), ("disable", {"now": True})):
+        with pytest.raises(RpcError, match=rf"{op}: unknown fields") as info:
+            bridge(client, op, **fields)
+        assert info.value.type == "InvalidInputError"
+    with pytest.raises(RpcError, match="op 'arm': expected enable"):
+        bridge(client, "arm")
+    after = bridge(client, "status")
+    assert after["enabled"] == before["enabled"] and after["faults"] == before["faults"]
+    assert after["errors"]["InvalidInputError"] == before["errors"].get("InvalidInputError", 0) + 5
+
+
 def test_faults_put_the_bridge_in_damping_until_cleared(rig):
     stack, client = rig
     for inject, key, undo in ((dict(imu_stall=True), "imu", dict(imu_stall=False)),
