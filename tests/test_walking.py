@@ -365,6 +365,20 @@ def test_the_sideways_curriculum_draws_pure_lateral_commands_in_its_share_and_no
         WalkEnv(lateral_share=1.5)
 
 
+def test_the_lateral_tracking_term_weighs_a_missed_sideways_command_harder_than_track_lin():
+    """Standing still when asked 0.1 m/s to the left: ``track_lin`` keeps about 82 % of its
+    reward, ``track_lat`` about 37 % (off by default: the committed policies' rewards unchanged)."""
+    from training.walk_env import WEIGHTS, WalkEnv
+    assert WEIGHTS["track_lat"] == 0.0
+    env = WalkEnv(seed=2, randomize=False, command=(0.0, 0.1, 0.0))
+    env.reset(seed=2)
+    env.step(np.zeros(ACTION_SIZE))  # held at the start: the base barely moves
+    terms = env.reward_terms
+    env.close()
+    assert terms["track_lat"] == pytest.approx(math.exp(-1.0), abs=0.08)
+    assert terms["track_lin"] == pytest.approx(math.exp(-0.2), abs=0.03)
+
+
 def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
     from training.train_walk import CURRICULUM, stage_weights
     assert stage_weights(0, {}) == (0, {}, 0.0, False)

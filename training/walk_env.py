@@ -36,8 +36,11 @@ WEIGHTS = {
     "track_lin": 1.5, "track_yaw": 0.5, "air_time": 0.5, "gait": 0.2, "alive": 1.0,
     "lin_vel_z": -1.0, "ang_vel_xy": -0.05, "orientation": -5.0, "base_height": -20.0,
     "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
-    "foot_slip": 0.0, "swing_height": 0.0,
+    "foot_slip": 0.0, "swing_height": 0.0, "track_lat": 0.0,
 }
+#: ``track_lat`` (off by default): the lateral speed alone, on a kernel five times narrower than
+#: ``track_lin``'s (0.1 m/s short of a sideways command keeps 37 % of it, against 82 % in
+#: ``track_lin``, where sideways errors drown in the forward ones).
 
 
 class WalkEnv(gym.Env):
@@ -231,6 +234,7 @@ class WalkEnv(gym.Env):
         terms = {
             "track_lin": math.exp(-((cmd[0] - v_fwd) ** 2 + (cmd[1] - v_lat) ** 2) / 0.05),
             "track_yaw": math.exp(-(cmd[2] - ang[2]) ** 2 / 0.25),
+            "track_lat": math.exp(-(cmd[1] - v_lat) ** 2 / 0.01),
             "air_time": air, "gait": gait, "alive": 1.0,
             "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
             "orientation": g[0] ** 2 + g[1] ** 2, "base_height": (pos[2] - self.h0) ** 2,
