@@ -47,7 +47,7 @@ from whleaper.motors import CommandLimits
 
 from .hardware.imu import MipImu
 from .hardware.motors import CanMotorBus
-from .transport import STATS_WINDOW, CommandIntake, LatencyStats, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
+from .transport import STATS_WINDOW, CommandIntake, LatencyStats, Service, add_common_arguments, check_op, freeze_heap, log, reply_error, reply_json
 
 FAULT_SILENT = 0x80
 FAULT_HOT = 0x40
@@ -225,13 +225,7 @@ class Bridge(Service):
                  "emulate": {"imu_stall", "imu_garbage_bytes", "motor_silent", "motor_temperature_c", "stats"}}
 
     def handle(self, request: dict) -> dict:
-        op = request.get("op")
-        if op not in self.OP_FIELDS:
-            raise InvalidInputError(f"op {op!r}: expected enable, disable, estop, clear_estop, clear_faults, "
-                                    "status, stats or emulate")
-        unknown = set(request) - self.OP_FIELDS[op] - {"op"}
-        if unknown:
-            raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(self.OP_FIELDS[op]) or 'none'}")
+        op = check_op(request, self.OP_FIELDS)
         if op == "enable":
             if self.estop:
                 raise InvalidInputError("enable: emergency stop latched (clear_estop first)")

@@ -40,7 +40,8 @@ from whleaper.rpc import POSE_FIELDS
 from whleaper.ik import PoseCommand
 
 from .sim_world import ImuNoise, SimWorld
-from .transport import CommandIntake, LatencyStats, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
+from .transport import (CommandIntake, LatencyStats, Service, add_common_arguments, check_op, freeze_heap, log, reply_error,
+                        reply_json)
 
 
 TRUTH_EVERY = 10  # ticks between two ground-truth messages (100 Hz), sent while someone listens
@@ -149,12 +150,7 @@ class Simulator(Service):
 
     def handle(self, request: dict) -> dict:
         world = self.world
-        op = request.get("op")
-        if op not in self.OP_FIELDS:
-            raise InvalidInputError(f"op {op!r}: expected reset, release, push, terrain, lock, status or stats")
-        unknown = set(request) - self.OP_FIELDS[op] - {"op"}
-        if unknown:
-            raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(self.OP_FIELDS[op]) or 'none'}")
+        op = check_op(request, self.OP_FIELDS)
         if op == "reset":
             if "seed" in request:  # the sensor noise's random sequence restarts from this seed
                 seed = request["seed"]

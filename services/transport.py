@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from whleaper.errors import InvalidInputError
 from whleaper.keys import Keys
 from whleaper.messages import DecodeError, decode_command, encode_json, error_reply
 from whleaper.motors import clamp_command
@@ -124,6 +125,19 @@ def reply_json(query: zenoh.Query, body: dict) -> None:
 
 def reply_error(query: zenoh.Query, exc: BaseException) -> None:
     query.reply_err(encode_json(error_reply(exc)))
+
+
+def check_op(request: dict, op_fields: dict[str, set[str]]) -> str:
+    """The request's ``op``, after checking that it is one of ``op_fields`` and that the request
+    has no field that op does not take (InvalidInputError otherwise: a misnamed field is refused,
+    never ignored)."""
+    op = request.get("op")
+    if op not in op_fields:
+        raise InvalidInputError(f"op {op!r}: expected {', '.join(op_fields)}")
+    unknown = set(request) - op_fields[op] - {"op"}
+    if unknown:
+        raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(op_fields[op]) or 'none'}")
+    return op
 
 
 class LatencyStats:
