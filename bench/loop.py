@@ -60,9 +60,14 @@ def inprocess(ticks: int) -> list[float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--control-cpus", metavar="LIST",
+                        help="pin router, simulator and controller to these CPUs (as whleaper up --control-cpus; default: unpinned)")
     args = parser.parse_args()
-    progress(f"starting the stack (real time) for {args.seconds:g} s of balancing ...")
-    with balancing_stack("realtime", 1.0) as client:
+    from services.processes import parse_cpus
+    control = parse_cpus(args.control_cpus) if args.control_cpus else None
+    progress(f"starting the stack (real time) for {args.seconds:g} s of balancing"
+             f"{f' on CPUs {sorted(control)}' if control else ''} ...")
+    with balancing_stack("realtime", 1.0, control_cpus=control) as client:
         client.mode(stats=True, clear=True)
         t0 = time.monotonic()
         while time.monotonic() - t0 < args.seconds:
@@ -75,7 +80,7 @@ def main() -> int:
     local = inprocess(10_000)
     lat = sim["latency_us"]
     result = {
-        "seconds": args.seconds, "ticks": sim["ticks"], "answered": sim["answered"],
+        "seconds": args.seconds, "control_cpus": sorted(control) if control else None, "ticks": sim["ticks"], "answered": sim["answered"],
         "on_time_ratio": round(sim["on_time_ratio"], 5),
         "latency_us": {k: round(v, 1) for k, v in lat.items()},
         "compute_us": {k: round(ctl["compute_us"][k], 1) for k in ("p50", "p99", "max")},
