@@ -57,7 +57,8 @@ def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int
         taskset = shutil.which("taskset")
         if taskset is None:
             raise BrowserNotFoundError("taskset not found (util-linux): needed to keep the browser off the control CPUs")
-        pin = f'"{taskset}" -c {",".join(str(c) for c in sorted(cpus))} '
+        from services.processes import format_cpus
+        pin = f'"{taskset}" -c {format_cpus(cpus)} '
     wrapper.write_text(f'#!/bin/sh\nexec {pin}{drop}nice -n {int(nice)} "{browser}" "$@"\n')
     wrapper.chmod(0o755)
     options = webdriver.ChromeOptions()

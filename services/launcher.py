@@ -27,7 +27,7 @@ from pathlib import Path
 
 from whleaper.keys import check_robot_id
 
-from .processes import ChildProcess, Stack, other_cpus, parse_cpus
+from .processes import ChildProcess, Stack, format_cpus, other_cpus, parse_cpus
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -134,8 +134,8 @@ def main(argv=None) -> int:
         stack.__enter__()
         print(f"[up] stack live in {time.monotonic() - t0:.1f} s", flush=True)
         if control_cpus is not None:
-            rest = ",".join(map(str, sorted(other_cpus(control_cpus))))
-            print(f"[up] control processes on CPUs {','.join(map(str, sorted(control_cpus)))}, the others on {rest}"
+            rest = format_cpus(other_cpus(control_cpus))
+            print(f"[up] control processes on CPUs {format_cpus(control_cpus)}, the others on {rest}"
                   f" (a browser on this machine: taskset -c {rest} chromium)", flush=True)
         if hardware:
             devices = "emulated devices" if args.robot == "emulated-hardware" else "the robot's devices"

@@ -46,10 +46,20 @@ def parse_cpus(text: str) -> frozenset[int]:
             cpus.update(range(int(lo), int(hi or lo) + 1))
     except ValueError:
         raise ValueError(f"CPU list {text!r}: expected e.g. 0, 0,2 or 0-3") from None
+    return _usable(cpus, f"CPU list {text!r}")
+
+
+def _usable(cpus, what: str) -> frozenset[int]:
+    """``cpus`` if this process may run on every one of them (ValueError otherwise)."""
     allowed = os.sched_getaffinity(0)
-    if not cpus or not cpus <= allowed:
-        raise ValueError(f"CPU list {text!r}: this process may run on CPUs {sorted(allowed)} only")
+    if not cpus or not set(cpus) <= allowed:
+        raise ValueError(f"{what}: this process may run on CPUs {sorted(allowed)} only")
     return frozenset(cpus)
+
+
+def format_cpus(cpus) -> str:
+    """``{0, 2}`` → ``"0,2"`` (as ``taskset -c`` and ``--control-cpus`` take them)."""
+    return ",".join(str(c) for c in sorted(cpus))
 
 
 def other_cpus(control_cpus: frozenset[int] | None) -> frozenset[int] | None:
@@ -173,10 +183,7 @@ class Stack:
         self.config = config
         self.router_listen = router_listen or [self.connect]
         self.children: dict[str, ChildProcess] = {}
-        self.control_cpus = frozenset(control_cpus) if control_cpus is not None else None
-        if self.control_cpus is not None and not self.control_cpus <= os.sched_getaffinity(0):
-            raise ValueError(f"control_cpus {sorted(self.control_cpus)}: this process may run on "
-                             f"CPUs {sorted(os.sched_getaffinity(0))} only")
+        self.control_cpus = _usable(control_cpus, "control_cpus") if control_cpus is not None else None
 
     def common(self) -> list[str]:
         out = ["--robot-id", self.robot_id, "--connect", self.connect]
