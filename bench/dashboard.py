@@ -6,11 +6,14 @@ each (default 20), in one run on one machine.
 
 ``--control-cpus`` (default: the first CPU, where there are two or more) pins the router,
 simulator and controller to those CPUs and the dashboard and the browser to the others, as
-``whleaper up --control-cpus`` does; ``--control-cpus none`` runs everything unpinned (on 2 cores
-the browser then took the loop's p99 from 0.7 to 3.8 ms).
+``whleaper up --control-cpus`` does, and keeps every browser thread there (SwiftShader's workers pin
+themselves one to each CPU: left alone, one rendered on the control CPU and 5-23 % of the states went
+unanswered; ``browser_threads_put_back`` counts them); ``--control-cpus none`` runs everything
+unpinned (on 2 cores the browser then took the loop's p99 from 0.7 to 3.8 ms).
 
 Prints one JSON line: per phase the simulator's state→command latency (p50, p99, max) and on-time
-ratio, states sent and answered and the states the controller found superseded; the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
+ratio, states sent and answered and the states the controller found superseded, and each CPU's
+busy share (user, system, interrupts, steal, from /proc/stat); the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
 telemetry it received against the span of telemetry sequence numbers it saw in that time (target:
 all of it, at 100 Hz) and its page refreshes.
 """
@@ -32,10 +35,12 @@ def _phase(client, seconds: float) -> dict:
     superseded by a newer one (taken together, never answered)."""
     client.sim("stats", clear=True)
     superseded = client.mode()["dropped_states"]
+    cpu0 = _cpu_times()
     time.sleep(seconds)
+    cpu1 = _cpu_times()
     stats = client.sim("stats")
     superseded = client.mode()["dropped_states"] - superseded
-    return {"on_time_ratio": round(stats["on_time_ratio"], 5), "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
+    return {"cpu_busy": _cpu_busy(cpu0, cpu1), "on_time_ratio": round(stats["on_time_ratio"], 5), "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
             "states": stats["ticks"], "answered": stats["answered"], "superseded_at_controller": superseded}
 
 
@@ -63,12 +68,13 @@ def main() -> int:
         dash.wait_ready(60.0)
         progress(f"with the dashboard process, no browser, for {args.seconds:g} s ...")
         served = _phase(client, args.seconds)
-        with headless_chromium(f"http://127.0.0.1:{port}", args.window[0], args.window[1], cpus=other_cpus(control)):
+        with headless_chromium(f"http://127.0.0.1:{port}", args.window[0], args.window[1], cpus=other_cpus(control)) as driver:
             time.sleep(5.0)  # the page loaded and rendering
             progress(f"with the dashboard and a browser on it for {args.seconds:g} s ...")
             before = _dash_counters(dash)
             opened = _phase(client, args.seconds)
             after = _dash_counters(dash)
+            moved = driver.cpu_keeper.moved if control else None
         mode = client.mode()["mode"]
     received, published = after["received"] - before["received"], after["seq"] - before["seq"]
     lat = {name: phase["latency_us"] for name, phase in (("alone", alone), ("served", served), ("opened", opened))}
@@ -85,10 +91,39 @@ def main() -> int:
                       "kept_up": after["backlog"] == before["backlog"] and received >= 0.995 * published,
                       "refresh_hz": round((after["refreshes"] - before["refreshes"]) / args.seconds, 1),
                       "browsers": after["browsers"]},
+        "browser_threads_put_back": moved,
         "mode_at_end": mode, "targets": {"with_dashboard.latency_us.p99": "<= 1000", "dashboard.kept_up": True},
     }
     print(json.dumps(result))
     return 0
+
+
+_CPU_FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+
+def _cpu_times() -> dict[str, list[int]]:
+    """Each CPU's time counters from /proc/stat (user, nice, system, idle, iowait, irq, softirq,
+    steal), in clock ticks."""
+    out = {}
+    with open("/proc/stat") as f:
+        for line in f:
+            name, *values = line.split()
+            if re.fullmatch(r"cpu\d+", name):
+                out[name] = [int(v) for v in values[:len(_CPU_FIELDS)]]
+    return out
+
+
+def _cpu_busy(before: dict, after: dict) -> dict:
+    """Per CPU, the share of the interval spent out of idle, and in which kind of work
+    (user and nice together, system, irq and softirq together, steal)."""
+    out = {}
+    for name, b in before.items():
+        d = dict(zip(_CPU_FIELDS, (x - y for x, y in zip(after[name], b))))
+        total = sum(d.values()) or 1
+        out[name] = {"busy": round(1.0 - (d["idle"] + d["iowait"]) / total, 3),
+                     "user": round((d["user"] + d["nice"]) / total, 3), "system": round(d["system"] / total, 3),
+                     "irq": round((d["irq"] + d["softirq"]) / total, 3), "steal": round(d["steal"] / total, 3)}
+    return out
 
 
 def _dash_counters(dash) -> dict:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import threading
+from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -32,14 +34,71 @@ def find_chromium() -> tuple[str, str]:
     return browser, driver
 
 
+def process_tree(root: int) -> list[int]:
+    """``root`` and every process descended from it (Linux ``/proc``)."""
+    children: dict[int, list[int]] = defaultdict(list)
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    stat = f.read()
+            except OSError:
+                continue  # ended
+            children[int(stat[stat.rindex(")") + 2:].split()[1])].append(int(entry))
+    tree, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        tree.append(pid)
+        todo.extend(children.get(pid, ()))
+    return tree
+
+
+class CpuKeeper(threading.Thread):
+    """Keeps every thread of a process tree on ``cpus``, checking every ``period_s``.
+
+    ``taskset`` alone does not: a thread may set its own CPU set, and SwiftShader's worker
+    threads (``Thread<00>``, ``Thread<01>`` … in Chromium's GPU process) pin themselves one to each
+    CPU of the machine, the control CPU included. On 2 cores that worker took the control loop's
+    core and 5-23 % of its states went unanswered. ``moved``: the threads put back so far."""
+
+    def __init__(self, root_pid: int, cpus: frozenset[int], period_s: float = 0.25):
+        super().__init__(name="browser-cpus", daemon=True)
+        self.root_pid, self.cpus, self.period_s = root_pid, frozenset(cpus), period_s
+        self.moved = 0
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        os.sched_setaffinity(0, self.cpus)  # this thread too stays off the control CPUs
+        while not self._stop_event.wait(self.period_s):
+            self.apply()
+
+    def apply(self) -> None:
+        for pid in process_tree(self.root_pid):
+            try:
+                tids = os.listdir(f"/proc/{pid}/task")
+            except OSError:
+                continue
+            for tid in map(int, tids):
+                try:
+                    if os.sched_getaffinity(tid) != self.cpus:
+                        os.sched_setaffinity(tid, self.cpus)
+                        self.moved += 1
+                except OSError:
+                    pass  # a thread that just ended
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+
 @contextmanager
 def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int = 19,
                       cpus: frozenset[int] | None = None):
     """``nice``: the browser's scheduling niceness. The page renders its 3D view in software here
     (SwiftShader) at the display's frame rate, which on a small machine would take the cores from
     the control loop; niced, it gets what the loop leaves, but it still delays the loop's wake-ups
-    (p99 3.8 ms on 2 cores). ``cpus``: run every browser process on these CPUs only (``taskset``),
-    e.g. :func:`services.processes.other_cpus` of a stack with ``control_cpus``."""
+    (p99 3.8 ms on 2 cores). ``cpus``: run every browser process and thread on these CPUs only
+    (``taskset``, and a :class:`CpuKeeper` for the threads that set their own; the driver's
+    ``cpu_keeper``), e.g. :func:`services.processes.other_cpus` of a stack with ``control_cpus``."""
     try:
         from selenium import webdriver
         from selenium.webdriver.chrome.service import Service
@@ -67,9 +126,16 @@ def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int
                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"):
         options.add_argument(arg)
     driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    keeper = None
     try:
+        if cpus is not None:
+            keeper = driver.cpu_keeper = CpuKeeper(driver.service.process.pid, cpus)
+            keeper.apply()
+            keeper.start()
         driver.get(url)
         yield driver
     finally:
+        if keeper is not None:
+            keeper.stop()
         driver.quit()
         wrapper_dir.cleanup()

@@ -136,7 +136,8 @@ def main(argv=None) -> int:
         if control_cpus is not None:
             rest = format_cpus(other_cpus(control_cpus))
             print(f"[up] control processes on CPUs {format_cpus(control_cpus)}, the others on {rest}"
-                  f" (a browser on this machine: taskset -c {rest} chromium)", flush=True)
+                  f" (a browser on this machine needs a cpuset on {rest}: taskset alone does not hold"
+                  " Chromium, whose SwiftShader threads set their own CPUs)", flush=True)
         if hardware:
             devices = "emulated devices" if args.robot == "emulated-hardware" else "the robot's devices"
             print(f"[up] hardware bridge on {devices}; the motors stay out of motor mode until "

@@ -4,6 +4,7 @@ page's emergency stop puts the controller in DAMP. Plus the page's own bookkeepi
 telemetry decimated for display, the planar pose integrated from the speed, the base orientation."""
 
 import math
+import os
 import re
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from clients.api import StackClient
-from clients.browser import BrowserNotFoundError, find_chromium, headless_chromium
+from clients.browser import BrowserNotFoundError, process_tree, find_chromium, headless_chromium
 from clients.dashboard import PLOTTED, History, PoseEstimate, rpy_matrix, rpy_to_wxyz
 from services.processes import Stack, free_port
 from conftest import wait_until
@@ -104,6 +105,18 @@ def live():
         yield stack, client, f"http://127.0.0.1:{port}"
 
 
+def _browser_cpu_sets(driver) -> set[frozenset[int]]:
+    """The CPU sets of every thread of the browser's processes (chromedriver and its children)."""
+    out = set()
+    for pid in process_tree(driver.service.process.pid):
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                out.add(frozenset(os.sched_getaffinity(int(tid))))
+        except OSError:
+            pass  # ended
+    return out
+
+
 STATUS = "//p[contains(., 'robot time')]"  # the status line (its text split by bold parts)
 PITCH = "//*[normalize-space(text())='pitch [°]']/following::input[1]"
 
@@ -131,7 +144,9 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
     from selenium.common.exceptions import NoSuchElementException
     from selenium.webdriver.common.by import By
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    with headless_chromium(url) as driver:
+    allowed = sorted(os.sched_getaffinity(0))
+    others = frozenset(allowed[1:]) or frozenset(allowed)  # as Stack(control_cpus={first}) would give it
+    with headless_chromium(url, cpus=others) as driver:
         def found(xpath):
             try:
                 return driver.find_element(By.XPATH, xpath)
@@ -140,6 +155,12 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
         canvas = wait_until(lambda: found("//canvas"), 30.0)  # the 3D view
         assert canvas.size["width"] > 300 and canvas.size["height"] > 300
         assert driver.execute_script("const c = document.createElement('canvas'); return !!c.getContext('webgl2')")
+        # Every thread of the browser stays off the control CPU, SwiftShader's workers too (they
+        # pin themselves one to each CPU of the machine; on 2 cores that took the loop's core).
+        try:
+            wait_until(lambda: _browser_cpu_sets(driver) == {others}, 10.0, 0.2)
+        except AssertionError:
+            pytest.fail(f"browser threads on CPUs other than {sorted(others)}: {_browser_cpu_sets(driver)}")
         # Live: the page follows the robot's clock, and shows what the telemetry said at that time.
         # (The browser renders its 3D view in software, niced below the control loop: on this
         # 2-core machine it gets the CPU the loop leaves, and its page updates come in bursts.)

@@ -13,6 +13,7 @@ import uuid
 import pytest
 
 from services.processes import Stack, free_port
+from conftest import wait_until
 
 
 def _whleaper(*args, **kw):
@@ -207,3 +208,27 @@ def test_up_refuses_a_cpu_list_it_cannot_use():
         out = subprocess.run([sys.executable, "-m", "whleaper.cli", "up", "--control-cpus", cpus],
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 2 and "--control-cpus" in out.stderr, (cpus, out.stderr)
+
+
+def test_the_browser_cpu_keeper_puts_back_a_thread_that_widened_its_own_cpu_set():
+    """A child pinned to one CPU starts a thread that sets itself on every CPU (as SwiftShader's
+    workers do in a Chromium under ``taskset``): the keeper puts that thread back."""
+    from clients.browser import CpuKeeper
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        pytest.skip("one CPU: there is no other CPU to keep a thread off")
+    keep = frozenset(allowed[-1:])
+    code = ("import os, sys, threading, time\n"
+            "def widen():\n    os.sched_setaffinity(0, set(map(int, sys.argv[1].split(','))))\n    time.sleep(60)\n"
+            "threading.Thread(target=widen, daemon=True).start()\nprint('ok', flush=True)\ntime.sleep(60)\n")
+    child = subprocess.Popen(["taskset", "-c", str(allowed[-1]), sys.executable, "-c", code, ",".join(map(str, allowed))],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ok"
+        wait_until(lambda: len(_affinities(child.pid)) == 2, 10.0)  # the widened thread is running
+        keeper = CpuKeeper(child.pid, keep)
+        keeper.apply()
+        assert _affinities(child.pid) == {keep} and keeper.moved == 1
+    finally:
+        child.kill()
+        child.wait()
