@@ -26,14 +26,19 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--transport", choices=("can", "ethercat"), default="can",
                         help="the motors' transport (ethercat: a fake master in the bridge, the motors behind it)")
+    parser.add_argument("--control-cpus", metavar="LIST",
+                        help="pin router, bridge and controller to these CPUs and the emulators to the others "
+                             "(as whleaper up --control-cpus; default: unpinned)")
     args = parser.parse_args()
     from clients.api import StackClient
-    from services.processes import Stack
+    from services.processes import Stack, parse_cpus
+    control = parse_cpus(args.control_cpus) if args.control_cpus else None
     from whleaper.messages import decode_state
     progress(f"starting controller + bridge on emulated devices ({args.transport}) for {args.seconds:g} s ...")
     # The emulated motors answer from a process that this 2-core machine sometimes leaves waiting
     # for tens of milliseconds: their reply timeout here is 50 ms (the robot's is 10 ms).
-    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05", "--transport", args.transport]) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
+    with Stack(robot_side="emulated-hardware", bridge_args=["--reply-timeout", "0.05", "--transport", args.transport],
+               control_cpus=control) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
         def bridge(op, **fields):
             return client.call(client.keys.bridge, {"op": op, **fields})
         bridge("enable")
@@ -57,7 +62,7 @@ def main() -> int:
     received = landed["emulator_frames"]
     knee_err = max(abs(states[-1].q_rad[3] - status["motors"]["left_knee"]["position_rad"]),
                    abs(states[-1].q_rad[8] + status["motors"]["right_knee"]["position_rad"])) if states else None
-    result = {"transport": args.transport, "seconds": args.seconds, "ticks": stats["ticks"], "answered": stats["answered"],
+    result = {"transport": args.transport, "seconds": args.seconds, "control_cpus": sorted(control) if control else None, "ticks": stats["ticks"], "answered": stats["answered"],
               "on_time_ratio": round(stats["on_time_ratio"], 5),
               "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
               "work_us": {k: round(v, 1) for k, v in stats["work_us"].items()},
