@@ -1,0 +1,134 @@
+"""How often this machine takes a CPU away from a thread that wants it: the floor under every
+timing target of the stack (bench/loop.py's on-time share, bench/bridge.py's).
+
+One thread, alone on the first CPU (or ``--cpu``), reads the clock in a tight loop for
+``--seconds`` per phase and keeps every gap between two readings longer than 100 µs: there it did
+not run. Phases, the other CPUs:
+
+- ``idle``: nothing of this script on them;
+- ``busy``: one busy-looping process on each;
+- ``browser`` (with ``--browser``): a headless Chromium rendering a WebGL page on them, every
+  thread kept there (:func:`clients.browser.headless_chromium`), as ``bench/dashboard.py``'s.
+
+For each phase the gaps over 100 µs, 0.5 ms and 1 ms, the longest, the thread's involuntary
+context switches (another task of this system took the CPU) and the interrupts its CPU took:
+gaps that neither explains were taken by the hypervisor or the hardware, which a program on the
+machine cannot change. At 1 kHz, every gap over 1 ms is at least one tick late.
+
+Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common import progress
+
+PAGE = """<html><body><canvas id=c width=1400 height=1000></canvas><script>
+const gl = document.getElementById('c').getContext('webgl'); let t = 0;
+function frame() { t += 0.01; gl.clearColor(0.5 + 0.5 * Math.sin(t), 0.3, 0.6, 1); gl.clear(gl.COLOR_BUFFER_BIT);
+  const a = []; for (let i = 0; i < 20000; i++) a.push({x: i * Math.random()}); document.title = a.length + t;
+  requestAnimationFrame(frame); }
+frame();
+</script></body></html>"""
+
+
+def _switches() -> int:
+    with open("/proc/thread-self/status") as f:
+        return next(int(line.split(":")[1]) for line in f if line.startswith("nonvoluntary_ctxt_switches"))
+
+
+def _interrupts(cpu: int) -> int:
+    """The interrupts CPU ``cpu`` has taken, of every kind (``/proc/interrupts``)."""
+    total = 0
+    with open("/proc/interrupts") as f:
+        cpus = f.readline().split()
+        column = cpus.index(f"CPU{cpu}") + 1
+        for line in f:
+            fields = line.split()
+            if len(fields) > column and fields[column].isdigit():
+                total += int(fields[column])
+    return total
+
+
+def measure(seconds: float, cpu: int) -> dict:
+    """The gaps of a clock-reading loop on ``cpu`` over ``seconds``."""
+    irq0, sw0 = _interrupts(cpu), _switches()
+    gaps = []
+    clock = time.perf_counter
+    last = clock()
+    end = last + seconds
+    while last < end:
+        now = clock()
+        if now - last > 100e-6:
+            gaps.append(now - last)
+        last = now
+    return {"gaps_over_100us": len(gaps), "over_500us": sum(g > 5e-4 for g in gaps),
+            "over_1ms": sum(g > 1e-3 for g in gaps), "max_us": round(1e6 * max(gaps, default=0.0)),
+            "stalled_ms": round(1e3 * sum(gaps), 1), "involuntary_switches": _switches() - sw0,
+            "interrupts": _interrupts(cpu) - irq0}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=8.0, help="per phase")
+    parser.add_argument("--cpu", type=int, help="the measured CPU (default: the first this process may use)")
+    parser.add_argument("--browser", action="store_true", help="also a phase with a headless Chromium on the other CPUs")
+    args = parser.parse_args()
+    allowed = sorted(os.sched_getaffinity(0))
+    cpu = allowed[0] if args.cpu is None else args.cpu
+    if cpu not in allowed:
+        parser.error(f"--cpu {cpu}: this process may run on CPUs {allowed} only")
+    others = [c for c in allowed if c != cpu]
+    os.sched_setaffinity(0, {cpu})
+    result = {"seconds": args.seconds, "cpu": cpu, "other_cpus": others}
+    progress(f"CPU {cpu}, the others idle, {args.seconds:g} s ...")
+    result["idle"] = measure(args.seconds, cpu)
+    if others:
+        progress(f"CPU {cpu}, a busy loop on each of CPUs {others}, {args.seconds:g} s ...")
+        loops = [subprocess.Popen(["taskset", "-c", str(c), sys.executable, "-c", "while True: pass"]) for c in others]
+        try:
+            time.sleep(0.5)
+            result["busy"] = measure(args.seconds, cpu)
+        finally:
+            for p in loops:
+                p.kill()
+                p.wait()
+    if args.browser and others:
+        progress(f"CPU {cpu}, a headless Chromium rendering WebGL on CPUs {others}, {args.seconds:g} s ...")
+        with tempfile.TemporaryDirectory(prefix="whleaper-stalls-") as tmp:
+            page = Path(tmp) / "page.html"
+            page.write_text(PAGE)
+            # The browser in a process of its own: its CPU keeper thread must not share this one's GIL.
+            code = ("import sys, time; sys.path.insert(0, sys.argv[1])\n"
+                    "from clients.browser import headless_chromium\n"
+                    "with headless_chromium(sys.argv[2], cpus=frozenset(map(int, sys.argv[3].split(',')))):\n"
+                    "    print('up', flush=True); sys.stdin.read()\n")
+            root = str(Path(__file__).resolve().parents[1])
+            browser = subprocess.Popen([sys.executable, "-c", code, root, page.as_uri(), ",".join(map(str, others))],
+                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                       preexec_fn=lambda: os.sched_setaffinity(0, others))
+            try:
+                if browser.stdout.readline().strip() != "up":
+                    raise RuntimeError("the browser did not start")
+                time.sleep(3.0)  # the page loaded and rendering
+                result["browser"] = measure(args.seconds, cpu)
+            finally:
+                browser.stdin.close()  # the browser quits
+                try:
+                    browser.wait(30)
+                except subprocess.TimeoutExpired:
+                    browser.kill()
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
