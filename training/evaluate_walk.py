@@ -5,7 +5,8 @@ each command and seed, how long it stays up, how far it goes and whether it step
     python -m training.evaluate_walk --policy FILE --command 0.3,0,0 --command 0,0.1,0 --seeds 5
 
 Prints one JSON line per run and a summary line: ``survived_s`` (of ``--seconds``), ``forward_m``
-and ``lateral_m`` (base displacement in the start heading), ``touchdowns`` (a wheel back on the
+and ``lateral_m`` (base displacement in the start heading), ``turned_deg`` (heading change, to the
+left positive, whole turns counted), ``touchdowns`` (a wheel back on the
 ground after at least 0.1 s in the air, both feet together), ``max_lift_m`` (highest wheel
 bottom above the ground). The policy's metadata gives its reference gait and joint locks. This is
 the quick check between training stages; the acceptance runs go through the processes
@@ -42,9 +43,12 @@ def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool 
         p0, yaw0 = base()
         air = np.zeros(2)
         touchdowns, max_lift, steps = 0, 0.0, int(round(seconds / POLICY_DT_S))
-        survived = seconds
+        survived, turned, yaw_prev = seconds, 0.0, yaw0
         for k in range(steps):
             obs, _, fallen, _, _ = env.step(policy(obs.astype(float)))
+            yaw = base()[1]
+            turned += math.remainder(yaw - yaw_prev, 2.0 * math.pi)  # unwrapped: a whole turn counts 360°
+            yaw_prev = yaw
             for i, link in enumerate(w.wheel_links):
                 z = pybullet.getLinkState(w.body, link, physicsClientId=w.client)[0][2] - env.robot.wheel_radius_m
                 max_lift = max(max_lift, z)
@@ -59,7 +63,7 @@ def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool 
         c, s = math.cos(yaw0), math.sin(yaw0)
         return {"command": list(map(float, command)), "seed": seed, "survived_s": round(survived, 2),
                 "forward_m": round(float(c * d[0] + s * d[1]), 3), "lateral_m": round(float(-s * d[0] + c * d[1]), 3),
-                "touchdowns": touchdowns, "max_lift_m": round(max_lift, 3)}
+                "turned_deg": round(math.degrees(turned), 1), "touchdowns": touchdowns, "max_lift_m": round(max_lift, 3)}
     finally:
         env.close()
 
