@@ -15,6 +15,12 @@ context switches (another task of this system took the CPU) and the interrupts i
 gaps that neither explains were taken by the hypervisor or the hardware, which a program on the
 machine cannot change. At 1 kHz, every gap over 1 ms is at least one tick late.
 
+Then, with the other CPUs busy, a 1 kHz periodic thread (sleep to the next millisecond, 0.1 ms of
+work), as an ordinary thread and, where permitted (root or an ``rtprio`` limit), under
+``SCHED_FIFO``: its wake-up lateness (p50, p99, max, over 0.5 ms). Under ``SCHED_FIFO`` no
+ordinary task can take its CPU: if its lateness stays short, the stalls of the ordinary thread
+came from this system's own tasks, not from the hypervisor.
+
 Prints one JSON line.
 """
 
@@ -29,6 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from common import progress
 
 PAGE = """<html><body><canvas id=c width=1400 height=1000></canvas><script>
@@ -76,6 +83,50 @@ def measure(seconds: float, cpu: int) -> dict:
             "interrupts": _interrupts(cpu) - irq0}
 
 
+def measure_cyclic(seconds: float, fifo: bool) -> dict:
+    """Wake-up lateness [µs] of a 1 kHz periodic loop on this thread (``fifo``: under
+    ``SCHED_FIFO`` at priority 50 for the time of it)."""
+    if fifo:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    try:
+        late, period = [], 1e-3
+        t = time.perf_counter() + period
+        end = t + seconds
+        while t < end:
+            d = t - time.perf_counter()
+            if d > 0:
+                time.sleep(d)
+            now = time.perf_counter()
+            late.append(now - t)
+            x = 0
+            for i in range(3000):  # about 0.1 ms of work
+                x += i
+            t += period
+            if now - t > period:
+                t = now + period  # far behind: do not race
+    finally:
+        if fifo:
+            os.sched_setscheduler(0, policy, param)
+    v = np.sort(np.asarray(late)) * 1e6
+    return {"scheduling": "SCHED_FIFO" if fifo else "ordinary", "ticks": len(v),
+            "lateness_us": {"p50": round(float(np.percentile(v, 50))), "p99": round(float(np.percentile(v, 99))),
+                            "max": round(float(v[-1]))}, "over_500us": int(np.sum(v > 500))}
+
+
+def _fifo_permitted() -> bool:
+    """Whether this thread may run under ``SCHED_FIFO`` (tried, then put back)."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return False
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except PermissionError:
+        return False
+    os.sched_setscheduler(0, policy, param)
+    return True
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=8.0, help="per phase")
@@ -89,6 +140,7 @@ def main() -> int:
     others = [c for c in allowed if c != cpu]
     os.sched_setaffinity(0, {cpu})
     result = {"seconds": args.seconds, "cpu": cpu, "other_cpus": others}
+    fifo = _fifo_permitted()
     progress(f"CPU {cpu}, the others idle, {args.seconds:g} s ...")
     result["idle"] = measure(args.seconds, cpu)
     if others:
@@ -97,6 +149,8 @@ def main() -> int:
         try:
             time.sleep(0.5)
             result["busy"] = measure(args.seconds, cpu)
+            progress(f"  and a 1 kHz periodic thread on CPU {cpu}, ordinary{', then SCHED_FIFO' if fifo else ''} ...")
+            result["periodic_busy"] = [measure_cyclic(args.seconds, False)] + ([measure_cyclic(args.seconds, True)] if fifo else [])
         finally:
             for p in loops:
                 p.kill()

@@ -56,10 +56,14 @@ def test_the_dashboard_bench_measures_the_loop_with_and_without_the_page_open():
 
 def test_the_stalls_bench_counts_the_gaps_of_a_thread_alone_on_a_cpu():
     """bench/stalls.py: per phase, the gaps nest (over 1 ms within over 0.5 ms within over
-    100 µs), the time lost is within the phase, and the longest gap is one of them."""
+    100 µs), the time lost is within the phase, and the longest gap is one of them; the 1 kHz
+    periodic thread ticks about once a millisecond."""
     got = _bench("stalls.py", "--seconds", "0.5")
     for phase in ("idle", "busy") if got["other_cpus"] else ("idle",):
         g = got[phase]
         assert 0 <= g["over_1ms"] <= g["over_500us"] <= g["gaps_over_100us"], g
         assert 0.0 <= g["stalled_ms"] <= 500.0 and (g["max_us"] > 100) == (g["gaps_over_100us"] > 0), g
         assert g["involuntary_switches"] >= 0 and g["interrupts"] >= 0, g
+    for periodic in got.get("periodic_busy", []):  # a 1 kHz loop for 0.5 s: about 500 ticks
+        late = periodic["lateness_us"]
+        assert 250 <= periodic["ticks"] <= 501 and 0 <= late["p50"] <= late["p99"] <= late["max"], periodic
