@@ -7,7 +7,7 @@ each (default 20), in one run on one machine.
 ``--control-cpus`` (default: the first CPU, where there are two or more) pins the router,
 simulator and controller to those CPUs and the dashboard and the browser to the others, as
 ``whleaper up --control-cpus`` does, and keeps every browser thread there (SwiftShader's workers pin
-themselves one to each CPU: left alone, one rendered on the control CPU and 5-23 % of the states went
+themselves one to each CPU: left alone, one rendered on the control CPU and 3-23 % of the states went
 unanswered; ``browser_threads_put_back`` counts them); ``--control-cpus none`` runs everything
 unpinned (on 2 cores the browser then took the loop's p99 from 0.7 to 3.8 ms).
 

@@ -59,7 +59,7 @@ class CpuKeeper(threading.Thread):
     ``taskset`` alone does not: a thread may set its own CPU set, and SwiftShader's worker
     threads (``Thread<00>``, ``Thread<01>`` … in Chromium's GPU process) pin themselves one to each
     CPU of the machine, the control CPU included. On 2 cores that worker took the control loop's
-    core and 5-23 % of its states went unanswered. ``moved``: the threads put back so far."""
+    core and 3-23 % of its states went unanswered. ``moved``: the threads put back so far."""
 
     def __init__(self, root_pid: int, cpus: frozenset[int], period_s: float = 0.25):
         super().__init__(name="browser-cpus", daemon=True)
