@@ -33,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -83,14 +84,23 @@ def measure(seconds: float, cpu: int) -> dict:
             "interrupts": _interrupts(cpu) - irq0}
 
 
+@contextmanager
+def _fifo(priority: int = 50):
+    """This thread under ``SCHED_FIFO`` at ``priority`` for the block, then back to its own
+    policy (PermissionError where it may not)."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
+
+
 def measure_cyclic(seconds: float, fifo: bool) -> dict:
     """Wake-up lateness [µs] of a 1 kHz periodic loop on this thread (``fifo``: under
     ``SCHED_FIFO`` at priority 50 for the time of it)."""
-    if fifo:
-        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-    try:
-        late, period = [], 1e-3
+    late, period = [], 1e-3
+    with _fifo() if fifo else nullcontext():
         t = time.perf_counter() + period
         end = t + seconds
         while t < end:
@@ -105,9 +115,6 @@ def measure_cyclic(seconds: float, fifo: bool) -> dict:
             t += period
             if now - t > period:
                 t = now + period  # far behind: do not race
-    finally:
-        if fifo:
-            os.sched_setscheduler(0, policy, param)
     v = np.sort(np.asarray(late)) * 1e6
     return {"scheduling": "SCHED_FIFO" if fifo else "ordinary", "ticks": len(v),
             "lateness_us": {"p50": round(float(np.percentile(v, 50))), "p99": round(float(np.percentile(v, 99))),
@@ -118,13 +125,11 @@ def _fifo_permitted() -> bool:
     """Whether this thread may run under ``SCHED_FIFO`` (tried, then put back)."""
     if not hasattr(os, "SCHED_FIFO"):
         return False
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        with _fifo():
+            return True
     except PermissionError:
         return False
-    os.sched_setscheduler(0, policy, param)
-    return True
 
 
 def main() -> int:

@@ -53,6 +53,17 @@ def process_tree(root: int) -> list[int]:
     return tree
 
 
+def tree_threads(root: int) -> list[int]:
+    """The thread ids of ``root`` and of every process descended from it (Linux ``/proc``)."""
+    tids = []
+    for pid in process_tree(root):
+        try:
+            tids.extend(map(int, os.listdir(f"/proc/{pid}/task")))
+        except OSError:
+            pass  # ended
+    return tids
+
+
 class CpuKeeper(threading.Thread):
     """Keeps every thread of a process tree on ``cpus``, checking every ``period_s``.
 
@@ -73,18 +84,13 @@ class CpuKeeper(threading.Thread):
             self.apply()
 
     def apply(self) -> None:
-        for pid in process_tree(self.root_pid):
+        for tid in tree_threads(self.root_pid):
             try:
-                tids = os.listdir(f"/proc/{pid}/task")
+                if os.sched_getaffinity(tid) != self.cpus:
+                    os.sched_setaffinity(tid, self.cpus)
+                    self.moved += 1
             except OSError:
-                continue
-            for tid in map(int, tids):
-                try:
-                    if os.sched_getaffinity(tid) != self.cpus:
-                        os.sched_setaffinity(tid, self.cpus)
-                        self.moved += 1
-                except OSError:
-                    pass  # a thread that just ended
+                pass  # a thread that just ended
 
     def stop(self) -> None:
         self._stop_event.set()

@@ -14,7 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from clients.api import StackClient
-from clients.browser import BrowserNotFoundError, process_tree, find_chromium, headless_chromium
+from clients.browser import BrowserNotFoundError, find_chromium, headless_chromium, tree_threads
 from clients.dashboard import PLOTTED, History, PoseEstimate, rpy_matrix, rpy_to_wxyz
 from services.processes import Stack, free_port
 from conftest import wait_until
@@ -108,10 +108,9 @@ def live():
 def _browser_cpu_sets(driver) -> set[frozenset[int]]:
     """The CPU sets of every thread of the browser's processes (chromedriver and its children)."""
     out = set()
-    for pid in process_tree(driver.service.process.pid):
+    for tid in tree_threads(driver.service.process.pid):
         try:
-            for tid in os.listdir(f"/proc/{pid}/task"):
-                out.add(frozenset(os.sched_getaffinity(int(tid))))
+            out.add(frozenset(os.sched_getaffinity(tid)))
         except OSError:
             pass  # ended
     return out
