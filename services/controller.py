@@ -37,7 +37,7 @@ from whleaper.messages import DecodeError, Mode, decode_json, decode_state, deco
 from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
 from whleaper.teleop import parse_mode
-from whleaper.walking import MlpPolicy, PolicyFileError
+from whleaper.walking import MlpPolicy, PolicyFileError, policy_key
 
 from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
 
@@ -261,13 +261,14 @@ class ControllerService(Service):
 
 def load_walk_policies(paths: list[Path] | None, directory: Path = POLICY_DIR) -> dict[str, MlpPolicy]:
     """The walking policies by robot configuration: the files given (their configuration from
-    their metadata), else every ``walk_*.npz`` in ``directory`` (the repository's ``policies/``).
+    their metadata), else every ``walk_*.npz`` in ``directory`` (the repository's ``policies/``);
+    a sideways policy (``role`` in its metadata) under ``<config>/sideways``.
     A given file that does not load stops the controller (PolicyFileError); one found in the
     directory that does not is skipped, saying so."""
     policies: dict[str, MlpPolicy] = {}
     for path in paths or []:
         policy = MlpPolicy.load(path)
-        policies[policy.meta.get("config", "10dof")] = policy
+        policies[policy_key(policy.meta.get("config", "10dof"), policy.meta.get("role", "walk"))] = policy
     if paths:
         return policies
     for path in sorted(Path(directory).glob("walk_*.npz")):
@@ -276,7 +277,7 @@ def load_walk_policies(paths: list[Path] | None, directory: Path = POLICY_DIR) -
         except PolicyFileError as exc:
             log("controller", f"skipping {path.name}: {exc}")
             continue
-        policies[policy.meta.get("config", path.stem.removeprefix("walk_"))] = policy
+        policies[policy_key(policy.meta.get("config", path.stem.removeprefix("walk_")), policy.meta.get("role", "walk"))] = policy
     return policies
 
 

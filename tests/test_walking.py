@@ -18,7 +18,7 @@ from whleaper.controller import Controller
 from whleaper.messages import Mode
 from whleaper.model import load_whleaper
 from whleaper.walker import WalkPhase
-from whleaper.walking import (ACTION_SIZE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M, WHEEL_ACTION_SCALE_RAD,
+from whleaper.walking import (ACTION_SCALE_RAD, ACTION_SIZE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M, WHEEL_ACTION_SCALE_RAD,
                               LegJoints, MlpPolicy, PolicyFileError, gravity_in_base, joint_targets, observation,
                               reference_offsets, robot_config, stand_pose)
 
@@ -295,6 +295,77 @@ def test_speed_loop_raises_the_command_of_a_robot_that_does_not_move_but_never_p
     assert walker.policy_command == pytest.approx([0.2, 0.1, 0.0])
 
 
+def constant_policy(hip_roll_action: float, **meta) -> MlpPolicy:
+    """A policy whose every action is zero but the left hip roll's (which tells who acts)."""
+    bias = np.zeros(ACTION_SIZE)
+    bias[0] = hip_roll_action
+    return MlpPolicy([(np.zeros((4, OBS_SIZE)), np.zeros(4)), (np.zeros((ACTION_SIZE, 4)), bias)], np.zeros(OBS_SIZE),
+                     np.ones(OBS_SIZE), meta={"config": "10dof", "swing_lift_m": SWING_LIFT_M, **meta})
+
+
+def test_a_sideways_policy_takes_a_sideways_command_between_two_swings_and_hands_the_stop_back(robot):
+    """With a sideways policy, a pure sideways command asked mid-swing (0.47 s) goes to it at the
+    next touch-down (0.6 s), a forward command back to the walking policy at the touch-down after
+    it, and the stop is the walking policy's; a diagonal command stays with the walking policy."""
+    from whleaper.walker import Walker
+    walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways"))
+    q = stand_pose(robot)
+    walker.start_policy(0.0, q)
+    roll = robot.legs["left"].pose_idx[0]
+    acted = []
+
+    def run(until: float, command) -> None:
+        t = acted[-1][0] + 0.001 if acted else 0.0
+        while t < until - 1e-9:
+            q_des, _, _ = walker.tick(round(t, 6), (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.asarray(command, float))
+            acted.append((round(t, 6), walker.active, q_des[roll] - q[roll]))
+            t += 0.001
+
+    run(0.47, (0.0, 0.0, 0.0))
+    run(1.0, (0.0, 0.1, 0.0))
+    first_sideways = next(t for t, who, _ in acted if who == "sideways")
+    assert first_sideways == pytest.approx(2 * 0.5 * GAIT_PERIOD_S, abs=0.0015)
+    assert acted[-1][2] == pytest.approx(0.3 * ACTION_SCALE_RAD, abs=1e-9)  # its hip roll (within 5° of the range)
+    run(1.25, (0.2, 0.0, 0.0))
+    back = next(t for t, who, _ in acted if t > 1.0 and who == "walk")
+    assert back == pytest.approx(4 * 0.5 * GAIT_PERIOD_S, abs=0.0015) and walker.handovers == 2
+    run(1.5, (0.05, 0.1, 0.0))  # diagonal: the walking policy's
+    assert walker.active == "walk"
+    run(1.81, (0.0, 0.1, 0.0))
+    assert walker.active == "sideways"
+    walker.stop(1.81)
+    run(2.2, (0.0, 0.1, 0.0))
+    assert walker.active == "walk" and walker.handovers == 4
+
+
+def test_the_heading_hold_steers_a_sideways_policy_trained_to_turn_and_leaves_one_that_was_not_alone(robot):
+    """Walking sideways, the base yawed 0.2 rad left of where the sideways policy took over: one
+    trained with yaw rates (``lateral_yaw_rad_s``) is asked to turn right (heading PI, 0.5/s ×
+    0.2 rad, never more than its trained 0.15 rad/s); one trained without is asked no turn."""
+    from whleaper.walker import Walker
+    q = stand_pose(robot)
+    for trained, expect in ((0.15, True), (0.0, False)):
+        meta = {"role": "sideways", "lateral_yaw_rad_s": trained} if trained else {"role": "sideways"}
+        walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, **meta))
+        walker.start_policy(0.0, q)
+        asked = []
+        for k in range(150):
+            walker.tick(0.02 * k, yaw_quat(0.0 if k == 0 else 0.2), np.zeros(3), q, np.zeros(10), np.array([0.0, 0.1, 0.0]))
+            assert walker.active == "sideways"
+            asked.append(walker.policy_command[2])
+        if expect:
+            assert asked[1] == pytest.approx(-0.5 * 0.2, abs=0.01) and min(asked) >= -0.15 - 1e-12
+            assert asked[-1] == pytest.approx(-0.15, abs=0.002)  # the integral grew it to the bound
+        else:
+            assert asked == pytest.approx([0.0] * len(asked))
+
+
+def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):
+    from whleaper.walker import Walker
+    with pytest.raises(ValueError, match="swing_lift_m"):
+        Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, swing_lift_m=0.02, role="sideways"))
+
+
 def test_leg_odometry_follows_the_simulated_base_velocity_while_the_policy_walks():
     """The committed policy walking at 0.3 m/s in the training environment (pybullet, no
     randomisation): the odometry's forward and lateral speed (median over a gait period) against
@@ -363,6 +434,12 @@ def test_the_sideways_curriculum_draws_pure_lateral_commands_in_its_share_and_no
     locked.close()
     with pytest.raises(ValueError, match="lateral_share"):
         WalkEnv(lateral_share=1.5)
+    turning = WalkEnv(seed=5, lateral_share=1.0, lateral_yaw_rad_s=0.3)
+    drawn = np.array([turning._draw_command() for _ in range(500)])
+    turning.close()
+    sideways = drawn[:, 1] != 0
+    assert np.all(drawn[sideways, 0] == 0) and np.all(np.abs(drawn[sideways, 2]) <= 0.3)
+    assert np.std(drawn[sideways, 2]) > 0.1  # uniform over ±0.3 rad/s: 0.17
 
 
 def test_the_lateral_tracking_term_weighs_a_missed_sideways_command_harder_than_track_lin():
@@ -377,6 +454,59 @@ def test_the_lateral_tracking_term_weighs_a_missed_sideways_command_harder_than_
     env.close()
     assert terms["track_lat"] == pytest.approx(math.exp(-1.0), abs=0.08)
     assert terms["track_lin"] == pytest.approx(math.exp(-0.2), abs=0.03)
+
+
+def test_the_heading_term_rewards_holding_the_heading_the_command_turns_and_drops_for_a_drifted_base():
+    """Asked to walk sideways without turning, a base turned 0.3 rad from where it pointed keeps
+    about 17 % of ``heading``; asked to turn at 0.5 rad/s, the reference turns with it (off by
+    default: the committed policies' rewards unchanged)."""
+    import pybullet
+    from training.walk_env import WEIGHTS, WalkEnv
+    assert WEIGHTS["heading"] == 0.0
+    env = WalkEnv(seed=2, randomize=False, command=(0.0, 0.1, 0.0))
+    env.reset(seed=2)
+    env.step(np.zeros(ACTION_SIZE))
+    assert env.reward_terms["heading"] > 0.95  # on its heading
+    w = env.world
+    pos, orn = pybullet.getBasePositionAndOrientation(w.body, physicsClientId=w.client)
+    yaw = pybullet.getEulerFromQuaternion(orn)[2]
+    pybullet.resetBasePositionAndOrientation(w.body, pos, pybullet.getQuaternionFromEuler((0.0, 0.0, yaw + 0.3)),
+                                             physicsClientId=w.client)
+    env.step(np.zeros(ACTION_SIZE))
+    assert env.reward_terms["heading"] == pytest.approx(math.exp(-0.09 / 0.05), abs=0.05)
+    env.close()
+    turning = WalkEnv(seed=2, randomize=False, command=(0.0, 0.0, 0.5))
+    turning.reset(seed=2)
+    turning.step(np.zeros(ACTION_SIZE))
+    ref0 = turning.heading_ref
+    for _ in range(10):
+        turning.step(np.zeros(ACTION_SIZE))
+    turning.close()
+    assert turning.heading_ref - ref0 == pytest.approx(0.5 * 10 * POLICY_DT_S)
+
+
+def test_the_imitation_term_rewards_legs_on_the_reference_gait_and_drops_for_legs_off_it():
+    """Standing still on the reference gait's own pose (no lift) keeps ``imitation`` near 1; with
+    the 4 cm lift asked and the legs held straight, the swing knee is 2δ ≈ 0.4 rad off it at
+    mid-swing and the term drops under a third (off by default)."""
+    from training.walk_env import WEIGHTS, WalkEnv
+    assert WEIGHTS["imitation"] == 0.0
+    env = WalkEnv(seed=1, randomize=False, command=(0.0, 0.0, 0.0))
+    env.reset(seed=1)
+    env.step(np.zeros(ACTION_SIZE))
+    assert env.reward_terms["imitation"] > 0.9
+    env.close()
+    lifted = WalkEnv(seed=1, randomize=False, command=(0.0, 0.0, 0.0), reference_lift_m=0.04)
+    lifted.reset(seed=1)
+    cancel = np.zeros(ACTION_SIZE)
+    dips = []
+    for _ in range(15):  # through the first swing (0.3 s), the actions cancelling the lift
+        ref = reference_offsets(lifted.joints, lifted.phase_t, 0.04)
+        cancel[:8] = -ref / ACTION_SCALE_RAD
+        lifted.step(cancel)
+        dips.append(lifted.reward_terms["imitation"])
+    lifted.close()
+    assert min(dips) < 0.33
 
 
 def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
@@ -458,3 +588,15 @@ def test_the_evaluation_measures_the_heading_change_of_a_commanded_turn():
     from whleaper.walking import MlpPolicy
     got = evaluate(MlpPolicy.load(ROOT / "policies" / "walk_10dof.npz"), np.array([0.0, 0.0, 0.5]), seed=0, seconds=4.0)
     assert got["survived_s"] == 4.0 and 40.0 <= got["turned_deg"] <= 160.0, got
+
+
+def test_the_controller_finds_a_configurations_sideways_policy_beside_its_walking_one(tmp_path):
+    """``walk_*.npz`` of the policy directory: the walking policy under its configuration, the
+    sideways one (``role`` in its metadata) under ``<config>/sideways``; a broken file is skipped."""
+    from services.controller import load_walk_policies
+    constant_policy(0.0).save(tmp_path / "walk_10dof.npz")
+    constant_policy(0.3, role="sideways").save(tmp_path / "walk_10dof_sideways.npz")
+    (tmp_path / "walk_broken.npz").write_bytes(b"not a numpy archive")
+    policies = load_walk_policies(None, tmp_path)
+    assert sorted(policies) == ["10dof", "10dof/sideways"]
+    assert policies["10dof/sideways"].weights[-1][1][0] == pytest.approx(0.3)

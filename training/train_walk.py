@@ -84,11 +84,13 @@ def stage_setting(index: int, name: str, default: float) -> float:
     return next((getattr(st, name) for st in reversed(CURRICULUM[:index + 1]) if getattr(st, name) is not None), default)
 
 
-def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0):
+def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
+             lateral_yaw_rad_s: float = 0.0):
     """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
     from functools import partial
     from training.walk_env import monitored_env
-    return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share)
+    return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
+                   lateral_yaw_rad_s=lateral_yaw_rad_s)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -145,6 +147,8 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--save-every", type=float, default=2e5)
     p.add_argument("--export-only", action="store_true")
+    p.add_argument("--keep-policies", action="store_true",
+                   help="also keep each save's policy as RUN/policies/walk_<steps>.npz (to pick the best of a fine-tune)")
     p.add_argument("--policy-out", type=Path)
     p.add_argument("--no-progress-bar", action="store_true")
     p.add_argument("--n-steps", type=int, default=256, help="steps per environment between two updates")
@@ -159,6 +163,12 @@ def main(argv=None) -> int:
                    "without one the actions' spread collapsed to about 0.02 within 2.5 M steps")
     p.add_argument("--lateral-share", type=float, default=0.0, metavar="P",
                    help="share of the drawn commands that are pure sideways walking (0.05-0.15 m/s, no turning; default 0)")
+    p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
+                   help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
+    p.add_argument("--role", choices=["walk", "sideways"], default="walk",
+                   help="what the policy is for (in its metadata): the configuration's walking policy, or its "
+                        "sideways policy, which the controller hands pure sideways commands to (train it with "
+                        "--lateral-share 1 from the walking policy's checkpoint)")
     p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
                    help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
@@ -185,7 +195,8 @@ def main(argv=None) -> int:
         weights[term] = float(value)
     if not 0.0 <= args.lateral_share <= 1.0:
         p.error(f"--lateral-share {args.lateral_share}: expected a share in [0, 1]")
-    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share) for i in range(args.envs)]
+    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw)
+           for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
     if args.resume or args.export_only:
@@ -208,6 +219,10 @@ def main(argv=None) -> int:
     meta = {"config": name, "locked": sorted(args.lock), "physics_dt": args.physics_dt, "algorithm": "PPO (stable-baselines3)"}
     if args.lateral_share:
         meta["lateral_share"] = args.lateral_share
+    if args.lateral_yaw:
+        meta["lateral_yaw_rad_s"] = args.lateral_yaw
+    if args.role != "walk":
+        meta["role"] = args.role
     stage = [-1]
 
     def apply_stage(entering: bool = True) -> None:
@@ -234,6 +249,8 @@ def main(argv=None) -> int:
         rows = list(csv.DictReader(progress.open())) if progress.is_file() else []
         meta.update(steps=int(model.num_timesteps), ep_reward=float(rows[-1]["ep_reward"]) if rows else None)
         export(model, venv, policy_out, meta)
+        if args.keep_policies:
+            export(model, venv, run / "policies" / f"walk_{int(model.num_timesteps)}.npz", meta)
         plot_curve(rows, run / "reward_curve.png", f"PPO walking, {name}")
 
     class Progress(BaseCallback):

@@ -36,11 +36,18 @@ WEIGHTS = {
     "track_lin": 1.5, "track_yaw": 0.5, "air_time": 0.5, "gait": 0.2, "alive": 1.0,
     "lin_vel_z": -1.0, "ang_vel_xy": -0.05, "orientation": -5.0, "base_height": -20.0,
     "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
-    "foot_slip": 0.0, "swing_height": 0.0, "track_lat": 0.0,
+    "foot_slip": 0.0, "swing_height": 0.0, "track_lat": 0.0, "heading": 0.0,
+    "imitation": 0.0,
 }
 #: ``track_lat`` (off by default): the lateral speed alone, on a kernel five times narrower than
 #: ``track_lin``'s (0.1 m/s short of a sideways command keeps 37 % of it, against 82 % in
 #: ``track_lin``, where sideways errors drown in the forward ones).
+#: ``heading`` (off by default): the heading against one turned at the commanded yaw rate from
+#: where the base pointed when the command was drawn (0.3 rad off keeps 17 %); the yaw-rate
+#: kernel alone lets a slow turn through (0.3 rad/s off keeps 70 % of ``track_yaw``).
+#: ``imitation`` (off by default): the leg joints against the standing pose plus the reference gait
+#: the step's targets were built on (0.08 rad off on each of the eight keeps 36 %): a policy that
+#: cancels the reference's lift and stride with its residuals loses it.
 
 
 class WalkEnv(gym.Env):
@@ -54,17 +61,21 @@ class WalkEnv(gym.Env):
     lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
     ``reference_stride``: whether the reference also strides with the command; ``lateral_share``:
     the share of the drawn commands that are pure sideways walking (0.05-0.15 m/s either way, no
-    forward speed, no turning), a curriculum for the sideways gait."""
+    forward speed, no turning), a curriculum for the sideways gait; ``lateral_yaw_rad_s``: those
+    commands also turn, at a yaw rate drawn within ± this (the policy cannot see its heading, only
+    its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command)."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
-                 reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0):
+                 reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
+                 lateral_yaw_rad_s: float = 0.0):
         self.weights = {**WEIGHTS, **(weights or {})}
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
         self.lateral_share = float(lateral_share)
+        self.lateral_yaw_rad_s = float(lateral_yaw_rad_s)
         self.reference_lift_m = float(reference_lift_m)
         self.reference_stride = bool(reference_stride)
         self.robot = load_whleaper()
@@ -118,6 +129,7 @@ class WalkEnv(gym.Env):
         self.air_time = np.zeros(2)
         self.in_contact = np.ones(2, bool)
         self.command = self._draw_command()
+        self.heading_ref: float | None = None  # set from the base's heading at the first reward
         self.next_push = self._draw_push_step()
         self.h0 = self._base_height()
         self.sensors = w.read()
@@ -126,9 +138,9 @@ class WalkEnv(gym.Env):
     def step(self, action):
         w, c = self.world, self.world.client
         action = np.clip(np.asarray(action, float), -1.0, 1.0)
-        q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
-                              reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
-                                                self.command if self.reference_stride else None))
+        self.reference = reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
+                                           self.command if self.reference_stride else None)
+        q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action, self.reference)
         command = (q_des, self._zero, self.kp, self.kd, self._zero)
         tau_sq = 0.0
         for _ in range(self.substeps):
@@ -146,6 +158,7 @@ class WalkEnv(gym.Env):
             self.next_push = self.t_steps + self._draw_push_step()
         if self.fixed_command is None and self.t_steps % self.command_every == 0:
             self.command = self._draw_command()
+            self.heading_ref = None
         self.sensors = w.read()
         reward, fallen = self._reward(action, tau_sq / self.substeps)
         self.last_action = action
@@ -173,7 +186,8 @@ class WalkEnv(gym.Env):
         if self.rng.random() < 0.2:
             return np.zeros(3)
         if self.lateral_share > 0.0 and "hip_roll" not in self.locked and self.rng.random() < self.lateral_share:
-            return np.array([0.0, self.rng.choice((-1.0, 1.0)) * self.rng.uniform(0.05, 0.15), 0.0])
+            yaw = self.rng.uniform(-self.lateral_yaw_rad_s, self.lateral_yaw_rad_s) if self.lateral_yaw_rad_s else 0.0
+            return np.array([0.0, self.rng.choice((-1.0, 1.0)) * self.rng.uniform(0.05, 0.15), yaw])
         cmd = self.rng.uniform(COMMAND_RANGE[:, 0], COMMAND_RANGE[:, 1])
         if "hip_roll" in self.locked:
             cmd[1] = 0.0  # lateral walking needs hip roll
@@ -211,6 +225,8 @@ class WalkEnv(gym.Env):
                     slip += v[0] ** 2 + v[1] ** 2
         fallen = other or g[2] > -math.cos(math.radians(50)) or pos[2] < 0.6 * self.h0
         cmd = self.command
+        self.heading_ref = (yaw if self.heading_ref is None else self.heading_ref) + cmd[2] * POLICY_DT_S
+        heading_error = math.remainder(yaw - self.heading_ref, 2.0 * math.pi)
         moving = float(np.linalg.norm(cmd) > 0.05)
         # Feet air time: on touch-down, the time in the air less 0.25 s (short shuffles cost).
         first = foot & ~self.in_contact
@@ -230,11 +246,15 @@ class WalkEnv(gym.Env):
             ref = lift * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
             swing_height = math.exp(-((z - ref) / 0.05) ** 2)
         q = s.q
+        legs = self.joints.legs
+        off_reference = float(np.sum((q[legs] - self.q_stand[legs] - self.reference) ** 2))
         excess = float(np.sum(np.maximum(self.soft_lower - q, 0) + np.maximum(q - self.soft_upper, 0)))
         terms = {
             "track_lin": math.exp(-((cmd[0] - v_fwd) ** 2 + (cmd[1] - v_lat) ** 2) / 0.05),
             "track_yaw": math.exp(-(cmd[2] - ang[2]) ** 2 / 0.25),
             "track_lat": math.exp(-(cmd[1] - v_lat) ** 2 / 0.01),
+            "heading": math.exp(-heading_error ** 2 / 0.05),
+            "imitation": math.exp(-off_reference / 0.05),
             "air_time": air, "gait": gait, "alive": 1.0,
             "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
             "orientation": g[0] ** 2 + g[1] ** 2, "base_height": (pos[2] - self.h0) ** 2,
@@ -246,8 +266,9 @@ class WalkEnv(gym.Env):
 
 
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
-                  reference_lift_m: float = 0.0, lateral_share: float = 0.0):
+                  reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
-                           reference_lift_m=reference_lift_m, lateral_share=lateral_share))
+                           reference_lift_m=reference_lift_m, lateral_share=lateral_share,
+                           lateral_yaw_rad_s=lateral_yaw_rad_s))

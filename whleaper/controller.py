@@ -47,7 +47,7 @@ from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FA
                        Mode, State, Teleop)
 from .model import RobotModel
 from .walker import Walker, WalkPhase, stance_pose
-from .walking import MlpPolicy, robot_config
+from .walking import MlpPolicy, policy_key, robot_config
 from .teleop import TeleopFilter, TeleopLimits
 
 
@@ -87,7 +87,8 @@ class Controller:
     def __init__(self, robot: RobotModel, settings: ControllerSettings | None = None,
                  schedule: GainSchedule | None = None, walk_policies: dict[str, MlpPolicy] | None = None):
         """``walk_policies``: the walking policies by robot configuration (``10dof``, ``8dof``:
-        hip yaw locked, ``6dof``: hip roll and yaw locked)."""
+        hip yaw locked, ``6dof``: hip roll and yaw locked), a configuration's sideways policy
+        under ``<config>/sideways`` (:func:`whleaper.walking.policy_key`)."""
         self.robot, self.settings = robot, settings or ControllerSettings()
         self.walk_policies = dict(walk_policies or {})
         self.walker: Walker | None = None
@@ -216,7 +217,8 @@ class Controller:
                 return False, (f"WALK needs a walking policy for the {config} robot (loaded: "
                                f"{', '.join(sorted(self.walk_policies)) or 'none'}); "
                                "train one with 'python -m training.train_walk' and give it with --walk-policy")
-            self.walker = Walker(self.robot, policy, stance=self._walk_stance)
+            self.walker = Walker(self.robot, policy, stance=self._walk_stance,
+                                 sideways=self.walk_policies.get(policy_key(config, "sideways")))
             self.walker.begin(self.t_s, self._pose, self._command["speed_m_s"], self._command["yaw_rate_rad_s"])
             self._enter(Mode.WALK, f"requested by {source}: to the stance, then the {config} policy")
             return True, "WALK"

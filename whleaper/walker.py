@@ -18,6 +18,12 @@ walking forward or turning: a heading hold on the IMU's yaw and a forward-speed 
 :class:`LegOdometry`; they change only the command the policy sees, within its trained range.
 The policy's joint targets are clamped to the joint ranges here and, like every command, by the
 robot side's limits.
+
+A configuration may also have a sideways policy (``role = "sideways"`` in its file's metadata:
+trained on pure lateral commands from the walking policy, same observation and reference gait).
+While a sideways command is asked it takes over from the walking policy, and hands back when
+another command (or the stop) comes; either change waits for the reference gait to be between
+two swings, both feet down.
 """
 
 from __future__ import annotations
@@ -65,6 +71,8 @@ class WalkSettings:
     speed_loop_min_m_s: float = 0.05  # the speed loop acts when asked at least this fast (forward)
     speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
     turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
+    sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
+    sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
 
 
 class _PI:
@@ -146,9 +154,19 @@ class Walker:
     """One walk: from the SLIDE it starts in, through the policy, back to SLIDE."""
 
     def __init__(self, robot: RobotModel, policy: MlpPolicy, settings: WalkSettings | None = None,
-                 stance: PoseCommand | None = None):
-        """``stance``: :func:`stance_pose` of ``robot``, when the caller has it (it costs an IK set-up)."""
+                 stance: PoseCommand | None = None, sideways: MlpPolicy | None = None):
+        """``stance``: :func:`stance_pose` of ``robot``, when the caller has it (it costs an IK set-up);
+        ``sideways``: the configuration's sideways policy, if it has one (its reference gait must
+        be the walking policy's: the two share the gait clock)."""
         self.robot, self.policy = robot, policy
+        if sideways is not None:
+            for key in ("swing_lift_m", "stride"):
+                if sideways.meta.get(key) != policy.meta.get(key):
+                    raise ValueError(f"the sideways policy's {key} {sideways.meta.get(key)!r} is not the walking "
+                                     f"policy's {policy.meta.get(key)!r}: they share one reference gait")
+        self.policies = {"walk": policy, "sideways": sideways}
+        self.active = "walk"  # the policy acting now
+        self.handovers = 0  # changes between the walking and the sideways policy
         self.settings = settings or WalkSettings()
         self.joints = LegJoints.for_robot(robot)
         self.q_stand = stand_pose(robot)
@@ -231,10 +249,14 @@ class Walker:
             if due:
                 cmd = np.zeros(3) if self.phase == WalkPhase.STOP else np.clip(command, COMMAND_RANGE[:, 0],
                                                                                 COMMAND_RANGE[:, 1])
-                cmd = self._track(cmd, quat_wxyz, gyro, q, dq)
+                self._choose(cmd)
+                if self.active == "walk":
+                    cmd = self._track(cmd, quat_wxyz, gyro, q, dq)
+                else:
+                    cmd = self._sideways_command(cmd, quat_wxyz, gyro, q, dq)
                 obs = observation(self.joints, self.q_stand, self.wheel_hold, quat_wxyz, gyro, q, dq, self.last_action,
                                   cmd, self.policy_t)
-                action = np.clip(self.policy(obs), -1.0, 1.0)
+                action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
                 self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
                                            reference_offsets(self.joints, self.policy_t, self.lift_m,
                                                              cmd if self.stride else None))
@@ -246,6 +268,21 @@ class Walker:
                 self.evaluations += 1
             q_des = self.q_des.copy()
         return q_des, self.kp, self.kd
+
+    def _choose(self, cmd: np.ndarray) -> None:
+        """The policy for the command ``cmd`` (clipped; zero when stopping): the sideways one, where
+        there is one, for a sideways command while walking, else the walking one; a change only
+        between two swings."""
+        s = self.settings
+        sideways = (self.policies["sideways"] is not None and self.phase == WalkPhase.WALK
+                    and abs(float(cmd[1])) >= s.sideways_min_m_s
+                    and abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[2])) < s.sideways_max_other)
+        want = "sideways" if sideways else "walk"
+        if want != self.active and self._double_support():
+            self.active = want
+            self.handovers += 1
+            # the loops start afresh (the sideways policy's heading hold from the heading then)
+            self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
 
     def _track(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
         """The command asked of the policy, still in its trained range: the teleop's, with two
@@ -283,19 +320,40 @@ class Walker:
             bound = s.speed_loop_max_m_s
             self._speed.lo, self._speed.hi = (0.0, min(hi, c + bound)) if c > 0 else (max(lo, c - bound), 0.0)
             out[0] = self._speed(c, c - v[0], dt)
+        out[2] = self._hold_heading(float(cmd[2]), heading, s.heading_max_rate_rad_s)
+        self.policy_command = out
+        return out
+
+    def _sideways_command(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
+        """The command asked of the sideways policy: the teleop's, with the heading held where
+        the policy was trained to follow a yaw rate while walking sideways (``lateral_yaw_rad_s``
+        in its metadata: the authority of the hold); a policy trained without turning gets it
+        unchanged (it cannot see its heading, only its yaw rate)."""
+        if self.loops:
+            self.odometry.update(quat_wxyz, gyro, q, dq)  # its window current for the hand-back
+        out = np.array(cmd, float)
+        authority = float(self.policies["sideways"].meta.get("lateral_yaw_rad_s", 0.0))
+        if authority > 0.0:
+            out[2] = self._hold_heading(float(cmd[2]), heading_of(quat_wxyz),
+                                        min(authority, self.settings.heading_max_rate_rad_s))
+        self.policy_command = out
+        return out
+
+    def _hold_heading(self, yaw_rate: float, heading: float, bound: float) -> float:
+        """The yaw rate asked of the policy: ``yaw_rate`` (the teleop's) plus the heading PI's
+        correction, at most ``bound`` either way; the reference is the heading when the hold
+        starts, turned at ``yaw_rate``."""
+        s, dt = self.settings, POLICY_DT_S
         if self.heading_ref is None:
             self.heading_ref = heading
-        self.heading_ref += float(cmd[2]) * dt  # turned at the commanded rate
+        self.heading_ref += yaw_rate * dt  # turned at the commanded rate
         error = (self.heading_ref - heading + math.pi) % (2.0 * math.pi) - math.pi
         if abs(error) > s.heading_max_error_rad:  # the reference waits for a base lagging it
             error = math.copysign(s.heading_max_error_rad, error)
             self.heading_ref = heading + error
         lo, hi = COMMAND_RANGE[2]
-        yaw_rate, bound = float(cmd[2]), s.heading_max_rate_rad_s
         self._heading.lo, self._heading.hi = max(lo, yaw_rate - bound), min(hi, yaw_rate + bound)
-        out[2] = self._heading(yaw_rate, error, dt)
-        self.policy_command = out
-        return out
+        return self._heading(yaw_rate, error, dt)
 
     def _still(self, quat_wxyz, gyro) -> bool:
         """Whether the base is level and not rocking: the LQR is handed a pendulum near rest."""

@@ -87,6 +87,12 @@ def robot_config(locked) -> str:
     return {(): "10dof", ("hip_yaw",): "8dof", ("hip_roll", "hip_yaw"): "6dof"}.get(kinds, "lock_" + "_".join(kinds))
 
 
+def policy_key(config: str, role: str = "walk") -> str:
+    """The key of a policy among a controller's: its configuration (``10dof``) for the walking
+    policy, ``<config>/<role>`` for another role (``10dof/sideways``)."""
+    return config if role == "walk" else f"{config}/{role}"
+
+
 def stand_pose(robot: RobotModel) -> np.ndarray:
     """The ten joint angles the policy acts around."""
     return nominal_joint_positions(robot, STAND_HIP_PITCH_RAD, STAND_KNEE_RAD)
