@@ -360,6 +360,32 @@ def test_the_heading_hold_steers_a_sideways_policy_trained_to_turn_and_leaves_on
             assert asked == pytest.approx([0.0] * len(asked))
 
 
+def test_each_policy_runs_with_the_leg_gains_it_was_trained_with_and_bad_gains_are_refused(robot):
+    """A sideways policy trained with a stiffer hip roll (``leg_kp`` in its metadata) gets that
+    stiffness while it acts, the walking policy the default before and after it."""
+    from whleaper.walker import Walker
+    from whleaper.walking import WALK_KD, WALK_KP, walk_gains
+    stiff = constant_policy(0.0, role="sideways", leg_kp=[150.0, 30.0, 40.0, 60.0], leg_kd=[3.0, 0.8, 1.0, 1.5])
+    walker = Walker(robot, constant_policy(0.0), sideways=stiff)
+    q = stand_pose(robot)
+    walker.start_policy(0.0, q)
+    roll = robot.legs["right"].pose_idx[0]
+    _, kp, kd = walker.tick(0.0, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.zeros(3))
+    assert (kp[roll], kd[roll]) == (WALK_KP[0], WALK_KD[0])
+    _, kp, kd = walker.tick(0.02, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.array([0.0, 0.1, 0.0]))
+    assert walker.active == "walk"  # mid-swing: not yet
+    t = 0.02
+    while walker.active == "walk":
+        t = round(t + 0.02, 6)
+        _, kp, kd = walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.array([0.0, 0.1, 0.0]))
+    assert (kp[roll], kd[roll]) == (150.0, 3.0)
+    joints = LegJoints.for_robot(robot)
+    with pytest.raises(PolicyFileError, match="four positive kp"):
+        walk_gains(robot, joints, {"leg_kp": [150.0, -1.0, 40.0, 60.0]})
+    with pytest.raises(PolicyFileError, match="four positive kp"):
+        walk_gains(robot, joints, {"leg_kd": [1.0, 1.0]})
+
+
 def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):
     from whleaper.walker import Walker
     with pytest.raises(ValueError, match="swing_lift_m"):
@@ -547,10 +573,17 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
         normalized = np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + norm.epsilon), -10, 10)
         action, _ = model.predict(normalized.astype(np.float32), deterministic=True)
         assert np.clip(policy(obs), -1, 1) == pytest.approx(action, abs=1e-5)
-    again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3"], capture_output=True, text=True, timeout=300,
-                           cwd=ROOT)
+    # Resumed as a sideways policy with a stiffer hip roll: its file says so, for the controller.
+    again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3", "--role", "sideways", "--lateral-share", "1",
+                                  "--leg-kp", "150,30,40,60", "--keep-policies", "--save-every", "1024"],
+                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
+    meta = MlpPolicy.load(out).meta
+    assert meta["role"] == "sideways" and meta["leg_kp"] == [150.0, 30.0, 40.0, 60.0] and "leg_kd" not in meta
+    assert (run / "policies" / "walk_2048.npz").is_file()
+    bad = subprocess.run(cmd + ["--leg-kp", "150,30"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert bad.returncode == 2 and "four positive kp" in bad.stderr
     # Exploration reset to a standard deviation of e^-2.3 ≈ 0.10 (from the initial e^-1.5 ≈ 0.22),
     # then one update of 1024 steps: it stays near 0.10.
     std = PPO.load(str(run / "model.zip"), device="cpu").policy.log_std.exp().detach().numpy()

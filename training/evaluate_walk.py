@@ -31,7 +31,8 @@ def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool 
     from whleaper.walking import POLICY_DT_S
     env = WalkEnv(seed=seed, locked=tuple(policy.meta.get("locked", ())), randomize=randomize, command=command,
                   episode_s=seconds + 1.0, reference_lift_m=float(policy.meta.get("swing_lift_m", 0.0)),
-                  reference_stride=bool(policy.meta.get("stride", False)))
+                  reference_stride=bool(policy.meta.get("stride", False)),
+                  leg_gains={k: policy.meta[k] for k in ("leg_kp", "leg_kd") if k in policy.meta})
     try:
         obs, _ = env.reset(seed=seed)
         w = env.world

@@ -85,12 +85,12 @@ def stage_setting(index: int, name: str, default: float) -> float:
 
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
-             lateral_yaw_rad_s: float = 0.0):
+             lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None):
     """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
     from functools import partial
     from training.walk_env import monitored_env
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
-                   lateral_yaw_rad_s=lateral_yaw_rad_s)
+                   lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -165,6 +165,10 @@ def main(argv=None) -> int:
                    help="share of the drawn commands that are pure sideways walking (0.05-0.15 m/s, no turning; default 0)")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
+    p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
+                   help="the legs' PD stiffness [N m/rad] (default whleaper.walking.WALK_KP: 40,30,40,60); kept in "
+                        "the policy's metadata, which the controller runs it with")
+    p.add_argument("--leg-kd", metavar="ROLL,YAW,PITCH,KNEE", help="the legs' PD damping [N m s/rad] (default 1,0.8,1,1.5)")
     p.add_argument("--role", choices=["walk", "sideways"], default="walk",
                    help="what the policy is for (in its metadata): the configuration's walking policy, or its "
                         "sideways policy, which the controller hands pure sideways commands to (train it with "
@@ -195,8 +199,23 @@ def main(argv=None) -> int:
         weights[term] = float(value)
     if not 0.0 <= args.lateral_share <= 1.0:
         p.error(f"--lateral-share {args.lateral_share}: expected a share in [0, 1]")
-    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw)
-           for i in range(args.envs)]
+    leg_gains = {}
+    for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
+        if text:
+            try:
+                leg_gains[key] = [float(v) for v in text.split(",")]
+            except ValueError:
+                p.error(f"--{key.replace('_', '-')} {text}: expected four numbers")
+    if leg_gains:
+        from whleaper.model import load_whleaper
+        from whleaper.walking import LegJoints, PolicyFileError, walk_gains
+        robot = load_whleaper()
+        try:
+            walk_gains(robot, LegJoints.for_robot(robot), leg_gains)
+        except PolicyFileError as exc:
+            p.error(str(exc))
+    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
+                    leg_gains or None) for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
     if args.resume or args.export_only:
@@ -221,6 +240,7 @@ def main(argv=None) -> int:
         meta["lateral_share"] = args.lateral_share
     if args.lateral_yaw:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
+    meta.update(leg_gains)
     if args.role != "walk":
         meta["role"] = args.role
     stage = [-1]

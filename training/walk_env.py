@@ -61,7 +61,8 @@ class WalkEnv(gym.Env):
     lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
     ``reference_stride``: whether the reference also strides with the command; ``lateral_share``:
     the share of the drawn commands that are pure sideways walking (0.05-0.15 m/s either way, no
-    forward speed, no turning), a curriculum for the sideways gait; ``lateral_yaw_rad_s``: those
+    forward speed, no turning), a curriculum for the sideways gait; ``leg_gains``: ``leg_kp``,
+    ``leg_kd`` (hip roll, yaw, pitch, knee) other than :data:`whleaper.walking.WALK_KP`'s; ``lateral_yaw_rad_s``: those
     commands also turn, at a yaw rate drawn within ± this (the policy cannot see its heading, only
     its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command)."""
 
@@ -70,7 +71,7 @@ class WalkEnv(gym.Env):
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
-                 lateral_yaw_rad_s: float = 0.0):
+                 lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None):
         self.weights = {**WEIGHTS, **(weights or {})}
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
@@ -83,7 +84,7 @@ class WalkEnv(gym.Env):
         self.substeps = max(1, round(POLICY_DT_S / physics_dt))
         self.joints = LegJoints.for_robot(self.robot)
         self.q_stand = stand_pose(self.robot)
-        self.kp, self.kd = walk_gains(self.robot, self.joints)
+        self.kp, self.kd = walk_gains(self.robot, self.joints, leg_gains)
         self.lower, self.upper = self.world.limits.lower_rad, self.world.limits.upper_rad
         span = self.upper - self.lower
         finite = np.isfinite(span)
@@ -266,9 +267,10 @@ class WalkEnv(gym.Env):
 
 
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
-                  reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0):
+                  reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
+                  leg_gains: dict | None = None):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
                            reference_lift_m=reference_lift_m, lateral_share=lateral_share,
-                           lateral_yaw_rad_s=lateral_yaw_rad_s))
+                           lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains))

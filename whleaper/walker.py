@@ -170,7 +170,9 @@ class Walker:
         self.settings = settings or WalkSettings()
         self.joints = LegJoints.for_robot(robot)
         self.q_stand = stand_pose(robot)
-        self.kp, self.kd = walk_gains(robot, self.joints)
+        # each policy with the leg gains it was trained with (its metadata's, else the default)
+        self._gains = {role: walk_gains(robot, self.joints, p.meta) for role, p in self.policies.items() if p is not None}
+        self.kp, self.kd = self._gains["walk"]
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
@@ -267,7 +269,8 @@ class Walker:
                     self.next_policy_t = t_s + POLICY_DT_S
                 self.evaluations += 1
             q_des = self.q_des.copy()
-        return q_des, self.kp, self.kd
+        kp, kd = self._gains[self.active]
+        return q_des, kp, kd
 
     def _choose(self, cmd: np.ndarray) -> None:
         """The policy for the command ``cmd`` (clipped; zero when stopping): the sideways one, where

@@ -179,10 +179,18 @@ def joint_targets(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarra
     return q
 
 
-def walk_gains(robot: RobotModel, joints: LegJoints) -> tuple[np.ndarray, np.ndarray]:
-    """(kp, kd) for all ten joints in WALK: the legs' PD gains and the wheels' brake."""
+def walk_gains(robot: RobotModel, joints: LegJoints, meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(kp, kd) for all ten joints in WALK: the legs' PD gains and the wheels' brake. A policy
+    trained with other leg gains says so in its metadata (``leg_kp``, ``leg_kd``: hip roll, yaw,
+    pitch, knee), and is run with them."""
+    meta = meta or {}
+    leg_kp = np.asarray(meta.get("leg_kp", WALK_KP), float)
+    leg_kd = np.asarray(meta.get("leg_kd", WALK_KD), float)
+    if leg_kp.shape != (4,) or leg_kd.shape != (4,) or not (np.all(leg_kp > 0) and np.all(leg_kd >= 0)):
+        raise PolicyFileError(f"leg gains kp {leg_kp.tolist()}, kd {leg_kd.tolist()}: expected four positive kp "
+                              "and four non-negative kd (hip roll, yaw, pitch, knee)")
     kp, kd = np.empty(robot.num_joints), np.empty(robot.num_joints)
-    kp[joints.legs], kd[joints.legs] = np.tile(WALK_KP, 2), np.tile(WALK_KD, 2)
+    kp[joints.legs], kd[joints.legs] = np.tile(leg_kp, 2), np.tile(leg_kd, 2)
     kp[joints.wheels], kd[joints.wheels] = WHEEL_BRAKE_KP, WHEEL_BRAKE_KD
     return kp, kd
 
