@@ -207,11 +207,9 @@ def main(argv=None) -> int:
             except ValueError:
                 p.error(f"--{key.replace('_', '-')} {text}: expected four numbers")
     if leg_gains:
-        from whleaper.model import load_whleaper
-        from whleaper.walking import LegJoints, PolicyFileError, walk_gains
-        robot = load_whleaper()
+        from whleaper.walking import PolicyFileError, leg_gains as check_leg_gains
         try:
-            walk_gains(robot, LegJoints.for_robot(robot), leg_gains)
+            check_leg_gains(leg_gains)
         except PolicyFileError as exc:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,

@@ -158,7 +158,7 @@ class Walker:
         """``stance``: :func:`stance_pose` of ``robot``, when the caller has it (it costs an IK set-up);
         ``sideways``: the configuration's sideways policy, if it has one (its reference gait must
         be the walking policy's: the two share the gait clock)."""
-        self.robot, self.policy = robot, policy
+        self.robot = robot
         if sideways is not None:
             for key in ("swing_lift_m", "stride"):
                 if sideways.meta.get(key) != policy.meta.get(key):
@@ -172,7 +172,6 @@ class Walker:
         self.q_stand = stand_pose(robot)
         # each policy with the leg gains it was trained with (its metadata's, else the default)
         self._gains = {role: walk_gains(robot, self.joints, p.meta) for role, p in self.policies.items() if p is not None}
-        self.kp, self.kd = self._gains["walk"]
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with

@@ -179,16 +179,24 @@ def joint_targets(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarra
     return q
 
 
+def leg_gains(meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One leg's (kp, kd), hip roll, yaw, pitch, knee: ``leg_kp`` and ``leg_kd`` of a policy's
+    metadata where it has them, else :data:`WALK_KP`, :data:`WALK_KD`; PolicyFileError for
+    anything but four positive kp and four non-negative kd."""
+    meta = meta or {}
+    kp = np.asarray(meta.get("leg_kp", WALK_KP), float)
+    kd = np.asarray(meta.get("leg_kd", WALK_KD), float)
+    if kp.shape != (4,) or kd.shape != (4,) or not (np.all(kp > 0) and np.all(kd >= 0)):
+        raise PolicyFileError(f"leg gains kp {kp.tolist()}, kd {kd.tolist()}: expected four positive kp "
+                              "and four non-negative kd (hip roll, yaw, pitch, knee)")
+    return kp, kd
+
+
 def walk_gains(robot: RobotModel, joints: LegJoints, meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(kp, kd) for all ten joints in WALK: the legs' PD gains and the wheels' brake. A policy
     trained with other leg gains says so in its metadata (``leg_kp``, ``leg_kd``: hip roll, yaw,
     pitch, knee), and is run with them."""
-    meta = meta or {}
-    leg_kp = np.asarray(meta.get("leg_kp", WALK_KP), float)
-    leg_kd = np.asarray(meta.get("leg_kd", WALK_KD), float)
-    if leg_kp.shape != (4,) or leg_kd.shape != (4,) or not (np.all(leg_kp > 0) and np.all(leg_kd >= 0)):
-        raise PolicyFileError(f"leg gains kp {leg_kp.tolist()}, kd {leg_kd.tolist()}: expected four positive kp "
-                              "and four non-negative kd (hip roll, yaw, pitch, knee)")
+    leg_kp, leg_kd = leg_gains(meta)
     kp, kd = np.empty(robot.num_joints), np.empty(robot.num_joints)
     kp[joints.legs], kd[joints.legs] = np.tile(leg_kp, 2), np.tile(leg_kd, 2)
     kp[joints.wheels], kd[joints.wheels] = WHEEL_BRAKE_KP, WHEEL_BRAKE_KD
