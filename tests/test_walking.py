@@ -384,6 +384,8 @@ def test_each_policy_runs_with_the_leg_gains_it_was_trained_with_and_bad_gains_a
         walk_gains(robot, joints, {"leg_kp": [150.0, -1.0, 40.0, 60.0]})
     with pytest.raises(PolicyFileError, match="four positive kp"):
         walk_gains(robot, joints, {"leg_kd": [1.0, 1.0]})
+    with pytest.raises(PolicyFileError, match="four positive kp"):  # a policy file with them does not load
+        constant_policy(0.0, leg_kp=[150.0, 30.0])
 
 
 def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):

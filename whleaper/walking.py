@@ -226,6 +226,7 @@ class MlpPolicy:
         self.obs_scale = 1.0 / np.sqrt(np.asarray(obs_var, float) + 1e-8)
         self.clip_obs = float(clip_obs)
         self.meta = dict(meta or {})
+        leg_gains(self.meta)  # a file with bad leg gains is refused when it loads, not when WALK starts
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = np.clip((obs - self.obs_mean) * self.obs_scale, -self.clip_obs, self.clip_obs)
