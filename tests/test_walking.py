@@ -388,6 +388,80 @@ def test_each_policy_runs_with_the_leg_gains_it_was_trained_with_and_bad_gains_a
         constant_policy(0.0, leg_kp=[150.0, 30.0])
 
 
+def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robot):
+    """The base 0.2 rad left of where the hold started: the wheels are asked to turn it right at
+    kp × 0.2 = 0.2 rad/s (and the integral's), the left brake rolled forward and the right back by
+    ½ × rate × W / r per second each (W = 0.24 m between the wheels, r = 0.09 m); held there, the
+    integral takes the rate to its 0.5 rad/s bound, never past it; a base that follows a
+    commanded yaw rate is asked nothing more."""
+    from whleaper.walking import WheelHeadingHold
+    hold = WheelHeadingHold(robot)
+    assert (hold.track_m, hold.wheel_radius_m) == (pytest.approx(0.24), pytest.approx(0.09))
+    assert hold.update(yaw_quat(0.0), 0.0, POLICY_DT_S) == pytest.approx([0.0, 0.0])  # the reference
+    step = hold.update(yaw_quat(0.2), 0.0, POLICY_DT_S)
+    rate = -1.0 * 0.2 - 0.2 * 0.2 * POLICY_DT_S
+    assert hold.rate == pytest.approx(rate)
+    assert step == pytest.approx([-0.5 * rate * 0.24 / 0.09 * POLICY_DT_S, 0.5 * rate * 0.24 / 0.09 * POLICY_DT_S])
+    assert step[0] > 0.0 > step[1]  # left forward, right back: a right turn
+    for _ in range(1000):
+        hold.update(yaw_quat(0.2), 0.0, POLICY_DT_S)
+    assert hold.rate == pytest.approx(-0.5)
+    hold.reset()
+    for k in range(100):  # the base turns left at the 0.1 rad/s asked
+        hold.update(yaw_quat(0.1 * POLICY_DT_S * k), 0.1, POLICY_DT_S)
+    assert abs(hold.rate) < 1e-9
+
+
+def test_the_wheel_heading_hold_keeps_a_policy_that_turns_on_its_own_near_its_heading():
+    """The committed walking policy stepping in place (zero command) in the training environment
+    turns 2.4 rad in 10 s on its own; with the wheels holding its heading it stays within 0.5 rad
+    of where it started (measured at most 0.39) and ends within 0.5 rad of it."""
+    from training.walk_env import WalkEnv
+    from whleaper.walking import heading_of
+    policy = MlpPolicy.load(ROOT / "policies" / "walk_10dof.npz")
+    turned = {}
+    for held in (False, True):
+        env = WalkEnv(seed=3, randomize=False, command=(0.0, 0.0, 0.0), reference_lift_m=policy.meta["swing_lift_m"],
+                      reference_stride=True, wheel_heading_hold=held)
+        obs, _ = env.reset()
+        start = heading_of(env.sensors.quat_wxyz)
+        headings = []
+        for _ in range(500):
+            obs, _, fallen, _, _ = env.step(policy(obs))
+            assert not fallen
+            headings.append(heading_of(env.sensors.quat_wxyz))
+        env.close()
+        turned[held] = np.unwrap([start] + headings) - start
+    assert abs(turned[False][-1]) > 1.5, turned[False][-1]
+    assert np.abs(turned[True]).max() < 0.5 and abs(turned[True][-1]) < 0.5, (np.abs(turned[True]).max(), turned[True][-1])
+
+
+def test_a_sideways_policy_trained_with_the_wheels_holding_its_heading_gets_that_hold(robot):
+    """A sideways policy with ``wheel_heading_hold`` in its metadata, the base yawed 0.2 rad left
+    of where it took over: its wheels' brake angles turn apart (left forward, right back: a right
+    turn), and it is asked no yaw rate (the wheels hold the heading, not a command it was trained
+    to follow); the walking policy's wheels, without that metadata, stay braked where they were."""
+    from whleaper.walker import Walker
+    q = stand_pose(robot)
+    joints = LegJoints.for_robot(robot)
+    for held in (True, False):
+        meta = {"role": "sideways", "lateral_yaw_rad_s": 0.15}
+        walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, wheel_heading_hold=held, **meta))
+        walker.start_policy(0.0, q)
+        braked = walker.wheel_hold.copy()
+        for k in range(50):
+            q_des, _, _ = walker.tick(0.02 * k, yaw_quat(0.0 if k == 0 else 0.2), np.zeros(3), q, np.zeros(10),
+                                      np.array([0.0, 0.1, 0.0]))
+            assert walker.active == "sideways"
+        moved = walker.wheel_hold - braked
+        if held:
+            assert moved[0] > 0.05 and moved[1] < -0.05 and moved[0] == pytest.approx(-moved[1])
+            assert q_des[joints.wheels] == pytest.approx(walker.wheel_hold)  # zero wheel actions: at the brakes
+            assert walker.policy_command[2] == 0.0
+        else:
+            assert moved == pytest.approx([0.0, 0.0]) and walker.policy_command[2] < -0.1  # the yaw-rate hold instead
+
+
 def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):
     from whleaper.walker import Walker
     with pytest.raises(ValueError, match="swing_lift_m"):

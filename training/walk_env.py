@@ -28,8 +28,8 @@ import pybullet
 from services.sim_world import Sensors, SimWorld
 from whleaper.model import load_whleaper
 from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
-                              LegJoints, gravity_in_base, joint_targets, observation, reference_offsets, stand_pose,
-                              walk_gains)
+                              LegJoints, WheelHeadingHold, gravity_in_base, joint_targets, observation,
+                              reference_offsets, stand_pose, walk_gains)
 
 #: Reward weights (per policy step).
 WEIGHTS = {
@@ -64,14 +64,17 @@ class WalkEnv(gym.Env):
     forward speed, no turning), a curriculum for the sideways gait; ``leg_gains``: ``leg_kp``,
     ``leg_kd`` (hip roll, yaw, pitch, knee) other than :data:`whleaper.walking.WALK_KP`'s; ``lateral_yaw_rad_s``: those
     commands also turn, at a yaw rate drawn within ± this (the policy cannot see its heading, only
-    its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command)."""
+    its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command);
+    ``wheel_heading_hold``: the heading held by the wheels outside the policy
+    (:class:`whleaper.walking.WheelHeadingHold`, from each drawn command's start, turned at its yaw
+    rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata)."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
-                 lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None):
+                 lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False):
         self.weights = {**WEIGHTS, **(weights or {})}
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
@@ -85,6 +88,7 @@ class WalkEnv(gym.Env):
         self.joints = LegJoints.for_robot(self.robot)
         self.q_stand = stand_pose(self.robot)
         self.kp, self.kd = walk_gains(self.robot, self.joints, leg_gains)
+        self.heading_hold = WheelHeadingHold(self.robot) if wheel_heading_hold else None
         self.lower, self.upper = self.world.limits.lower_rad, self.world.limits.upper_rad
         span = self.upper - self.lower
         finite = np.isfinite(span)
@@ -131,6 +135,8 @@ class WalkEnv(gym.Env):
         self.in_contact = np.ones(2, bool)
         self.command = self._draw_command()
         self.heading_ref: float | None = None  # set from the base's heading at the first reward
+        if self.heading_hold is not None:
+            self.heading_hold.reset()
         self.next_push = self._draw_push_step()
         self.h0 = self._base_height()
         self.sensors = w.read()
@@ -139,6 +145,9 @@ class WalkEnv(gym.Env):
     def step(self, action):
         w, c = self.world, self.world.client
         action = np.clip(np.asarray(action, float), -1.0, 1.0)
+        if self.heading_hold is not None:  # the observation saw the brake angles before this step's
+            self.wheel_hold = self.wheel_hold + self.heading_hold.update(self.sensors.quat_wxyz, self.command[2],
+                                                                         POLICY_DT_S)
         self.reference = reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
                                            self.command if self.reference_stride else None)
         q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action, self.reference)
@@ -160,6 +169,8 @@ class WalkEnv(gym.Env):
         if self.fixed_command is None and self.t_steps % self.command_every == 0:
             self.command = self._draw_command()
             self.heading_ref = None
+            if self.heading_hold is not None:
+                self.heading_hold.reset()
         self.sensors = w.read()
         reward, fallen = self._reward(action, tau_sq / self.substeps)
         self.last_action = action
@@ -268,9 +279,10 @@ class WalkEnv(gym.Env):
 
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
-                  leg_gains: dict | None = None):
+                  leg_gains: dict | None = None, wheel_heading_hold: bool = False):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
                            reference_lift_m=reference_lift_m, lateral_share=lateral_share,
-                           lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains))
+                           lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
+                           wheel_heading_hold=wheel_heading_hold))

@@ -23,7 +23,9 @@ A configuration may also have a sideways policy (``role = "sideways"`` in its fi
 trained on pure lateral commands from the walking policy, same observation and reference gait).
 While a sideways command is asked it takes over from the walking policy, and hands back when
 another command (or the stop) comes; either change waits for the reference gait to be between
-two swings, both feet down.
+two swings, both feet down. A policy trained with the wheels holding its heading
+(``wheel_heading_hold`` in its metadata: :class:`whleaper.walking.WheelHeadingHold`) gets the
+same hold here while it acts: its wheels' brake angles turned apart by a heading PI.
 """
 
 from __future__ import annotations
@@ -39,8 +41,9 @@ import pinocchio as pin
 from .estimation import _skew_mul, quat_wxyz_to_matrix
 from .ik import PoseCommand
 from .model import RobotModel
-from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, gravity_in_base,
-                      joint_targets, observation, reference_offsets, stand_pose, walk_gains)
+from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, WheelHeadingHold,
+                      gravity_in_base, heading_of, joint_targets, observation, reference_offsets, stand_pose,
+                      walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
@@ -172,6 +175,10 @@ class Walker:
         self.q_stand = stand_pose(robot)
         # each policy with the leg gains it was trained with (its metadata's, else the default)
         self._gains = {role: walk_gains(robot, self.joints, p.meta) for role, p in self.policies.items() if p is not None}
+        # the policies trained with the wheels holding their heading (the hold starts afresh at each handover)
+        self._wheel_held = {role: p is not None and bool(p.meta.get("wheel_heading_hold", False))
+                            for role, p in self.policies.items()}
+        self.wheel_heading = WheelHeadingHold(robot) if any(self._wheel_held.values()) else None
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
@@ -258,6 +265,8 @@ class Walker:
                 obs = observation(self.joints, self.q_stand, self.wheel_hold, quat_wxyz, gyro, q, dq, self.last_action,
                                   cmd, self.policy_t)
                 action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
+                if self._wheel_held[self.active]:  # as in training: after the observation, before the targets
+                    self.wheel_hold = self.wheel_hold + self.wheel_heading.update(quat_wxyz, float(cmd[2]), POLICY_DT_S)
                 self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
                                            reference_offsets(self.joints, self.policy_t, self.lift_m,
                                                              cmd if self.stride else None))
@@ -285,6 +294,8 @@ class Walker:
             self.handovers += 1
             # the loops start afresh (the sideways policy's heading hold from the heading then)
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
+            if self.wheel_heading is not None:
+                self.wheel_heading.reset()
 
     def _track(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
         """The command asked of the policy, still in its trained range: the teleop's, with two
@@ -330,12 +341,13 @@ class Walker:
         """The command asked of the sideways policy: the teleop's, with the heading held where
         the policy was trained to follow a yaw rate while walking sideways (``lateral_yaw_rad_s``
         in its metadata: the authority of the hold); a policy trained without turning gets it
-        unchanged (it cannot see its heading, only its yaw rate)."""
+        unchanged (it cannot see its heading, only its yaw rate), and so does one whose heading the
+        wheels hold (``wheel_heading_hold``)."""
         if self.loops:
             self.odometry.update(quat_wxyz, gyro, q, dq)  # its window current for the hand-back
         out = np.array(cmd, float)
         authority = float(self.policies["sideways"].meta.get("lateral_yaw_rad_s", 0.0))
-        if authority > 0.0:
+        if authority > 0.0 and not self._wheel_held["sideways"]:
             out[2] = self._hold_heading(float(cmd[2]), heading_of(quat_wxyz),
                                         min(authority, self.settings.heading_max_rate_rad_s))
         self.policy_command = out
@@ -374,12 +386,6 @@ class Walker:
 
     def handed_back(self, t_s: float) -> bool:
         return self.phase == WalkPhase.HANDBACK and t_s - self.t_phase >= self.settings.handback_s
-
-
-def heading_of(quat_wxyz) -> float:
-    """The heading [rad] (ZYX yaw) of an attitude quaternion (w, x, y, z)."""
-    r = quat_wxyz_to_matrix(np.asarray(quat_wxyz, float))
-    return math.atan2(r[1, 0], r[0, 0])
 
 
 def stance_pose(robot: RobotModel) -> PoseCommand:

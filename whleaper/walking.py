@@ -203,6 +203,62 @@ def walk_gains(robot: RobotModel, joints: LegJoints, meta: dict | None = None) -
     return kp, kd
 
 
+def heading_of(quat_wxyz) -> float:
+    """The heading [rad] (ZYX yaw) of an attitude quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class WheelHeadingHold:
+    """Holds the heading with the braked wheels, outside the policy: a PI on the heading error
+    turns the two wheels' brake angles apart, so that where a wheel stands on the ground it rolls,
+    and with both down the robot turns about the vertical (a wheel rolling at ω moves its contact
+    ``r ω``; the two contacts ``W`` apart give a yaw rate ``r (ω_right − ω_left) / W``).
+
+    A stepping robot on two wheels barely resists a yaw (each contact is a point): a policy whose
+    sideways gait also turns it (the committed walking policy: 90-230° in 10 s at 0.1 m/s) cannot
+    be held by asking it for a yaw rate it was not trained to follow. The policy sees the wheels'
+    angles from their brake angles (:func:`observation`), so it sees a braked wheel where it was
+    trained to, wherever the hold has moved the brake.
+
+    The reference is the heading when the hold starts, turned at the commanded yaw rate; a base
+    lagging it by more than ``max_error_rad`` makes it wait."""
+
+    def __init__(self, robot: RobotModel, kp: float = 1.0, ki: float = 0.2, max_rate_rad_s: float = 0.5,
+                 max_error_rad: float = 0.5):
+        import pinocchio as pin
+        data = robot.model.createData()
+        pin.framesForwardKinematics(robot.model, data, robot.configuration(stand_pose(robot)))
+        centres = [data.oMf[robot.legs[side].wheel_center_frame_id].translation for side in ("left", "right")]
+        self.forward_sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
+        self.track_m = float(abs(centres[0][1] - centres[1][1]))
+        self.wheel_radius_m = float(robot.wheel_radius_m)
+        self.kp, self.ki, self.max_rate, self.max_error = float(kp), float(ki), float(max_rate_rad_s), float(max_error_rad)
+        self.reset()
+
+    def reset(self) -> None:
+        self.reference: float | None = None
+        self.integral = 0.0
+        self.rate = 0.0  # the last yaw rate asked of the wheels [rad/s]
+
+    def update(self, quat_wxyz, yaw_rate_rad_s: float, dt: float) -> np.ndarray:
+        """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``."""
+        heading = heading_of(quat_wxyz)
+        if self.reference is None:
+            self.reference = heading
+        else:
+            self.reference += yaw_rate_rad_s * dt  # turned at the commanded rate from where it started
+        error = math.remainder(self.reference - heading, 2.0 * math.pi)
+        if abs(error) > self.max_error:
+            error = math.copysign(self.max_error, error)
+            self.reference = heading + error
+        bound = self.max_rate / self.ki if self.ki > 0.0 else 0.0
+        self.integral = min(bound, max(-bound, self.integral + error * dt))
+        self.rate = min(self.max_rate, max(-self.max_rate, self.kp * error + self.ki * self.integral))
+        roll = 0.5 * self.rate * self.track_m / self.wheel_radius_m * dt  # each wheel's roll [rad]
+        return np.array([-roll, roll]) * self.forward_sign
+
+
 class PolicyFileError(InvalidInputError):
     """A policy file that is missing, malformed or for another observation/action layout."""
 
