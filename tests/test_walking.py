@@ -390,22 +390,33 @@ def test_each_policy_runs_with_the_leg_gains_it_was_trained_with_and_bad_gains_a
 
 def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robot):
     """The base 0.2 rad left of where the hold started: the wheels are asked to turn it right at
-    kp × 0.2 = 0.2 rad/s (and the integral's), the left brake rolled forward and the right back by
+    kp × 0.2 = 0.6 rad/s (and the integral's), the left brake rolled forward and the right back by
     ½ × rate × W / r per second each (W = 0.24 m between the wheels, r = 0.09 m); held there, the
-    integral takes the rate to its 0.5 rad/s bound, never past it; a base that follows a
-    commanded yaw rate is asked nothing more."""
+    integral takes the rate to its 2 rad/s bound, never past it. A base 0.8 rad off, with no turn
+    asked, is turned back at the 0.5 rad error's rate and the reference stays where it was; a
+    commanded turn ahead of the base by more waits for it; a base that follows a commanded yaw
+    rate is asked nothing more."""
     from whleaper.walking import WheelHeadingHold
     hold = WheelHeadingHold(robot)
     assert (hold.track_m, hold.wheel_radius_m) == (pytest.approx(0.24), pytest.approx(0.09))
     assert hold.update(yaw_quat(0.0), 0.0, POLICY_DT_S) == pytest.approx([0.0, 0.0])  # the reference
     step = hold.update(yaw_quat(0.2), 0.0, POLICY_DT_S)
-    rate = -1.0 * 0.2 - 0.2 * 0.2 * POLICY_DT_S
+    rate = -3.0 * 0.2 - 0.5 * 0.2 * POLICY_DT_S
     assert hold.rate == pytest.approx(rate)
     assert step == pytest.approx([-0.5 * rate * 0.24 / 0.09 * POLICY_DT_S, 0.5 * rate * 0.24 / 0.09 * POLICY_DT_S])
     assert step[0] > 0.0 > step[1]  # left forward, right back: a right turn
     for _ in range(1000):
         hold.update(yaw_quat(0.2), 0.0, POLICY_DT_S)
-    assert hold.rate == pytest.approx(-0.5)
+    assert hold.rate == pytest.approx(-2.0)
+    hold.reset()
+    hold.update(yaw_quat(0.0), 0.0, POLICY_DT_S)
+    hold.update(yaw_quat(0.8), 0.0, POLICY_DT_S)  # pushed round 0.8 rad: the error is clipped, not the reference
+    assert hold.reference == pytest.approx(0.0) and hold.rate == pytest.approx(-3.0 * 0.5 - 0.5 * 0.5 * POLICY_DT_S)
+    hold.reset()
+    hold.update(yaw_quat(0.0), 1.0, POLICY_DT_S)
+    for _ in range(50):  # asked to turn left at 1 rad/s, the base does not: the reference waits 0.5 rad ahead
+        hold.update(yaw_quat(0.0), 1.0, POLICY_DT_S)
+    assert hold.reference == pytest.approx(0.5)
     hold.reset()
     for k in range(100):  # the base turns left at the 0.1 rad/s asked
         hold.update(yaw_quat(0.1 * POLICY_DT_S * k), 0.1, POLICY_DT_S)
@@ -414,26 +425,32 @@ def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robo
 
 def test_the_wheel_heading_hold_keeps_a_policy_that_turns_on_its_own_near_its_heading():
     """The committed walking policy stepping in place (zero command) in the training environment
-    turns 2.4 rad in 10 s on its own; with the wheels holding its heading it stays within 0.5 rad
-    of where it started (measured at most 0.39) and ends within 0.5 rad of it."""
+    turns 2.4 rad in 10 s on its own; with the wheels holding its heading it stays within 0.45 rad
+    of where it started (measured at most 0.32) and ends within 0.3 rad (0.12); with the hold's
+    reference turned 0.3 rad left after 2 s, it follows: its mean heading over the last 4 s is
+    within 0.1 rad of the new reference (measured 0.34 rad)."""
     from training.walk_env import WalkEnv
     from whleaper.walking import heading_of
     policy = MlpPolicy.load(ROOT / "policies" / "walk_10dof.npz")
     turned = {}
-    for held in (False, True):
+    for held, turn in ((False, 0.0), (True, 0.0), (True, 0.3)):
         env = WalkEnv(seed=3, randomize=False, command=(0.0, 0.0, 0.0), reference_lift_m=policy.meta["swing_lift_m"],
                       reference_stride=True, wheel_heading_hold=held)
         obs, _ = env.reset()
         start = heading_of(env.sensors.quat_wxyz)
         headings = []
-        for _ in range(500):
+        for k in range(500):
+            if k == 100 and turn:
+                env.heading_hold.reference += turn
             obs, _, fallen, _, _ = env.step(policy(obs))
             assert not fallen
             headings.append(heading_of(env.sensors.quat_wxyz))
         env.close()
-        turned[held] = np.unwrap([start] + headings) - start
-    assert abs(turned[False][-1]) > 1.5, turned[False][-1]
-    assert np.abs(turned[True]).max() < 0.5 and abs(turned[True][-1]) < 0.5, (np.abs(turned[True]).max(), turned[True][-1])
+        turned[held, turn] = np.unwrap([start] + headings) - start
+    assert abs(turned[False, 0.0][-1]) > 1.5, turned[False, 0.0][-1]
+    held = turned[True, 0.0]
+    assert np.abs(held).max() < 0.45 and abs(held[-1]) < 0.3, (np.abs(held).max(), held[-1])
+    assert turned[True, 0.3][300:].mean() == pytest.approx(0.3, abs=0.1)
 
 
 def test_a_sideways_policy_trained_with_the_wheels_holding_its_heading_gets_that_hold(robot):

@@ -224,7 +224,7 @@ class WheelHeadingHold:
     The reference is the heading when the hold starts, turned at the commanded yaw rate; a base
     lagging it by more than ``max_error_rad`` makes it wait."""
 
-    def __init__(self, robot: RobotModel, kp: float = 1.0, ki: float = 0.2, max_rate_rad_s: float = 0.5,
+    def __init__(self, robot: RobotModel, kp: float = 3.0, ki: float = 0.5, max_rate_rad_s: float = 2.0,
                  max_error_rad: float = 0.5):
         import pinocchio as pin
         data = robot.model.createData()
@@ -251,7 +251,8 @@ class WheelHeadingHold:
         error = math.remainder(self.reference - heading, 2.0 * math.pi)
         if abs(error) > self.max_error:
             error = math.copysign(self.max_error, error)
-            self.reference = heading + error
+            if error * yaw_rate_rad_s > 0.0:  # a commanded turn ahead of the base waits for it
+                self.reference = heading + error
         bound = self.max_rate / self.ki if self.ki > 0.0 else 0.0
         self.integral = min(bound, max(-bound, self.integral + error * dt))
         self.rate = min(self.max_rate, max(-self.max_rate, self.kp * error + self.ki * self.integral))
