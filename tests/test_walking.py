@@ -726,3 +726,15 @@ def test_the_controller_finds_a_configurations_sideways_policy_beside_its_walkin
     policies = load_walk_policies(None, tmp_path)
     assert sorted(policies) == ["10dof", "10dof/sideways"]
     assert policies["10dof/sideways"].weights[-1][1][0] == pytest.approx(0.3)
+
+
+def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robot):
+    """training/evaluate_controller.py (the check between training runs, through the controller
+    in one process): 4 s at 0.3 m/s after 0.5 s stepping in place, the committed policies: no
+    fall, the walking policy acting, at least 0.35 m forward (measured 0.68 m; 0.3 m/s makes
+    1.2) and under 1.5 m, less than 0.3 m sideways."""
+    from services.controller import load_walk_policies
+    from training.evaluate_controller import evaluate
+    run = evaluate(robot, load_walk_policies(None, ROOT / "policies"), (0.3, 0.0, 0.0), seed=0, seconds=4.0, stand_s=0.5)
+    assert not run["fell"] and run["policy"] == "walk"
+    assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
