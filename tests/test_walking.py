@@ -479,6 +479,48 @@ def test_a_sideways_policy_trained_with_the_wheels_holding_its_heading_gets_that
             assert moved == pytest.approx([0.0, 0.0]) and walker.policy_command[2] < -0.1  # the yaw-rate hold instead
 
 
+def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(robot):
+    """Creeping forward at 0.1 m/s with no forward speed asked: both brakes roll back together at
+    kp × 0.1 = 0.05 m/s (and the integral's), 1/r rad per metre (r = 0.09 m); the integral takes it
+    to its 0.15 m/s bound, never past it; at the commanded speed it asks nothing."""
+    from whleaper.walking import WheelSpeedHold
+    hold = WheelSpeedHold(robot)
+    step = hold.update(0.1, 0.0, POLICY_DT_S)
+    speed = -(0.5 * 0.1 + 0.5 * 0.1 * POLICY_DT_S)
+    assert hold.speed == pytest.approx(speed)
+    assert step == pytest.approx([speed / 0.09 * POLICY_DT_S] * 2) and step[0] < 0.0
+    for _ in range(1000):
+        hold.update(0.1, 0.0, POLICY_DT_S)
+    assert hold.speed == pytest.approx(-0.15)
+    hold.reset()
+    assert hold.update(0.1, 0.1, POLICY_DT_S) == pytest.approx([0.0, 0.0])
+
+
+def test_a_sideways_policy_trained_with_the_wheels_holding_its_speed_gets_that_hold(robot):
+    """A sideways policy with ``wheel_speed_hold`` in its metadata, the encoders saying both wheels
+    roll forward at 1 rad/s (the leg odometry: 0.09 m/s forward): once the odometry has a gait
+    period, both brakes roll back, together; without that metadata they stay where they were."""
+    from whleaper.walker import Walker
+    q = stand_pose(robot)
+    joints = LegJoints.for_robot(robot)
+    dq = np.zeros(10)
+    dq[joints.wheels] = 1.0
+    for held in (True, False):
+        walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, role="sideways", wheel_speed_hold=held))
+        walker.start_policy(0.0, q)
+        braked = walker.wheel_hold.copy()
+        for k in range(60):
+            q_des, _, _ = walker.tick(0.02 * k, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.0, 0.1, 0.0]))
+        assert walker.active == "sideways"
+        moved = walker.wheel_hold - braked
+        if held:
+            assert walker.odometry.velocity[0] == pytest.approx(0.09, abs=0.005)
+            assert moved[0] < -0.02 and moved[0] == pytest.approx(moved[1])
+            assert q_des[joints.wheels] == pytest.approx(walker.wheel_hold)
+        else:
+            assert moved == pytest.approx([0.0, 0.0])
+
+
 def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):
     from whleaper.walker import Walker
     with pytest.raises(ValueError, match="swing_lift_m"):

@@ -33,7 +33,8 @@ def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool 
                   episode_s=seconds + 1.0, reference_lift_m=float(policy.meta.get("swing_lift_m", 0.0)),
                   reference_stride=bool(policy.meta.get("stride", False)),
                   leg_gains={k: policy.meta[k] for k in ("leg_kp", "leg_kd") if k in policy.meta},
-                  wheel_heading_hold=bool(policy.meta.get("wheel_heading_hold", False)))
+                  wheel_heading_hold=bool(policy.meta.get("wheel_heading_hold", False)),
+                  wheel_speed_hold=bool(policy.meta.get("wheel_speed_hold", False)))
     try:
         obs, _ = env.reset(seed=seed)
         w = env.world

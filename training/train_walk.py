@@ -85,12 +85,14 @@ def stage_setting(index: int, name: str, default: float) -> float:
 
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
-             lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False):
+             lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
+             wheel_speed_hold: bool = False):
     """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
     from functools import partial
     from training.walk_env import monitored_env
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
-                   lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold)
+                   lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
+                   wheel_speed_hold=wheel_speed_hold)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -172,6 +174,9 @@ def main(argv=None) -> int:
     p.add_argument("--wheel-heading-hold", action="store_true",
                    help="hold the heading with the braked wheels outside the policy (whleaper.walking.WheelHeadingHold), "
                         "in training and, through the policy's metadata, in the controller")
+    p.add_argument("--wheel-speed-hold", action="store_true",
+                   help="hold the forward speed with the braked wheels too (whleaper.walking.WheelSpeedHold on the leg "
+                        "odometry), in training and in the controller")
     p.add_argument("--role", choices=["walk", "sideways"], default="walk",
                    help="what the policy is for (in its metadata): the configuration's walking policy, or its "
                         "sideways policy, which the controller hands pure sideways commands to (train it with "
@@ -216,7 +221,7 @@ def main(argv=None) -> int:
         except PolicyFileError as exc:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
-                    leg_gains or None, args.wheel_heading_hold) for i in range(args.envs)]
+                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold) for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
     if args.resume or args.export_only:
@@ -244,6 +249,8 @@ def main(argv=None) -> int:
     meta.update(leg_gains)
     if args.wheel_heading_hold:
         meta["wheel_heading_hold"] = True
+    if args.wheel_speed_hold:
+        meta["wheel_speed_hold"] = True
     if args.role != "walk":
         meta["role"] = args.role
     stage = [-1]

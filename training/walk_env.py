@@ -28,7 +28,7 @@ import pybullet
 from services.sim_world import Sensors, SimWorld
 from whleaper.model import load_whleaper
 from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
-                              LegJoints, WheelHeadingHold, gravity_in_base, joint_targets, observation,
+                              LegJoints, WheelHeadingHold, WheelSpeedHold, gravity_in_base, joint_targets, observation,
                               reference_offsets, stand_pose, walk_gains)
 
 #: Reward weights (per policy step).
@@ -67,14 +67,17 @@ class WalkEnv(gym.Env):
     its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command);
     ``wheel_heading_hold``: the heading held by the wheels outside the policy
     (:class:`whleaper.walking.WheelHeadingHold`, from each drawn command's start, turned at its yaw
-    rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata)."""
+    rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata);
+    ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
+    on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start)."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, seed: int = 0, locked=(), physics_dt: float = 0.005, randomize: bool = True,
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
-                 lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False):
+                 lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
+                 wheel_speed_hold: bool = False):
         self.weights = {**WEIGHTS, **(weights or {})}
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
@@ -89,6 +92,10 @@ class WalkEnv(gym.Env):
         self.q_stand = stand_pose(self.robot)
         self.kp, self.kd = walk_gains(self.robot, self.joints, leg_gains)
         self.heading_hold = WheelHeadingHold(self.robot) if wheel_heading_hold else None
+        self.speed_hold = WheelSpeedHold(self.robot) if wheel_speed_hold else None
+        if self.speed_hold is not None:
+            from whleaper.walker import LegOdometry
+            self.odometry = LegOdometry(self.robot)
         self.lower, self.upper = self.world.limits.lower_rad, self.world.limits.upper_rad
         span = self.upper - self.lower
         finite = np.isfinite(span)
@@ -135,8 +142,7 @@ class WalkEnv(gym.Env):
         self.in_contact = np.ones(2, bool)
         self.command = self._draw_command()
         self.heading_ref: float | None = None  # set from the base's heading at the first reward
-        if self.heading_hold is not None:
-            self.heading_hold.reset()
+        self._reset_holds()
         self.next_push = self._draw_push_step()
         self.h0 = self._base_height()
         self.sensors = w.read()
@@ -148,6 +154,11 @@ class WalkEnv(gym.Env):
         if self.heading_hold is not None:  # the observation saw the brake angles before this step's
             self.wheel_hold = self.wheel_hold + self.heading_hold.update(self.sensors.quat_wxyz, self.command[2],
                                                                          POLICY_DT_S)
+        if self.speed_hold is not None:
+            sensed = self.sensors
+            v = self.odometry.update(sensed.quat_wxyz, sensed.gyro, sensed.q, sensed.dq)
+            if self.odometry.full:
+                self.wheel_hold = self.wheel_hold + self.speed_hold.update(float(v[0]), self.command[0], POLICY_DT_S)
         self.reference = reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
                                            self.command if self.reference_stride else None)
         q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action, self.reference)
@@ -169,8 +180,7 @@ class WalkEnv(gym.Env):
         if self.fixed_command is None and self.t_steps % self.command_every == 0:
             self.command = self._draw_command()
             self.heading_ref = None
-            if self.heading_hold is not None:
-                self.heading_hold.reset()
+            self._reset_holds()
         self.sensors = w.read()
         reward, fallen = self._reward(action, tau_sq / self.substeps)
         self.last_action = action
@@ -191,6 +201,14 @@ class WalkEnv(gym.Env):
         self.reference_stride = bool(reference_stride)
 
     # --- pieces -------------------------------------------------------------------------------
+
+    def _reset_holds(self) -> None:
+        """The wheels' holds start afresh (a new command, a new episode)."""
+        if self.heading_hold is not None:
+            self.heading_hold.reset()
+        if self.speed_hold is not None:
+            self.speed_hold.reset()
+            self.odometry.reset()
 
     def _draw_command(self) -> np.ndarray:
         if self.fixed_command is not None:
@@ -279,10 +297,10 @@ class WalkEnv(gym.Env):
 
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
-                  leg_gains: dict | None = None, wheel_heading_hold: bool = False):
+                  leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
                            reference_lift_m=reference_lift_m, lateral_share=lateral_share,
                            lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
-                           wheel_heading_hold=wheel_heading_hold))
+                           wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold))

@@ -25,7 +25,9 @@ While a sideways command is asked it takes over from the walking policy, and han
 another command (or the stop) comes; either change waits for the reference gait to be between
 two swings, both feet down. A policy trained with the wheels holding its heading
 (``wheel_heading_hold`` in its metadata: :class:`whleaper.walking.WheelHeadingHold`) gets the
-same hold here while it acts: its wheels' brake angles turned apart by a heading PI.
+same hold here while it acts: its wheels' brake angles turned apart by a heading PI; one trained
+with the wheels holding its forward speed too (``wheel_speed_hold``) gets that, the brake angles
+rolled together by a PI on :class:`LegOdometry`'s forward speed.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from .estimation import _skew_mul, quat_wxyz_to_matrix
 from .ik import PoseCommand
 from .model import RobotModel
 from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, WheelHeadingHold,
-                      gravity_in_base, heading_of, joint_targets, observation, reference_offsets, stand_pose,
+                      WheelSpeedHold, gravity_in_base, heading_of, joint_targets, observation, reference_offsets, stand_pose,
                       walk_gains)
 
 
@@ -179,6 +181,9 @@ class Walker:
         self._wheel_held = {role: p is not None and bool(p.meta.get("wheel_heading_hold", False))
                             for role, p in self.policies.items()}
         self.wheel_heading = WheelHeadingHold(robot) if any(self._wheel_held.values()) else None
+        self._speed_held = {role: p is not None and bool(p.meta.get("wheel_speed_hold", False))
+                            for role, p in self.policies.items()}
+        self.wheel_speed = WheelSpeedHold(robot) if any(self._speed_held.values()) else None
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
@@ -267,6 +272,9 @@ class Walker:
                 action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
                 if self._wheel_held[self.active]:  # as in training: after the observation, before the targets
                     self.wheel_hold = self.wheel_hold + self.wheel_heading.update(quat_wxyz, float(cmd[2]), POLICY_DT_S)
+                if self._speed_held[self.active] and self.odometry.full:
+                    self.wheel_hold = self.wheel_hold + self.wheel_speed.update(float(self.odometry.velocity[0]),
+                                                                                float(cmd[0]), POLICY_DT_S)
                 self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
                                            reference_offsets(self.joints, self.policy_t, self.lift_m,
                                                              cmd if self.stride else None))
@@ -296,6 +304,8 @@ class Walker:
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
             if self.wheel_heading is not None:
                 self.wheel_heading.reset()
+            if self.wheel_speed is not None:
+                self.wheel_speed.reset()
 
     def _track(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
         """The command asked of the policy, still in its trained range: the teleop's, with two
@@ -317,6 +327,8 @@ class Walker:
         s, dt = self.settings, POLICY_DT_S
         out = np.array(cmd, float)
         if not self.loops:
+            if self._speed_held["walk"]:
+                self.odometry.update(quat_wxyz, gyro, q, dq)
             self.policy_command = out
             return out
         v = self.odometry.update(quat_wxyz, gyro, q, dq)
@@ -343,8 +355,8 @@ class Walker:
         in its metadata: the authority of the hold); a policy trained without turning gets it
         unchanged (it cannot see its heading, only its yaw rate), and so does one whose heading the
         wheels hold (``wheel_heading_hold``)."""
-        if self.loops:
-            self.odometry.update(quat_wxyz, gyro, q, dq)  # its window current for the hand-back
+        if self.loops or self._speed_held["sideways"]:
+            self.odometry.update(quat_wxyz, gyro, q, dq)  # its window current for the hand-back and the speed hold
         out = np.array(cmd, float)
         authority = float(self.policies["sideways"].meta.get("lateral_yaw_rad_s", 0.0))
         if authority > 0.0 and not self._wheel_held["sideways"]:

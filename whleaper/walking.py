@@ -260,6 +260,33 @@ class WheelHeadingHold:
         return np.array([-roll, roll]) * self.forward_sign
 
 
+class WheelSpeedHold:
+    """Holds the forward speed with the braked wheels, outside the policy: a PI on the base's
+    forward speed over the ground (:class:`whleaper.walker.LegOdometry`'s, a gait period's
+    median) against the commanded one rolls both wheels' brake angles together, backwards
+    against a creep forward, at most ``max_m_s``. A policy trained on pure sideways commands
+    does not follow a forward command, and one that creeps forward walking sideways cannot be
+    held through it."""
+
+    def __init__(self, robot: RobotModel, kp: float = 0.5, ki: float = 0.5, max_m_s: float = 0.15):
+        self.forward_sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
+        self.wheel_radius_m = float(robot.wheel_radius_m)
+        self.kp, self.ki, self.max_m_s = float(kp), float(ki), float(max_m_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.integral = 0.0
+        self.speed = 0.0  # the last speed the wheels were rolled at [m/s]
+
+    def update(self, forward_m_s: float, commanded_m_s: float, dt: float) -> np.ndarray:
+        """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``."""
+        error = float(forward_m_s) - float(commanded_m_s)
+        bound = self.max_m_s / self.ki if self.ki > 0.0 else 0.0
+        self.integral = min(bound, max(-bound, self.integral + error * dt))
+        self.speed = -min(self.max_m_s, max(-self.max_m_s, self.kp * error + self.ki * self.integral))
+        return self.speed / self.wheel_radius_m * dt * self.forward_sign
+
+
 class PolicyFileError(InvalidInputError):
     """A policy file that is missing, malformed or for another observation/action layout."""
 
