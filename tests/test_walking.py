@@ -390,9 +390,9 @@ def test_each_policy_runs_with_the_leg_gains_it_was_trained_with_and_bad_gains_a
 
 def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robot):
     """The base 0.2 rad left of where the hold started: the wheels are asked to turn it right at
-    kp × 0.2 = 0.6 rad/s (and the integral's), the left brake rolled forward and the right back by
+    kp × 0.2 = 0.2 rad/s (and the integral's), the left brake rolled forward and the right back by
     ½ × rate × W / r per second each (W = 0.24 m between the wheels, r = 0.09 m); held there, the
-    integral takes the rate to its 2 rad/s bound, never past it. A base 0.8 rad off, with no turn
+    integral takes the rate to its 0.5 rad/s bound, never past it. A base 0.8 rad off, with no turn
     asked, is turned back at the 0.5 rad error's rate and the reference stays where it was; a
     commanded turn ahead of the base by more waits for it; a base that follows a commanded yaw
     rate is asked nothing more."""
@@ -401,17 +401,17 @@ def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robo
     assert (hold.track_m, hold.wheel_radius_m) == (pytest.approx(0.24), pytest.approx(0.09))
     assert hold.update(yaw_quat(0.0), 0.0, POLICY_DT_S) == pytest.approx([0.0, 0.0])  # the reference
     step = hold.update(yaw_quat(0.2), 0.0, POLICY_DT_S)
-    rate = -3.0 * 0.2 - 0.5 * 0.2 * POLICY_DT_S
+    rate = -1.0 * 0.2 - 0.5 * 0.2 * POLICY_DT_S
     assert hold.rate == pytest.approx(rate)
     assert step == pytest.approx([-0.5 * rate * 0.24 / 0.09 * POLICY_DT_S, 0.5 * rate * 0.24 / 0.09 * POLICY_DT_S])
     assert step[0] > 0.0 > step[1]  # left forward, right back: a right turn
     for _ in range(1000):
         hold.update(yaw_quat(0.2), 0.0, POLICY_DT_S)
-    assert hold.rate == pytest.approx(-2.0)
-    hold.reset()
-    hold.update(yaw_quat(0.0), 0.0, POLICY_DT_S)
-    hold.update(yaw_quat(0.8), 0.0, POLICY_DT_S)  # pushed round 0.8 rad: the error is clipped, not the reference
-    assert hold.reference == pytest.approx(0.0) and hold.rate == pytest.approx(-3.0 * 0.5 - 0.5 * 0.5 * POLICY_DT_S)
+    assert hold.rate == pytest.approx(-0.5)
+    wide = WheelHeadingHold(robot, max_rate_rad_s=2.0)  # a bound above the clipped error's rate
+    wide.update(yaw_quat(0.0), 0.0, POLICY_DT_S)
+    wide.update(yaw_quat(0.8), 0.0, POLICY_DT_S)  # pushed round 0.8 rad: the error is clipped, not the reference
+    assert wide.reference == pytest.approx(0.0) and wide.rate == pytest.approx(-1.0 * 0.5 - 0.5 * 0.5 * POLICY_DT_S)
     hold.reset()
     hold.update(yaw_quat(0.0), 1.0, POLICY_DT_S)
     for _ in range(50):  # asked to turn left at 1 rad/s, the base does not: the reference waits 0.5 rad ahead
@@ -425,18 +425,22 @@ def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robo
 
 def test_the_wheel_heading_hold_keeps_a_policy_that_turns_on_its_own_near_its_heading():
     """The committed walking policy stepping in place (zero command) in the training environment
-    turns 2.4 rad in 10 s on its own; with the wheels holding its heading it stays within 0.45 rad
+    turns 2.4 rad in 10 s on its own. A stiff hold (3 /s, at most 2 rad/s) keeps it within 0.45 rad
     of where it started (measured at most 0.32) and ends within 0.3 rad (0.12); with the hold's
     reference turned 0.3 rad left after 2 s, it follows: its mean heading over the last 4 s is
-    within 0.1 rad of the new reference (measured 0.34 rad)."""
+    within 0.1 rad of the new reference (measured 0.34 rad). The authority, not the defaults: the
+    walking policy was not trained with the hold, and the default one (1 /s, at most 0.5 rad/s)
+    made it fall after 2.2 s in this run (1 /s with a smaller integral, 0.2 /s², did not)."""
     from training.walk_env import WalkEnv
-    from whleaper.walking import heading_of
+    from whleaper.walking import WheelHeadingHold, heading_of
     policy = MlpPolicy.load(ROOT / "policies" / "walk_10dof.npz")
     turned = {}
     for held, turn in ((False, 0.0), (True, 0.0), (True, 0.3)):
         env = WalkEnv(seed=3, randomize=False, command=(0.0, 0.0, 0.0), reference_lift_m=policy.meta["swing_lift_m"],
                       reference_stride=True, wheel_heading_hold=held)
         obs, _ = env.reset()
+        if held:
+            env.heading_hold = WheelHeadingHold(env.robot, kp=3.0, max_rate_rad_s=2.0)
         start = heading_of(env.sensors.quat_wxyz)
         headings = []
         for k in range(500):

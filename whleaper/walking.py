@@ -224,7 +224,7 @@ class WheelHeadingHold:
     The reference is the heading when the hold starts, turned at the commanded yaw rate; a base
     lagging it by more than ``max_error_rad`` makes it wait."""
 
-    def __init__(self, robot: RobotModel, kp: float = 3.0, ki: float = 0.5, max_rate_rad_s: float = 2.0,
+    def __init__(self, robot: RobotModel, kp: float = 1.0, ki: float = 0.5, max_rate_rad_s: float = 0.5,
                  max_error_rad: float = 0.5):
         import pinocchio as pin
         data = robot.model.createData()
