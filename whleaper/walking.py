@@ -209,6 +209,23 @@ def heading_of(quat_wxyz) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+class _ClampedPI:
+    """``kp e + ki ∫e`` clipped to ±``limit``, the integral clamped to ±``limit / ki`` (no wind-up):
+    the wheels' holds."""
+
+    def __init__(self, kp: float, ki: float, limit: float):
+        self.kp, self.ki, self.limit = float(kp), float(ki), float(limit)
+        self.reset()
+
+    def reset(self) -> None:
+        self.integral = 0.0
+
+    def __call__(self, error: float, dt: float) -> float:
+        bound = self.limit / self.ki if self.ki > 0.0 else 0.0
+        self.integral = min(bound, max(-bound, self.integral + error * dt))
+        return min(self.limit, max(-self.limit, self.kp * error + self.ki * self.integral))
+
+
 class WheelHeadingHold:
     """Holds the heading with the braked wheels, outside the policy: a PI on the heading error
     turns the two wheels' brake angles apart, so that where a wheel stands on the ground it rolls,
@@ -233,12 +250,13 @@ class WheelHeadingHold:
         self.forward_sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
         self.track_m = float(abs(centres[0][1] - centres[1][1]))
         self.wheel_radius_m = float(robot.wheel_radius_m)
-        self.kp, self.ki, self.max_rate, self.max_error = float(kp), float(ki), float(max_rate_rad_s), float(max_error_rad)
+        self.pi = _ClampedPI(kp, ki, max_rate_rad_s)
+        self.max_error = float(max_error_rad)
         self.reset()
 
     def reset(self) -> None:
         self.reference: float | None = None
-        self.integral = 0.0
+        self.pi.reset()
         self.rate = 0.0  # the last yaw rate asked of the wheels [rad/s]
 
     def update(self, quat_wxyz, yaw_rate_rad_s: float, dt: float) -> np.ndarray:
@@ -253,9 +271,7 @@ class WheelHeadingHold:
             error = math.copysign(self.max_error, error)
             if error * yaw_rate_rad_s > 0.0:  # a commanded turn ahead of the base waits for it
                 self.reference = heading + error
-        bound = self.max_rate / self.ki if self.ki > 0.0 else 0.0
-        self.integral = min(bound, max(-bound, self.integral + error * dt))
-        self.rate = min(self.max_rate, max(-self.max_rate, self.kp * error + self.ki * self.integral))
+        self.rate = self.pi(error, dt)
         roll = 0.5 * self.rate * self.track_m / self.wheel_radius_m * dt  # each wheel's roll [rad]
         return np.array([-roll, roll]) * self.forward_sign
 
@@ -271,19 +287,16 @@ class WheelSpeedHold:
     def __init__(self, robot: RobotModel, kp: float = 0.5, ki: float = 0.5, max_m_s: float = 0.15):
         self.forward_sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
         self.wheel_radius_m = float(robot.wheel_radius_m)
-        self.kp, self.ki, self.max_m_s = float(kp), float(ki), float(max_m_s)
+        self.pi = _ClampedPI(kp, ki, max_m_s)
         self.reset()
 
     def reset(self) -> None:
-        self.integral = 0.0
+        self.pi.reset()
         self.speed = 0.0  # the last speed the wheels were rolled at [m/s]
 
     def update(self, forward_m_s: float, commanded_m_s: float, dt: float) -> np.ndarray:
         """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``."""
-        error = float(forward_m_s) - float(commanded_m_s)
-        bound = self.max_m_s / self.ki if self.ki > 0.0 else 0.0
-        self.integral = min(bound, max(-bound, self.integral + error * dt))
-        self.speed = -min(self.max_m_s, max(-self.max_m_s, self.kp * error + self.ki * self.integral))
+        self.speed = -self.pi(float(forward_m_s) - float(commanded_m_s), dt)
         return self.speed / self.wheel_radius_m * dt * self.forward_sign
 
 
