@@ -784,3 +784,63 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     run = evaluate(robot, load_walk_policies(None, ROOT / "policies"), (0.3, 0.0, 0.0), seed=0, seconds=4.0, stand_s=0.5)
     assert not run["fell"] and run["policy"] == "walk"
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
+
+
+def test_the_period_mean_speed_rewards_going_sideways_where_the_instantaneous_one_rewards_swaying_less():
+    """A stepping base sways sideways at the step rate. Going 0.1 m/s to the left as asked while
+    swaying ±0.19 m/s (0.135 m/s std, the stiff-roll sideways policy's) earns the instantaneous
+    ``track_lat`` kernel only about half (0.47) of what it gives the same sway about a 0.03 m/s
+    mean (0.42): it pays for swaying less, not for going sideways. Over a gait period the sway
+    averages out: ``track_mean`` gives the commanded speed ≥ 0.99 and the 0.03 m/s one 0.61, and
+    a forward creep of 0.07 m/s costs as much as that lateral shortfall."""
+    from training.walk_env import period_mean_velocity
+    period = round(GAIT_PERIOD_S / POLICY_DT_S)
+    t = np.arange(10 * period + 1) * POLICY_DT_S
+    sway = 0.135 * math.sqrt(2.0)  # amplitude of a sine of 0.135 m/s std at the step rate (two steps a period)
+
+    def run(mean_lat, mean_fwd=0.0, yaw=0.3):
+        v_lat = mean_lat + sway * np.sin(2.0 * math.pi * 2.0 * t / GAIT_PERIOD_S)
+        lat = np.concatenate([[0.0], np.cumsum(v_lat[1:]) * POLICY_DT_S])  # lateral position in the heading frame
+        fwd = mean_fwd * t
+        world = np.stack([math.cos(yaw) * fwd - math.sin(yaw) * lat, math.sin(yaw) * fwd + math.cos(yaw) * lat], axis=1)
+        means = np.array([period_mean_velocity(world[k - period:k + 1], yaw, POLICY_DT_S) for k in range(period, len(t))])
+        inst = float(np.mean(np.exp(-(0.1 - v_lat) ** 2 / 0.01)))
+        kernel = np.exp(-((0.0 - means[:, 0]) ** 2 + (0.1 - means[:, 1]) ** 2) / 0.01)
+        return means, inst, float(kernel.mean())
+
+    means, inst_asked, mean_asked = run(0.1)
+    assert np.allclose(means, [0.0, 0.1], atol=0.005)  # heading frame, sway gone
+    _, inst_short, mean_short = run(0.03)
+    _, _, mean_creep = run(0.1, mean_fwd=0.07)
+    assert inst_asked / inst_short < 1.2  # the instantaneous kernel barely tells them apart
+    assert mean_asked > 0.99 and mean_short < 0.65 and mean_asked / mean_short > 1.5
+    assert mean_creep == pytest.approx(mean_short, abs=0.02)
+    assert np.allclose(period_mean_velocity([(1.0, 2.0)], 0.0, POLICY_DT_S), 0.0)
+
+
+def test_the_training_env_scores_the_base_mean_velocity_over_the_last_gait_period():
+    """No action and no reference gait, asked 0.1 m/s to the left: the braked robot stands about
+    0.4 s (``track_mean`` ≈ exp(−0.1²/0.01) = 0.37, the base still), then tips back and rolls; the
+    term follows the base's displacement over the last gait period (30 steps), measured here from
+    the simulator's base position, and falls below 0.1 once it rolls back at more than 0.1 m/s."""
+    import pybullet
+    from training.walk_env import WalkEnv
+    env = WalkEnv(seed=0, randomize=False, command=(0.0, 0.1, 0.0), weights={"track_mean": 1.0})
+    period = round(GAIT_PERIOD_S / POLICY_DT_S)
+    try:
+        env.reset()
+        terms, xy = [], []
+        for _ in range(2 * period):
+            env.step(np.zeros(ACTION_SIZE))
+            terms.append(env.reward_terms["track_mean"])
+            pos, orn = pybullet.getBasePositionAndOrientation(env.world.body, physicsClientId=env.world.client)
+            xy.append((pos[0], pos[1], pybullet.getEulerFromQuaternion(orn)[2]))
+    finally:
+        env.close()
+    assert np.mean(terms[:20]) == pytest.approx(math.exp(-1.0), abs=0.04)
+    for k in range(period, 2 * period):
+        (x0, y0, _), (x1, y1, yaw) = xy[k - period], xy[k]
+        dx, dy = (x1 - x0) / GAIT_PERIOD_S, (y1 - y0) / GAIT_PERIOD_S
+        v_fwd, v_lat = math.cos(yaw) * dx + math.sin(yaw) * dy, -math.sin(yaw) * dx + math.cos(yaw) * dy
+        assert terms[k] == pytest.approx(math.exp(-(v_fwd ** 2 + (0.1 - v_lat) ** 2) / 0.01), abs=1e-6)
+    assert terms[-1] < 0.1 and (xy[-1][0] - xy[-1 - period][0]) / GAIT_PERIOD_S < -0.1

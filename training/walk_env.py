@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import math
 
+from collections import deque
+
 import gymnasium as gym
 import numpy as np
 import pybullet
@@ -37,7 +39,7 @@ WEIGHTS = {
     "lin_vel_z": -1.0, "ang_vel_xy": -0.05, "orientation": -5.0, "base_height": -20.0,
     "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
     "foot_slip": 0.0, "swing_height": 0.0, "track_lat": 0.0, "heading": 0.0,
-    "imitation": 0.0,
+    "imitation": 0.0, "track_mean": 0.0,
 }
 #: ``track_lat`` (off by default): the lateral speed alone, on a kernel five times narrower than
 #: ``track_lin``'s (0.1 m/s short of a sideways command keeps 37 % of it, against 82 % in
@@ -45,9 +47,26 @@ WEIGHTS = {
 #: ``heading`` (off by default): the heading against one turned at the commanded yaw rate from
 #: where the base pointed when the command was drawn (0.3 rad off keeps 17 %); the yaw-rate
 #: kernel alone lets a slow turn through (0.3 rad/s off keeps 70 % of ``track_yaw``).
+#: ``track_mean`` (off by default): the commanded planar velocity against the base's mean over the
+#: last gait period (:func:`period_mean_velocity`), on ``track_lat``'s narrow kernel. A stepping
+#: base sways sideways at the step rate (0.135 m/s std about a 0.03 m/s mean, the stiff-roll
+#: sideways policy): on the instantaneous kernels that sway costs more than the mean speed earns
+#: (its 0.03 → 0.1 m/s mean gains ``track_lat`` 10 %, halving the sway 50 %), so they teach a
+#: policy to sway less, not to go sideways. Over a period the sway averages out; the forward creep
+#: of a sideways gait is penalised too.
 #: ``imitation`` (off by default): the leg joints against the standing pose plus the reference gait
 #: the step's targets were built on (0.08 rad off on each of the eight keeps 36 %): a policy that
 #: cancels the reference's lift and stride with its residuals loses it.
+
+
+def period_mean_velocity(positions, yaw_rad: float, dt_s: float) -> np.ndarray:
+    """(forward, lateral) [m/s]: the base's mean planar velocity over ``positions`` (its (x, y)
+    [m] every ``dt_s``, oldest first; zero for fewer than two), in the frame of heading ``yaw_rad``."""
+    if len(positions) < 2:
+        return np.zeros(2)
+    d = (np.asarray(positions[-1], float) - np.asarray(positions[0], float)) / ((len(positions) - 1) * dt_s)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
 
 
 class WalkEnv(gym.Env):
@@ -142,6 +161,7 @@ class WalkEnv(gym.Env):
         self.in_contact = np.ones(2, bool)
         self.command = self._draw_command()
         self.heading_ref: float | None = None  # set from the base's heading at the first reward
+        self.positions = deque(maxlen=round(GAIT_PERIOD_S / POLICY_DT_S) + 1)  # the base's (x, y), a gait period
         self._reset_holds()
         self.next_push = self._draw_push_step()
         self.h0 = self._base_height()
@@ -258,6 +278,8 @@ class WalkEnv(gym.Env):
         self.heading_ref = (yaw if self.heading_ref is None else self.heading_ref) + cmd[2] * POLICY_DT_S
         heading_error = math.remainder(yaw - self.heading_ref, 2.0 * math.pi)
         moving = float(np.linalg.norm(cmd) > 0.05)
+        self.positions.append(pos[:2])
+        mean_v = period_mean_velocity(self.positions, yaw, POLICY_DT_S)
         # Feet air time: on touch-down, the time in the air less 0.25 s (short shuffles cost).
         first = foot & ~self.in_contact
         self.air_time += POLICY_DT_S
@@ -285,6 +307,7 @@ class WalkEnv(gym.Env):
             "track_lat": math.exp(-(cmd[1] - v_lat) ** 2 / 0.01),
             "heading": math.exp(-heading_error ** 2 / 0.05),
             "imitation": math.exp(-off_reference / 0.05),
+            "track_mean": math.exp(-float((cmd[0] - mean_v[0]) ** 2 + (cmd[1] - mean_v[1]) ** 2) / 0.01),
             "air_time": air, "gait": gait, "alive": 1.0,
             "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
             "orientation": g[0] ** 2 + g[1] ** 2, "base_height": (pos[2] - self.h0) ** 2,
