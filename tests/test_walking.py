@@ -819,25 +819,29 @@ def test_the_period_mean_speed_rewards_going_sideways_where_the_instantaneous_on
 
 
 def test_the_training_env_scores_the_base_mean_velocity_over_the_last_gait_period():
-    """No action and no reference gait, asked 0.1 m/s to the left: the braked robot stands about
-    0.4 s (``track_mean`` ≈ exp(−0.1²/0.01) = 0.37, the base still), then tips back and rolls; the
-    term follows the base's displacement over the last gait period (30 steps), measured here from
-    the simulator's base position, and falls below 0.1 once it rolls back at more than 0.1 m/s."""
+    """No action and no reference gait, asked 0.1 m/s to the left and 0.1 rad/s to the left: the
+    braked robot stands about 0.4 s (``track_mean`` and ``track_mean_yaw`` ≈ exp(−0.1²/0.01) =
+    0.37, the base still), then tips back and rolls without turning (``track_mean_yaw`` stays
+    0.37); ``track_mean`` follows the base's displacement over the last gait period (30 steps),
+    measured here from the simulator's base position, and falls below 0.1 once it rolls back at
+    more than 0.1 m/s."""
     import pybullet
     from training.walk_env import WalkEnv
-    env = WalkEnv(seed=0, randomize=False, command=(0.0, 0.1, 0.0), weights={"track_mean": 1.0})
+    env = WalkEnv(seed=0, randomize=False, command=(0.0, 0.1, 0.1), weights={"track_mean": 1.0})
     period = round(GAIT_PERIOD_S / POLICY_DT_S)
     try:
         env.reset()
-        terms, xy = [], []
+        terms, yaw_terms, xy = [], [], []
         for _ in range(2 * period):
             env.step(np.zeros(ACTION_SIZE))
             terms.append(env.reward_terms["track_mean"])
+            yaw_terms.append(env.reward_terms["track_mean_yaw"])
             pos, orn = pybullet.getBasePositionAndOrientation(env.world.body, physicsClientId=env.world.client)
             xy.append((pos[0], pos[1], pybullet.getEulerFromQuaternion(orn)[2]))
     finally:
         env.close()
     assert np.mean(terms[:20]) == pytest.approx(math.exp(-1.0), abs=0.04)
+    assert np.allclose(yaw_terms, math.exp(-1.0), atol=0.03)
     for k in range(period, 2 * period):
         (x0, y0, _), (x1, y1, yaw) = xy[k - period], xy[k]
         dx, dy = (x1 - x0) / GAIT_PERIOD_S, (y1 - y0) / GAIT_PERIOD_S

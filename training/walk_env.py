@@ -39,7 +39,7 @@ WEIGHTS = {
     "lin_vel_z": -1.0, "ang_vel_xy": -0.05, "orientation": -5.0, "base_height": -20.0,
     "torque": -2e-5, "action_rate": -0.02, "joint_limit": -10.0, "termination": -20.0,
     "foot_slip": 0.0, "swing_height": 0.0, "track_lat": 0.0, "heading": 0.0,
-    "imitation": 0.0, "track_mean": 0.0,
+    "imitation": 0.0, "track_mean": 0.0, "track_mean_yaw": 0.0,
 }
 #: ``track_lat`` (off by default): the lateral speed alone, on a kernel five times narrower than
 #: ``track_lin``'s (0.1 m/s short of a sideways command keeps 37 % of it, against 82 % in
@@ -54,6 +54,10 @@ WEIGHTS = {
 #: (its 0.03 → 0.1 m/s mean gains ``track_lat`` 10 %, halving the sway 50 %), so they teach a
 #: policy to sway less, not to go sideways. Over a period the sway averages out; the forward creep
 #: of a sideways gait is penalised too.
+#: ``track_mean_yaw`` (off by default): the commanded yaw rate against the base's mean over the
+#: last gait period, on a kernel of 0.1 rad/s (a turn of 40° in 10 s keeps 61 %). ``heading``'s
+#: kernel is spent once the base is 0.5 rad off (the sideways policies turn 80-150° in 10 s), and
+#: ``track_yaw``'s instantaneous one, wide for the gait's yaw sway, barely sees a slow turn.
 #: ``imitation`` (off by default): the leg joints against the standing pose plus the reference gait
 #: the step's targets were built on (0.08 rad off on each of the eight keeps 36 %): a policy that
 #: cancels the reference's lift and stride with its residuals loses it.
@@ -162,6 +166,7 @@ class WalkEnv(gym.Env):
         self.command = self._draw_command()
         self.heading_ref: float | None = None  # set from the base's heading at the first reward
         self.positions = deque(maxlen=round(GAIT_PERIOD_S / POLICY_DT_S) + 1)  # the base's (x, y), a gait period
+        self.headings = deque(maxlen=self.positions.maxlen)  # and its heading, unwrapped
         self._reset_holds()
         self.next_push = self._draw_push_step()
         self.h0 = self._base_height()
@@ -280,6 +285,9 @@ class WalkEnv(gym.Env):
         moving = float(np.linalg.norm(cmd) > 0.05)
         self.positions.append(pos[:2])
         mean_v = period_mean_velocity(self.positions, yaw, POLICY_DT_S)
+        self.headings.append(yaw if not self.headings else
+                             self.headings[-1] + math.remainder(yaw - self.headings[-1], 2.0 * math.pi))
+        mean_yaw_rate = (self.headings[-1] - self.headings[0]) / (max(1, len(self.headings) - 1) * POLICY_DT_S)
         # Feet air time: on touch-down, the time in the air less 0.25 s (short shuffles cost).
         first = foot & ~self.in_contact
         self.air_time += POLICY_DT_S
@@ -308,6 +316,7 @@ class WalkEnv(gym.Env):
             "heading": math.exp(-heading_error ** 2 / 0.05),
             "imitation": math.exp(-off_reference / 0.05),
             "track_mean": math.exp(-float((cmd[0] - mean_v[0]) ** 2 + (cmd[1] - mean_v[1]) ** 2) / 0.01),
+            "track_mean_yaw": math.exp(-(cmd[2] - mean_yaw_rate) ** 2 / 0.01),
             "air_time": air, "gait": gait, "alive": 1.0,
             "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
             "orientation": g[0] ** 2 + g[1] ** 2, "base_height": (pos[2] - self.h0) ** 2,
