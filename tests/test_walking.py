@@ -786,11 +786,27 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
 
 
+@pytest.mark.parametrize("lateral", [0.1, -0.1])
+def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral):
+    """policies/walk_10dof_sideways.npz through the controller in one process (the handover from
+    the walking policy, the wheels' heading hold; IMU noise, seed 0): 10 s at 0.1 m/s to the left
+    and to the right, after 3 s stepping in place: no fall, the sideways policy acting, at least
+    0.2 m the asked way (measured 0.31 m left, 0.36 m right; the command makes 1 m), the heading
+    within 45° of where the command started (17°, −20°; at most 36° over 8 seeds) and under
+    0.3 m forward or back (0.04, 0.12 m). The walking policy alone turns 118° walking sideways."""
+    from services.controller import load_walk_policies
+    from training.evaluate_controller import evaluate
+    run = evaluate(robot, load_walk_policies(None, ROOT / "policies"), (0.0, lateral, 0.0), seed=0, seconds=10.0)
+    assert not run["fell"] and run["policy"] == "sideways", run
+    assert math.copysign(1.0, lateral) * run["lateral_m"] >= 0.2, run
+    assert abs(run["turned_deg"]) <= 45.0 and abs(run["forward_m"]) <= 0.3, run
+
+
 def test_the_period_mean_speed_rewards_going_sideways_where_the_instantaneous_one_rewards_swaying_less():
     """A stepping base sways sideways at the step rate. Going 0.1 m/s to the left as asked while
     swaying ±0.19 m/s (0.135 m/s std, the stiff-roll sideways policy's) earns the instantaneous
-    ``track_lat`` kernel only about half (0.47) of what it gives the same sway about a 0.03 m/s
-    mean (0.42): it pays for swaying less, not for going sideways. Over a gait period the sway
+    ``track_lat`` kernel 0.47, hardly more than the same sway about a 0.03 m/s mean (0.42): that
+    kernel pays for swaying less, not for going sideways. Over a gait period the sway
     averages out: ``track_mean`` gives the commanded speed ≥ 0.99 and the 0.03 m/s one 0.61, and
     a forward creep of 0.07 m/s costs as much as that lateral shortfall."""
     from training.walk_env import period_mean_velocity
