@@ -10,7 +10,8 @@ It sees what the controller can build on the real robot (:func:`whleaper.walking
 Rewards (per policy step), after the robot's paper (§III-B) and legged_gym:
 large negative terms for termination (a fall: tilt beyond 50°, base low, or a link other than a
 wheel on the ground) and for joint-limit violation; command tracking (forward and lateral speed,
-yaw rate); feet air time; base height; gait phase (the stance foot on the ground, the swing foot
+yaw rate; also, off by default, their means over the last gait period, where a stepping base's
+sway averages out); feet air time; base height; gait phase (the stance foot on the ground, the swing foot
 off it, and following a half sine of 6 cm clearance); penalties on vertical speed, base rotation, roll/pitch rate, torque and action rate, and
 on a foot that rolls or slides while on the ground (which keeps the wheels from shuffling the
 robot along instead of stepping).
