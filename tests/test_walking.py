@@ -787,8 +787,10 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
 
 
 @pytest.mark.parametrize("lateral", [0.1, -0.1])
-def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral):
-    """policies/walk_10dof_sideways.npz through the controller in one process (the handover from
+def test_the_candidate_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral):
+    """The candidate sideways policy (training/runs/walk_10dof_sideways/walk_10dof_sideways.npz,
+    not in policies/: through the processes it fell in 2 of 10 seeds) beside the committed
+    walking policy, through the controller in one process (the handover from
     the walking policy, the wheels' heading hold; IMU noise, seed 0): 10 s at 0.1 m/s to the left
     and to the right, after 3 s stepping in place: no fall, the sideways policy acting, at least
     0.2 m the asked way (measured 0.31 m left, 0.36 m right; the command makes 1 m), the heading
@@ -796,7 +798,9 @@ def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_hea
     0.3 m forward or back (0.04, 0.12 m). The walking policy alone turns 118° walking sideways."""
     from services.controller import load_walk_policies
     from training.evaluate_controller import evaluate
-    run = evaluate(robot, load_walk_policies(None, ROOT / "policies"), (0.0, lateral, 0.0), seed=0, seconds=10.0)
+    policies = load_walk_policies([ROOT / "policies" / "walk_10dof.npz",
+                                   ROOT / "training" / "runs" / "walk_10dof_sideways" / "walk_10dof_sideways.npz"], None)
+    run = evaluate(robot, policies, (0.0, lateral, 0.0), seed=0, seconds=10.0)
     assert not run["fell"] and run["policy"] == "sideways", run
     assert math.copysign(1.0, lateral) * run["lateral_m"] >= 0.2, run
     assert abs(run["turned_deg"]) <= 45.0 and abs(run["forward_m"]) <= 0.3, run
