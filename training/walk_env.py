@@ -21,7 +21,6 @@ Domain randomisation: ground and wheel friction, base mass, pushes (sudden chang
 from __future__ import annotations
 
 import math
-
 from collections import deque
 
 import gymnasium as gym
