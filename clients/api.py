@@ -16,7 +16,7 @@ import time
 from collections import deque
 
 from whleaper.keys import Keys
-from whleaper.messages import Teleop, decode_json, decode_telemetry, encode_json, encode_teleop
+from whleaper.messages import DecodeError, Teleop, decode_json, decode_telemetry, encode_json, encode_teleop
 
 from services.transport import DEFAULT_CONFIG, make_config
 
@@ -29,6 +29,22 @@ class RpcError(RuntimeError):
     def __init__(self, type_: str, message: str):
         super().__init__(f"{type_}: {message}")
         self.type, self.message = type_, message
+
+
+def _error_reply(key: str, timeout_s: float, payload: bytes) -> Exception:
+    """The exception of an error reply: a service's JSON error as :class:`RpcError`; zenoh's own
+    error replies are plain text: its querier's ``Timeout`` (the service did not answer in time) as
+    TimeoutError, any other as ``RpcError("TransportError", text)``."""
+    try:
+        err = decode_json(payload, "error reply").get("error", {})
+    except DecodeError:
+        text = payload.decode("utf-8", "replace").strip()
+        if text.lower() == "timeout":
+            return TimeoutError(f"no reply from {key} within {timeout_s} s (zenoh: {text})")
+        return RpcError("TransportError", text)
+    if not isinstance(err, dict):
+        return RpcError("Error", str(err))
+    return RpcError(str(err.get("type", "Error")), str(err.get("message", "")))
 
 
 class StackClient:
@@ -110,8 +126,7 @@ class StackClient:
                 continue
             if reply.ok is not None:
                 return decode_json(reply.ok.payload.to_bytes(), "reply")
-            err = decode_json(reply.err.payload.to_bytes(), "error reply").get("error", {})
-            raise RpcError(err.get("type", "Error"), err.get("message", ""))
+            raise _error_reply(key, timeout_s, reply.err.payload.to_bytes())
         raise TimeoutError(f"no reply from {key} within {timeout_s} s")
 
     def sim(self, op: str, **fields) -> dict:

@@ -104,8 +104,9 @@ class ControllerService(Service):
     # --- main loop ----------------------------------------------------------------------------
 
     def _next_state(self):
-        """The newest valid state that has arrived, or None. Every payload is decoded (a flood of
-        junk cannot hide a real state); older valid ones are counted as dropped."""
+        """The newest valid state (by robot time) that has arrived, or None. Every payload is
+        decoded (a flood of junk cannot hide a real state); the others are counted as dropped, so
+        an old state arriving after a new one (a replay, a second publisher) cannot displace it."""
         newest = None
         while True:
             sample = self.state_sub.try_recv()
@@ -118,6 +119,8 @@ class ControllerService(Service):
                 continue
             if newest is not None:
                 self.dropped_states += 1
+                if state.t_s < newest.t_s:
+                    continue
             newest = state
 
     def run(self) -> None:
@@ -143,6 +146,7 @@ class ControllerService(Service):
             last_state = time.monotonic()
             self._drain_teleop()
             if not ctl.accept(state):
+                self._after_tick()  # a flood of stale states must not starve the RPC (an estop, a mode)
                 continue
             cmd = ctl.step(state)
             self.command_seq += 1

@@ -360,6 +360,57 @@ def test_10000_bad_payloads_on_each_key_stop_no_service(run, rng):
     assert math.dist(run.truth()["wheel_centre_m"][:2], start["wheel_centre_m"][:2]) < 0.2
 
 
+def test_a_flood_of_stale_states_neither_displaces_the_real_ones_nor_starves_the_mode_rpc(run):
+    """A replayed or second publisher of old states (valid payloads, t = 0.5 s) at a few kHz:
+    each is counted and dropped, the real states keep being answered (lockstep runs at least half
+    as fast as just before; when an old state could displace a newer one it ran 5-9x slower), the
+    robot keeps balancing where it was, and the mode RPC (the way an emergency stop comes in)
+    keeps answering within 0.5 s."""
+    from whleaper.messages import encode_state
+    start = run.start_balancing()
+    run.wait(0.2)
+    t0 = time.monotonic()
+    run.wait(1.0)
+    rate_before = 1.0 / (time.monotonic() - t0)  # robot seconds per second
+    c = run.client
+    before = c.mode()
+    z = np.zeros(10)
+    old = encode_state(1, 0.5, [1, 0, 0, 0], [0, 0, 0], [0, 0, 9.81], z, z, z)
+    pub = c.session.declare_publisher(c.keys.state)
+    stop, sent = threading.Event(), [0]
+
+    def flood():
+        while not stop.is_set():
+            for _ in range(10):
+                pub.put(old)
+            sent[0] += 10
+            time.sleep(0.002)
+    thread = threading.Thread(target=flood, daemon=True)
+    rpc_s = []
+    thread.start()
+    try:
+        started, t_end = time.monotonic(), run.robot_time() + 2.0
+        while run.robot_time() < t_end:
+            asked = time.monotonic()
+            c.mode()
+            rpc_s.append(time.monotonic() - asked)
+            time.sleep(0.05)
+        rate_during = 2.0 / (time.monotonic() - started)
+    finally:
+        stop.set()
+        thread.join()
+        pub.undeclare()
+    after = c.mode()
+    assert sent[0] > 2000
+    dropped = (after["counters"]["stale_states"] - before["counters"]["stale_states"]
+               + after["dropped_states"] - before["dropped_states"])
+    assert dropped >= 0.5 * sent[0]  # every old state is counted (dropped in a batch or refused as stale)
+    assert max(rpc_s) < 0.5
+    assert rate_during >= 0.5 * rate_before, (rate_during, rate_before)
+    assert after["mode"] == "SLIDE" and not after["fallen"]
+    assert math.dist(run.truth()["wheel_centre_m"][:2], start["wheel_centre_m"][:2]) < 0.2
+
+
 def test_simulator_and_controller_are_linked_directly_not_only_through_the_router(run):
     sim, ctl = run.client.sim("status")["zenoh"], run.client.mode()["zenoh"]
     assert ctl["zid"] in sim["peers"] and sim["zid"] in ctl["peers"]  # gossip through the router made the link
