@@ -605,6 +605,14 @@ def test_the_sideways_curriculum_draws_pure_lateral_commands_in_its_share_and_no
     sideways = drawn[:, 1] != 0
     assert np.all(drawn[sideways, 0] == 0) and np.all(np.abs(drawn[sideways, 2]) <= 0.3)
     assert np.std(drawn[sideways, 2]) > 0.1  # uniform over ±0.3 rad/s: 0.17
+    faster = WalkEnv(seed=5, lateral_share=1.0, lateral_speed_m_s=(0.1, 0.15))
+    drawn = np.array([faster._draw_command() for _ in range(500)])
+    faster.close()
+    speeds = np.abs(drawn[drawn[:, 1] != 0, 1])
+    assert speeds.min() >= 0.1 and speeds.max() <= 0.15 and np.mean(speeds) == pytest.approx(0.125, abs=0.01)
+    for bad in ((0.0, 0.1), (0.12, 0.1), (0.1, 0.3)):  # beyond 0.15 m/s the controller would clip the command
+        with pytest.raises(ValueError, match="lateral_speed_m_s"):
+            WalkEnv(lateral_share=1.0, lateral_speed_m_s=bad)
 
 
 def test_the_lateral_tracking_term_weighs_a_missed_sideways_command_harder_than_track_lin():
@@ -714,15 +722,19 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
         assert np.clip(policy(obs), -1, 1) == pytest.approx(action, abs=1e-5)
     # Resumed as a sideways policy with a stiffer hip roll: its file says so, for the controller.
     again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3", "--role", "sideways", "--lateral-share", "1",
-                                  "--leg-kp", "150,30,40,60", "--keep-policies", "--save-every", "1024"],
+                                  "--leg-kp", "150,30,40,60", "--keep-policies", "--save-every", "1024",
+                                  "--lateral-speed", "0.1,0.15"],
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
     meta = MlpPolicy.load(out).meta
     assert meta["role"] == "sideways" and meta["leg_kp"] == [150.0, 30.0, 40.0, 60.0] and "leg_kd" not in meta
+    assert meta["lateral_speed_m_s"] == [0.1, 0.15]
     assert (run / "policies" / "walk_2048.npz").is_file()
     bad = subprocess.run(cmd + ["--leg-kp", "150,30"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert bad.returncode == 2 and "four positive kp" in bad.stderr
+    too_fast = subprocess.run(cmd + ["--lateral-speed", "0.1,0.3"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert too_fast.returncode == 2 and "command range" in too_fast.stderr
     # Exploration reset to a standard deviation of e^-2.3 ≈ 0.10 (from the initial e^-1.5 ≈ 0.22),
     # then one update of 1024 steps: it stays near 0.10.
     std = PPO.load(str(run / "model.zip"), device="cpu").policy.log_std.exp().detach().numpy()

@@ -86,13 +86,13 @@ def stage_setting(index: int, name: str, default: float) -> float:
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
-             wheel_speed_hold: bool = False):
+             wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None):
     """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
     from functools import partial
-    from training.walk_env import monitored_env
+    from training.walk_env import LATERAL_SPEED_M_S, monitored_env
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
-                   wheel_speed_hold=wheel_speed_hold)
+                   wheel_speed_hold=wheel_speed_hold, lateral_speed_m_s=lateral_speed_m_s or LATERAL_SPEED_M_S)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -164,7 +164,9 @@ def main(argv=None) -> int:
     p.add_argument("--ent-coef", type=float, help="entropy bonus (PPO's ent_coef; 0 from scratch), also on --resume: "
                    "without one the actions' spread collapsed to about 0.02 within 2.5 M steps")
     p.add_argument("--lateral-share", type=float, default=0.0, metavar="P",
-                   help="share of the drawn commands that are pure sideways walking (0.05-0.15 m/s, no turning; default 0)")
+                   help="share of the drawn commands that are pure sideways walking (--lateral-speed, no turning; default 0)")
+    p.add_argument("--lateral-speed", metavar="LOW,HIGH",
+                   help="the sideways commands' speed range [m/s], either way (default 0.05,0.15)")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
@@ -207,6 +209,17 @@ def main(argv=None) -> int:
         weights[term] = float(value)
     if not 0.0 <= args.lateral_share <= 1.0:
         p.error(f"--lateral-share {args.lateral_share}: expected a share in [0, 1]")
+    lateral_speed = None
+    if args.lateral_speed:
+        try:
+            lateral_speed = tuple(float(v) for v in args.lateral_speed.split(","))
+        except ValueError:
+            lateral_speed = ()
+        from whleaper.walking import COMMAND_RANGE
+        top = float(COMMAND_RANGE[1, 1])
+        if len(lateral_speed) != 2 or not 0.0 < lateral_speed[0] <= lateral_speed[1] <= top:
+            p.error(f"--lateral-speed {args.lateral_speed}: expected LOW,HIGH with 0 < LOW <= HIGH <= {top:g} m/s "
+                    "(the policy's command range)")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:
@@ -221,7 +234,8 @@ def main(argv=None) -> int:
         except PolicyFileError as exc:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
-                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold) for i in range(args.envs)]
+                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed)
+           for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
     if args.resume or args.export_only:
@@ -246,6 +260,8 @@ def main(argv=None) -> int:
         meta["lateral_share"] = args.lateral_share
     if args.lateral_yaw:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
+    if lateral_speed:
+        meta["lateral_speed_m_s"] = list(lateral_speed)
     meta.update(leg_gains)
     if args.wheel_heading_hold:
         meta["wheel_heading_hold"] = True

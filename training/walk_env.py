@@ -63,6 +63,10 @@ WEIGHTS = {
 #: cancels the reference's lift and stride with its residuals loses it.
 
 
+#: the sideways commands' speed range [m/s] (``lateral_share``), either way
+LATERAL_SPEED_M_S = (0.05, 0.15)
+
+
 def period_mean_velocity(positions, yaw_rad: float, dt_s: float) -> np.ndarray:
     """(forward, lateral) [m/s]: the base's mean planar velocity over ``positions`` (its (x, y)
     [m] every ``dt_s``, oldest first; zero for fewer than two), in the frame of heading ``yaw_rad``."""
@@ -83,8 +87,8 @@ class WalkEnv(gym.Env):
     weights other than :data:`WEIGHTS`'s; ``reference_lift_m``: the reference gait's swing-foot
     lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
     ``reference_stride``: whether the reference also strides with the command; ``lateral_share``:
-    the share of the drawn commands that are pure sideways walking (0.05-0.15 m/s either way, no
-    forward speed, no turning), a curriculum for the sideways gait; ``leg_gains``: ``leg_kp``,
+    the share of the drawn commands that are pure sideways walking (``lateral_speed_m_s``, by
+    default 0.05-0.15 m/s, either way, no forward speed, no turning), a curriculum for the sideways gait; ``leg_gains``: ``leg_kp``,
     ``leg_kd`` (hip roll, yaw, pitch, knee) other than :data:`whleaper.walking.WALK_KP`'s; ``lateral_yaw_rad_s``: those
     commands also turn, at a yaw rate drawn within ± this (the policy cannot see its heading, only
     its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command);
@@ -100,10 +104,14 @@ class WalkEnv(gym.Env):
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
                  lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
-                 wheel_speed_hold: bool = False):
+                 wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S):
         self.weights = {**WEIGHTS, **(weights or {})}
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
+        lo, hi = (float(v) for v in lateral_speed_m_s)
+        if not 0.0 < lo <= hi <= COMMAND_RANGE[1, 1]:
+            raise ValueError(f"lateral_speed_m_s {lateral_speed_m_s}: expected 0 < low <= high <= {COMMAND_RANGE[1, 1]} m/s")
+        self.lateral_speed_m_s = (lo, hi)
         self.lateral_share = float(lateral_share)
         self.lateral_yaw_rad_s = float(lateral_yaw_rad_s)
         self.reference_lift_m = float(reference_lift_m)
@@ -242,7 +250,7 @@ class WalkEnv(gym.Env):
             return np.zeros(3)
         if self.lateral_share > 0.0 and "hip_roll" not in self.locked and self.rng.random() < self.lateral_share:
             yaw = self.rng.uniform(-self.lateral_yaw_rad_s, self.lateral_yaw_rad_s) if self.lateral_yaw_rad_s else 0.0
-            return np.array([0.0, self.rng.choice((-1.0, 1.0)) * self.rng.uniform(0.05, 0.15), yaw])
+            return np.array([0.0, self.rng.choice((-1.0, 1.0)) * self.rng.uniform(*self.lateral_speed_m_s), yaw])
         cmd = self.rng.uniform(COMMAND_RANGE[:, 0], COMMAND_RANGE[:, 1])
         if "hip_roll" in self.locked:
             cmd[1] = 0.0  # lateral walking needs hip roll
@@ -329,10 +337,12 @@ class WalkEnv(gym.Env):
 
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
-                  leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False):
+                  leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False,
+                  lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
                            reference_lift_m=reference_lift_m, lateral_share=lateral_share,
                            lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
-                           wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold))
+                           wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold,
+                           lateral_speed_m_s=lateral_speed_m_s))
