@@ -1,9 +1,10 @@
 """Kinematics RPC over zenoh: latency of each query type and queries per second, from a client
 process to the controller service (which is balancing nothing: the RPC alone).
 
-Prints one JSON line: ``latency_us`` {p50, p99, max} over all queries, ``per_query_p50_us``, and
+Prints one JSON line: ``latency_us`` {p50, p99, max} over all queries, ``per_query_p50_us``,
 ``queries_per_s`` (sequential calls, one in flight; and ``pipelined_queries_per_s`` with 16 in
-flight). Targets: p50 <= 500 µs, >= 1000 queries/s.
+flight), and ``ik_new_pose_us``, IK queries of a new pose each (the mix asks the same pose
+again). Targets: p50 <= 500 µs, >= 1000 queries/s.
 """
 
 from __future__ import annotations
@@ -65,9 +66,17 @@ def main() -> int:
                     done[0] += 1
                     break
             pipelined = done[0] / (time.perf_counter() - t0)
+            # IK of a new pose each time (the mix above asks the same one again: two QP steps).
+            ik_new = []
+            for i in range(200):
+                pose = {"height_m": 0.40 + 0.0005 * (i % 200), "split_m": 0.0003 * (i % 150), "roll_rad": 0.0005 * (i % 100)}
+                t = time.perf_counter()
+                client.kinematics("ik", pose=pose)
+                ik_new.append(1e6 * (time.perf_counter() - t))
     result = {"queries": args.queries, "latency_us": percentiles(all_lat),
               "per_query_p50_us": {k: percentiles(v)["p50"] for k, v in per.items()},
               "queries_per_s": round(seq_rate, 1), "pipelined_queries_per_s": round(pipelined, 1),
+              "ik_new_pose_us": percentiles(ik_new),
               "targets": {"latency_us.p50": "<= 500", "queries_per_s": ">= 1000"}}
     print(json.dumps(result))
     return 0

@@ -34,6 +34,7 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     rpc = _bench("rpc.py", "--queries", "60")
     assert 0.0 < rpc["latency_us"]["p50"] <= rpc["latency_us"]["p99"] and rpc["queries_per_s"] > 0
     assert set(rpc["per_query_p50_us"]) == {"pendulum", "fk", "com", "limits", "gains", "ik"}
+    assert 0.0 < rpc["ik_new_pose_us"]["p50"] <= rpc["ik_new_pose_us"]["p99"]
     lock = _bench("lockstep.py", "--seconds", "2")
     assert lock["realtime_factor"] > 0.1 and lock["controller_mode_at_end"] == "SLIDE"
     loop = _bench("loop.py", "--seconds", "2")

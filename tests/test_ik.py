@@ -140,3 +140,20 @@ def test_solve_pose_puts_the_contact_points_of_cambered_wheels_where_commanded(r
         assert contacts[side][2] == pytest.approx(0.0, abs=1 * MM)
         assert contacts[side][0] == pytest.approx(0.0, abs=1 * MM)
     assert contacts["left"][1] - contacts["right"][1] == pytest.approx(0.24 + 0.30, abs=1 * MM)
+
+
+def test_solve_pose_converges_camber_and_targets_together_and_a_pose_asked_again_costs_two_qp_steps(robot, ik):
+    """A cambered pose (split and roll): the answer is the fixed point, its targets made from its
+    own axles are where its wheel centres are (to 1 µm), and warm-started the same pose again
+    takes two QP steps and gives the same angles (the kinematics RPC answers such repeats)."""
+    cmd = PoseCommand(base_height_m=0.45, base_roll_rad=0.08, leg_split_m=0.06)
+    first = ik.solve_pose(cmd)
+    q = np.concatenate([first[s].q for s in ("left", "right")])
+    placed = ik.forward(q)
+    targets = leg_targets_for_pose(robot, cmd, {side: axle for side, (_, axle) in placed.items()})
+    for side, (centre, _) in placed.items():
+        assert np.linalg.norm(targets[side].wheel_center_m - centre) < 1e-6
+    before = ik.solves
+    again = ik.solve_pose(cmd)
+    assert ik.solves - before <= 2
+    assert np.abs(np.concatenate([again[s].q for s in ("left", "right")]) - q).max() < 1e-9

@@ -274,16 +274,27 @@ class LegIK:
         return _solve_pose(self, command, q0)
 
 
-def _solve_pose(ik: "LegIK", command: "PoseCommand", q0=None, rounds: int = 10) -> dict[str, "LegIkResult"]:
-    """Targets from the wheels' current axles, solve, repeat until the axles agree (camber moves
-    the contact point, the contact point moves the target)."""
-    result = ik.solve(leg_targets_for_pose(ik.robot, command), q0=q0)
-    for _ in range(rounds):
-        used = {side: a.copy() for side, a in ik.axles.items()}
-        result = ik.solve(leg_targets_for_pose(ik.robot, command, used))
-        if max(float(np.abs(ik.axles[s] - used[s]).max()) for s in used) < 1e-9:
+def _solve_pose(ik: "LegIK", command: "PoseCommand", q0=None) -> dict[str, "LegIkResult"]:
+    """Camber moves the contact point and the contact point moves the target: each QP step takes
+    its targets from the wheels' axles where the last step started, until the legs stop moving
+    (``converged_step_rad``); then :meth:`LegIK.solve` from there reports the result.
+    Warm-started (``q0`` None), the first targets take the axles of the last solution: the same
+    pose asked again costs two QP steps. (Solving to convergence for each axle guess in turn took
+    ~30 steps for a cambered pose asked again, and still left its axles 5e-8 apart.)"""
+    s = ik.settings
+    if q0 is None:
+        q, axles = ik.q, dict(ik.axles)
+    else:
+        q = ik.clip(check_vector("q0", q0, ik.n))
+        axles = {side: axle for side, (_, axle) in ik.forward(q).items()}
+    for _ in range(s.max_iterations):
+        q_new = ik.step(leg_targets_for_pose(ik.robot, command, axles), q)
+        axles = dict(ik.axles)  # at q, where the step linearised
+        moved = float(np.abs(q_new - q).max())
+        q = q_new
+        if moved < s.converged_step_rad:
             break
-    return result
+    return ik.solve(leg_targets_for_pose(ik.robot, command, axles), q0=q)
 
 
 @dataclass(frozen=True)
