@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from collections import deque
@@ -60,6 +61,8 @@ class Bridge(Service):
         self.hw = load_hardware_config(self.robot.joint_names, args.config_file)
         if args.transport is not None:
             self.hw = dataclasses.replace(self.hw, transport=args.transport)
+        if args.imu_timeout is not None:
+            self.hw = dataclasses.replace(self.hw, imu_timeout_s=args.imu_timeout)
         self.limits = CommandLimits.for_robot(self.robot)
         self.dt = args.dt
         self.emulators = None
@@ -262,7 +265,8 @@ class Bridge(Service):
         return {"enabled": self.enabled, "damping": self.damping, "estop": self.estop, "faults": dict(self.faults),
                 "seq": self.seq, **self.intake.counters(), "can_frames_sent": self.bus.sent,
                 "transport": self.hw.transport, **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
-                "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6)}, "errors": dict(self.errors),
+                "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6), "timeout_s": self.hw.imu_timeout_s},
+                "errors": dict(self.errors),
                 "motors": {j: {"position_rad": st[j].position_rad, "temperature_c": st[j].temperature_c,
                                "faults": st[j].faults, "replies": st[j].replies} for j in self.joints},
                 "emulated": self.emulators is not None}
@@ -330,8 +334,14 @@ def main(argv=None) -> int:
     parser.add_argument("--send-margin", type=float, default=2e-4, help="time kept at the end of a period to send [s]")
     parser.add_argument("--reply-timeout", type=float, help="a motor silent this long is a fault [s] "
                         "(default: the configuration's can.reply_timeout_s)")
+    parser.add_argument("--imu-timeout", type=float, help="the IMU silent this long is a fault [s] "
+                        "(default: the configuration's imu.timeout_s)")
     parser.add_argument("--report-every", type=float, default=0.0)
     args = parser.parse_args(argv)
+    for name in ("reply_timeout", "imu_timeout"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0.0):
+            parser.error(f"--{name.replace('_', '-')} {value}: expected a positive number of seconds")
     try:
         bridge = Bridge(args)
     except WhleaperError as exc:  # a missing device, a bad configuration: say so, exit 2

@@ -20,9 +20,12 @@ from conftest import wait_until
 
 @pytest.fixture(scope="module", params=["can", "ethercat"])
 def rig(request):
-    args = ["--reply-timeout", "0.05", "--transport", request.param]
+    # The devices' timeouts at 50 ms (the robot's: IMU 20 ms, motors 10 ms): this shared machine,
+    # loaded, once stalled the emulated IMU 22 ms in a test that is not about stalls.
+    args = ["--reply-timeout", "0.05", "--imu-timeout", "0.05", "--transport", request.param]
     with Stack(robot_side="emulated-hardware", bridge_args=args) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
-        assert bridge(client, "status")["transport"] == request.param
+        st = bridge(client, "status")
+        assert st["transport"] == request.param and st["imu"]["timeout_s"] == 0.05
         yield stack, client
 
 
