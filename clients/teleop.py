@@ -76,13 +76,24 @@ def _describe(entry: Entry) -> str:
     return ", ".join(parts)
 
 
+def _again_on_timeout(request, what: str):
+    """``request()``, asked once more if no answer came in time: for requests that mean the same
+    asked twice (a lock, a slope). A scenario once lost a run to one mode RPC that took over 5 s."""
+    try:
+        return request()
+    except TimeoutError as exc:
+        log(NAME, f"{what}: {exc}; asking again")
+        return request()
+
+
 def _play_controller(client: StackClient, entry: Entry) -> None:
     """The entry's requests to the controller's mode RPC (a lock, a manoeuvre), said when refused."""
     if entry.lock is not None:
-        client.sim("lock", joints=list(entry.lock))
-        client.mode(lock=list(entry.lock))
+        joints = list(entry.lock)
+        _again_on_timeout(lambda: client.sim("lock", joints=joints), "sim lock")
+        _again_on_timeout(lambda: client.mode(lock=joints), "controller lock")
     if entry.controller is not None:
-        client.mode(**entry.controller)
+        _again_on_timeout(lambda: client.mode(**entry.controller), "controller request")
     if entry.manoeuvre is not None:
         reply = client.mode(manoeuvre=entry.manoeuvre)
         if isinstance(entry.manoeuvre, dict):

@@ -286,3 +286,23 @@ def test_keyboard_status_line():
     src.show(tel)
     line = out.getvalue().split("\n")[-1]
     assert line.startswith("\rSLIDE") and "+1.25 m" in line and "height 0.500 m" in line and "-0.20 rad/s" in line
+
+
+def test_a_scenario_asks_a_same_meaning_request_again_once_when_it_timed_out(capsys):
+    """A lock or slope request whose answer did not come in time is asked once more (and said);
+    a second timeout is the run's error."""
+    from clients.teleop import _again_on_timeout
+    calls = []
+
+    def slow_once():
+        calls.append(1)
+        if len(calls) == 1:
+            raise TimeoutError("no reply from whleaper/x/rpc/mode within 5.0 s")
+        return {"ok": True}
+    assert _again_on_timeout(slow_once, "controller lock") == {"ok": True} and len(calls) == 2
+    assert "[teleop] controller lock: no reply" in capsys.readouterr().err
+
+    def never():
+        raise TimeoutError("no reply")
+    with pytest.raises(TimeoutError):
+        _again_on_timeout(never, "sim lock")
