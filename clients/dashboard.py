@@ -43,7 +43,7 @@ from whleaper.teleop import TeleopLimits
 
 from clients.api import StackClient
 from clients.teleop import TeleopSender
-from services.transport import add_common_arguments, log
+from services.transport import add_common_arguments, interrupt_on_sigint, log
 
 NAME = "dashboard"
 PLOTTED = (  # (title, [(series label, telemetry field, index or None, scale)])
@@ -386,6 +386,7 @@ def main(argv=None) -> int:
     parser.add_argument("--nice", type=int, default=10, help="scheduling niceness added to this process: the page "
                         "must never take a core from the control loop (0: none)")
     args = parser.parse_args(argv)
+    interrupt_on_sigint()
     if args.nice:
         os.nice(args.nice)
     client = StackClient.from_args(args)

@@ -31,7 +31,7 @@ from whleaper.messages import TELEMETRY_FALLEN, Mode, Teleop
 from whleaper.scenario import Run
 from whleaper.timeline import Entry, Timeline, load_timeline
 
-from services.transport import add_common_arguments, log
+from services.transport import add_common_arguments, interrupt_on_sigint, log
 
 from .api import RpcError, StackClient
 
@@ -285,6 +285,7 @@ def main(argv=None) -> int:
     parser.add_argument("--lock", metavar="KINDS", help="replace the script's joint locks by these (comma-separated "
                         "joint kinds, e.g. hip_roll,hip_yaw for a 6-DOF robot; 'none' for none)")
     args = parser.parse_args(argv)
+    interrupt_on_sigint()
     client_id = args.client_id or random.Random(os.getpid() ^ time.time_ns()).randrange(1, 2 ** 31)
     if args.script is not None:
         try:

@@ -28,6 +28,7 @@ from pathlib import Path
 from whleaper.keys import check_robot_id
 
 from .processes import ChildProcess, Stack, format_cpus, other_cpus, parse_cpus
+from .transport import interrupt_on_sigint
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -122,6 +123,7 @@ def main(argv=None) -> int:
                   config=args.config, router_listen=args.router_listen,
                   robot_side=args.robot, control_cpus=control_cpus, bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
+    interrupt_on_sigint()
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
     t0 = time.monotonic()
     code = 0

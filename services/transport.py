@@ -115,6 +115,13 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
+def interrupt_on_sigint() -> None:
+    """Ctrl-C and SIGINT raise KeyboardInterrupt here, whatever this process inherited: a shell
+    without job control starts its background commands with SIGINT ignored, and Python then
+    leaves it ignored (``whleaper up &`` in a script would not stop on SIGINT)."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def log(name: str, message: str) -> None:
     print(f"[{name}] {message}", file=sys.stderr, flush=True)
 

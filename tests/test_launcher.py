@@ -59,9 +59,16 @@ def test_up_drives_the_demo_course_and_stops_every_process():
     assert _pids(robot_id) == []
 
 
+def _sigint_ignored():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def test_ctrl_c_shuts_the_stack_down_cleanly_and_a_dead_child_fails_the_launcher():
+    """Started with SIGINT ignored, as a shell without job control starts a background command
+    (`whleaper up &` in a script): SIGINT still shuts it down."""
     robot_id = f"up-{uuid.uuid4().hex[:6]}"
-    proc = _whleaper("up", "--no-teleop", "--port", str(free_port()), "--robot-id", robot_id)
+    proc = _whleaper("up", "--no-teleop", "--port", str(free_port()), "--robot-id", robot_id,
+                     preexec_fn=_sigint_ignored)
     try:
         _wait_line(proc, "stack live", 90)
         assert len(_pids(robot_id)) >= 2
