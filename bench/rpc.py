@@ -69,7 +69,7 @@ def main() -> int:
             # IK of a new pose each time (the mix above asks the same one again: two QP steps).
             ik_new = []
             for i in range(200):
-                pose = {"height_m": 0.40 + 0.0005 * (i % 200), "split_m": 0.0003 * (i % 150), "roll_rad": 0.0005 * (i % 100)}
+                pose = {"height_m": 0.40 + 0.0005 * i, "split_m": 0.0003 * (i % 150), "roll_rad": 0.0005 * (i % 100)}
                 t = time.perf_counter()
                 client.kinematics("ik", pose=pose)
                 ik_new.append(1e6 * (time.perf_counter() - t))

@@ -87,12 +87,14 @@ def stage_setting(index: int, name: str, default: float) -> float:
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
              wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None):
-    """A picklable factory of the ``rank``-th environment (worker processes build their own)."""
+    """A picklable factory of the ``rank``-th environment (worker processes build their own);
+    ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
-    from training.walk_env import LATERAL_SPEED_M_S, monitored_env
+    from training.walk_env import monitored_env
+    extra = {} if lateral_speed_m_s is None else {"lateral_speed_m_s": lateral_speed_m_s}
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
-                   wheel_speed_hold=wheel_speed_hold, lateral_speed_m_s=lateral_speed_m_s or LATERAL_SPEED_M_S)
+                   wheel_speed_hold=wheel_speed_hold, **extra)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -211,15 +213,11 @@ def main(argv=None) -> int:
         p.error(f"--lateral-share {args.lateral_share}: expected a share in [0, 1]")
     lateral_speed = None
     if args.lateral_speed:
+        from training.walk_env import check_lateral_speed
         try:
-            lateral_speed = tuple(float(v) for v in args.lateral_speed.split(","))
-        except ValueError:
-            lateral_speed = ()
-        from whleaper.walking import COMMAND_RANGE
-        top = float(COMMAND_RANGE[1, 1])
-        if len(lateral_speed) != 2 or not 0.0 < lateral_speed[0] <= lateral_speed[1] <= top:
-            p.error(f"--lateral-speed {args.lateral_speed}: expected LOW,HIGH with 0 < LOW <= HIGH <= {top:g} m/s "
-                    "(the policy's command range)")
+            lateral_speed = check_lateral_speed(args.lateral_speed.split(","))
+        except ValueError as exc:
+            p.error(f"--lateral-speed {args.lateral_speed}: {exc}")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:

@@ -67,6 +67,20 @@ WEIGHTS = {
 LATERAL_SPEED_M_S = (0.05, 0.15)
 
 
+def check_lateral_speed(low_high) -> tuple[float, float]:
+    """``(low, high)`` [m/s] as floats, or ValueError unless 0 < low <= high <= the policy's
+    command range (beyond it the controller would clip the command)."""
+    try:
+        lo, hi = (float(v) for v in low_high)
+    except (TypeError, ValueError):
+        lo = hi = math.nan
+    top = float(COMMAND_RANGE[1, 1])
+    if not 0.0 < lo <= hi <= top:
+        raise ValueError(f"lateral_speed_m_s {tuple(low_high)}: expected 0 < low <= high <= {top:g} m/s "
+                         "(the policy's command range)")
+    return lo, hi
+
+
 def period_mean_velocity(positions, yaw_rad: float, dt_s: float) -> np.ndarray:
     """(forward, lateral) [m/s]: the base's mean planar velocity over ``positions`` (its (x, y)
     [m] every ``dt_s``, oldest first; zero for fewer than two), in the frame of heading ``yaw_rad``."""
@@ -108,10 +122,7 @@ class WalkEnv(gym.Env):
         self.weights = {**WEIGHTS, **(weights or {})}
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
-        lo, hi = (float(v) for v in lateral_speed_m_s)
-        if not 0.0 < lo <= hi <= COMMAND_RANGE[1, 1]:
-            raise ValueError(f"lateral_speed_m_s {lateral_speed_m_s}: expected 0 < low <= high <= {COMMAND_RANGE[1, 1]} m/s")
-        self.lateral_speed_m_s = (lo, hi)
+        self.lateral_speed_m_s = check_lateral_speed(lateral_speed_m_s)
         self.lateral_share = float(lateral_share)
         self.lateral_yaw_rad_s = float(lateral_yaw_rad_s)
         self.reference_lift_m = float(reference_lift_m)
