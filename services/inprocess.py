@@ -21,7 +21,8 @@ class InProcessLoop:
     support); ``policies``: the controller's walking policies by key (``10dof``,
     ``10dof/sideways``); ``teleop`` (Teleop fields) is sent every 50 ticks by a client that holds
     control. ``max_excess`` is the most a command asked past a joint's range [rad]; ``events`` and
-    ``event_times`` the controller's event messages."""
+    ``event_times`` the controller's event messages; ``handovers`` (robot time [s], policy) each
+    change in WALK between the walking and the sideways policy."""
 
     def __init__(self, robot, policies=None, world: SimWorld | None = None):
         self.world = world or SimWorld(robot)
@@ -29,6 +30,7 @@ class InProcessLoop:
         self.world.reset(hold=True)
         self.max_excess = 0.0
         self.events, self.event_times = [], []
+        self.handovers: list[tuple[float, str]] = []
         self.teleop_seq = 0
 
     def run(self, seconds: float, **teleop) -> None:
@@ -48,6 +50,7 @@ class InProcessLoop:
                 self.max_excess = max(self.max_excess, float(excess.max()))
             self.events += [e["message"] for e in ctl.events]
             self.event_times += [(e["t_s"], e["message"]) for e in ctl.events]
+            self.handovers += [(e["t_s"], e["policy"]) for e in ctl.events if e["kind"] == "walk" and "policy" in e]
             ctl.events.clear()
             w.step(s, clamp_command(w.limits, cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff) if cmd.enable else None)
 

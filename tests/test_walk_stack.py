@@ -4,9 +4,9 @@ the simulator's robot. Seeded runs with IMU noise (gyro 0.005 rad/s, acceleromet
 
 The committed policies step, stay up and stop; walking forward, the controller's heading and
 speed loops around the 10-DOF one (whleaper.walker) bring it near the commanded speed (see the
-README). The
-sideways run checks what the policy does (no fall, steps taking it to the left), not the
-scenario's 0.6 m in 10 s, which it does not reach."""
+README). Walking sideways, the controller hands the pure sideways command to the committed sideways
+policy (policies/walk_10dof_sideways.npz); the test checks its run against bounds below the
+figures of 20 seeded runs, not the scenario's 0.6 m in 10 s, which it reaches in 13 of 20."""
 
 import pytest
 
@@ -80,11 +80,15 @@ def test_the_8_and_6_dof_policies_walk_forward_on_robots_with_their_hips_locked(
     assert figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD, fig
 
 
-def test_the_policy_walks_sideways_with_hip_roll_and_yaw(noisy):
-    """0.1 m/s to the left for 10 s: no fall, at least 0.15 m to the left (measured 0.21–0.91 m in
-    10 seeds, median 0.68 m, and 0.26 m for seed 0 in a fresh-clone CI run; the scenario asks
-    0.6, the command makes 1 m)."""
+def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_heading(noisy):
+    """0.1 m/s to the left for 10 s, handed to the sideways policy: no fall, at least 0.35 m to the
+    left, the heading within 45° of where it started and less than 0.6 m forward or back (20 seeds,
+    2026-12-17: one fall; 0.45-0.81 m, median 0.64 m; the heading within 37°; forward or back at
+    most 0.50 m; seed 0 went 0.61 m, heading within 30°, 0.34 m back. The command makes 1 m; the
+    walking policy alone turned 89-227° in an arc)."""
     code, fig, out = run_scenario(noisy, "walk_sideways", "--seed", "0", timeout_s=300.0)
     assert figure(fig, "fell") == 0.0, out[-3000:]
-    assert figure(fig, "lateral_m") >= 0.15, fig
+    assert figure(fig, "lateral_m") >= 0.35, fig
+    assert -45.0 <= figure(fig, "yaw_min_deg") and figure(fig, "yaw_max_deg") <= 45.0, fig
+    assert abs(figure(fig, "forward_m")) < 0.6, fig
     assert figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD, fig

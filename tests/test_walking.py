@@ -798,23 +798,27 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
 
 
-@pytest.mark.parametrize("lateral", [0.1, -0.1])
-def test_the_candidate_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral):
-    """The candidate sideways policy (training/runs/walk_10dof_sideways/walk_10dof_sideways.npz,
-    not in policies/: through the processes it fell in 2 of 10 seeds) beside the committed
-    walking policy, through the controller in one process (the handover from
-    the walking policy, the wheels' heading hold; IMU noise, seed 0): 10 s at 0.1 m/s to the left
-    and to the right, after 3 s stepping in place: no fall, the sideways policy acting, at least
-    0.2 m the asked way (measured 0.31 m left, 0.36 m right; the command makes 1 m), the heading
-    within 45° of where the command started (17°, −20°; at most 36° over 8 seeds) and under
-    0.3 m forward or back (0.04, 0.12 m). The walking policy alone turns 118° walking sideways."""
+@pytest.mark.parametrize("lateral, at_least_m", [(0.1, 0.5), (-0.1, 0.15)])
+def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral, at_least_m):
+    """The committed sideways policy (policies/walk_10dof_sideways.npz) beside the committed
+    walking policy, through the controller in one process (the handover from the walking policy,
+    the wheels' heading hold; IMU noise, seed 0): 10 s at 0.1 m/s after 3 s stepping in place: no
+    fall, the sideways policy acting, at least ``at_least_m`` the asked way (measured 0.84 m left,
+    0.27 m right: it learnt the left far better, median 0.54 m left against 0.17 m right over 6
+    seeds; the command makes 1 m), the heading within 45° of where the command started (0°, 9°)
+    and under 0.3 m forward or back (−0.07, −0.17 m). The walking policy alone turns 118° walking
+    sideways."""
     from services.controller import load_walk_policies
     from training.evaluate_controller import evaluate
-    policies = load_walk_policies([ROOT / "policies" / "walk_10dof.npz",
-                                   ROOT / "training" / "runs" / "walk_10dof_sideways" / "walk_10dof_sideways.npz"], None)
+    policies = load_walk_policies(None, ROOT / "policies")
+    assert policies["10dof/sideways"].meta["role"] == "sideways"
     run = evaluate(robot, policies, (0.0, lateral, 0.0), seed=0, seconds=10.0)
-    assert not run["fell"] and run["policy"] == "sideways", run
-    assert math.copysign(1.0, lateral) * run["lateral_m"] >= 0.2, run
+    assert not run["fell"] and run["fell_after_s"] is None and run["policy"] == "sideways", run
+    # one handover, said by the controller with its time: within a gait period of the command
+    # (the next double support once the rate-limited command is sideways)
+    (after, who), = run["handovers_after_s"]
+    assert who == "sideways" and 0.0 < after <= GAIT_PERIOD_S, run
+    assert math.copysign(1.0, lateral) * run["lateral_m"] >= at_least_m, run
     assert abs(run["turned_deg"]) <= 45.0 and abs(run["forward_m"]) <= 0.3, run
 
 

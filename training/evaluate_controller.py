@@ -12,8 +12,10 @@ Each run: balance on the LQR, WALK, ``--stand`` seconds stepping in place, then 
 seed k > 0 also sets the ground's friction to 0.7 + 0.1 k. One JSON line per run: ``lateral_m``
 and ``forward_m`` (the wheel midpoint's displacement in the heading the command started from),
 ``turned_deg`` (to the left positive, whole turns counted), ``fell`` (tilt past 45°, or WALK
-left), ``policy`` (who acted at the end: ``walk`` or ``sideways``); then a summary line with the
-medians and the falls."""
+left) and ``fell_after_s`` (when, from the command's start), ``policy`` (who acted at the end:
+``walk`` or ``sideways``), ``handovers_after_s`` (each change between the walking and the sideways
+policy: [seconds from the command's start, the policy taking over]); then a summary line with
+the medians and the falls."""
 
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ def evaluate(robot, policies: dict, command, seed: int, seconds: float = 10.0, s
         loop.run(stand_s, speed_m_s=0.0)
         truth = world.truth()
         start, heading0 = np.array(truth["wheel_centre_m"][:2]), truth["base_rpy_rad"][2]
-        heading, turned, fell = heading0, 0.0, False
+        heading, turned, fell, t_command = heading0, 0.0, False, world.t
         speed, lateral, yaw_rate = (float(v) for v in command)
         for _ in range(int(round(seconds / 0.1))):
             loop.run(0.1, speed_m_s=speed, lateral_speed_m_s=lateral, yaw_rate_rad_s=yaw_rate)
@@ -58,7 +60,9 @@ def evaluate(robot, policies: dict, command, seed: int, seconds: float = 10.0, s
         walker = loop.ctl.walker
         return {"command": [speed, lateral, yaw_rate], "seed": seed, "lateral_m": round(float(-s * d[0] + c * d[1]), 3),
                 "forward_m": round(float(c * d[0] + s * d[1]), 3), "turned_deg": round(math.degrees(turned), 1),
-                "fell": fell, "policy": walker.active if walker is not None else None}
+                "fell": fell, "fell_after_s": round(world.t - t_command, 2) if fell else None,
+                "policy": walker.active if walker is not None else None,
+                "handovers_after_s": [[round(t - t_command, 2), who] for t, who in loop.handovers]}
     finally:
         world.close()
 
