@@ -50,7 +50,7 @@ class InProcessLoop:
                 self.max_excess = max(self.max_excess, float(excess.max()))
             self.events += [e["message"] for e in ctl.events]
             self.event_times += [(e["t_s"], e["message"]) for e in ctl.events]
-            self.handovers += [(e["t_s"], e["policy"]) for e in ctl.events if e["kind"] == "walk" and "policy" in e]
+            self.handovers += [(e["t_s"], e["policy"]) for e in ctl.events if e["kind"] == "handover"]
             ctl.events.clear()
             w.step(s, clamp_command(w.limits, cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff) if cmd.enable else None)
 
