@@ -360,6 +360,111 @@ def test_the_heading_hold_steers_a_sideways_policy_trained_to_turn_and_leaves_on
             assert asked == pytest.approx([0.0] * len(asked))
 
 
+def mirrored_quat(quat) -> tuple:
+    """The attitude of the mirror image (across the world's and the base's x-z planes): M R M."""
+    w, x, y, z = quat
+    return (w, -x, y, -z)
+
+
+def test_the_mirrored_pose_puts_each_wheel_at_the_mirror_image_of_the_other_and_keeps_the_ranges(robot):
+    """For 20 random poses within the ranges, the mirror image's joint angles (legs swapped, hip
+    yaws negated: the signs come from the URDF's axes) place each wheel centre, with its
+    orientation, at the mirror image (y → −y) of the other one's (Pinocchio, base at the origin);
+    the ranges and the stance are their own mirror images, and mirroring twice gives the pose."""
+    import pinocchio as pin
+    from whleaper.walking import RobotMirror
+    mirror = RobotMirror(robot)
+    m = np.diag([1.0, -1.0, 1.0])
+    data = robot.model.createData()
+    rng = np.random.default_rng(4)
+
+    def wheels(q):
+        pin.framesForwardKinematics(robot.model, data, robot.configuration(q))
+        return [data.oMf[robot.legs[s].wheel_center_frame_id].copy() for s in ("left", "right")]
+
+    yaw = [robot.joint_index(f"{s}_hip_yaw") for s in ("left", "right")]
+    q = robot.random_positions(rng)
+    assert mirror.joints(q)[yaw] == pytest.approx(-q[yaw[::-1]])
+    for _ in range(20):
+        q = robot.random_positions(rng)
+        qm = mirror.joints(q)
+        assert np.all(qm >= robot.lower_rad) and np.all(qm <= robot.upper_rad)
+        assert mirror.joints(qm) == pytest.approx(q, abs=1e-15)
+        (left, right), (left_m, right_m) = wheels(q), wheels(qm)
+        for a, b in ((left, right_m), (right, left_m)):
+            assert b.translation == pytest.approx(m @ a.translation, abs=1e-12)
+            assert b.rotation == pytest.approx(m @ a.rotation @ m, abs=1e-12)
+    assert mirror.joints(stand_pose(robot)) == pytest.approx(stand_pose(robot))
+
+
+def test_the_reference_gait_half_a_period_on_is_its_own_mirror_image(robot):
+    """The mirror image of the reference gait, its clock half a period on and its command
+    mirrored (lateral speed negated), is the reference gait: the other foot swings, the stride
+    mirrored. This is what lets the policy act on the mirror image about the same reference."""
+    from whleaper.walking import RobotMirror
+    mirror = RobotMirror(robot)
+    joints = LegJoints.for_robot(robot)
+    for t in np.linspace(0.0, GAIT_PERIOD_S, 13):
+        for command in ((0.0, 0.1, 0.0), (0.2, -0.12, 0.0), (-0.1, 0.05, 0.3)):
+            mirrored_command = (command[0], -command[1], -command[2])
+            q = np.zeros(robot.num_joints)
+            q[joints.legs] = reference_offsets(joints, t + 0.5 * GAIT_PERIOD_S, 0.04, mirrored_command)
+            expected = reference_offsets(joints, t, 0.04, command)
+            assert mirror.joints(q)[joints.legs] == pytest.approx(expected, abs=1e-12)
+            assert np.abs(expected).max() > 0.0 or t % (0.5 * GAIT_PERIOD_S) < 1e-9
+
+
+def test_the_mirrored_observation_is_the_one_the_mirror_image_of_the_state_makes(robot):
+    """The observation of a random state, mirrored, equals the observation built from the state's
+    mirror image: the attitude M R M, the rates (−ωx, ωy, −ωz), the mirrored joints, brakes and
+    last action, the command (forward, −lateral, −yaw rate), the gait clock half a period on. The
+    mirrored action mirrored back is the action."""
+    from whleaper.walking import RobotMirror
+    mirror = RobotMirror(robot)
+    joints = LegJoints.for_robot(robot)
+    rng = np.random.default_rng(9)
+    q_stand = stand_pose(robot)
+    for _ in range(10):
+        quat = rng.standard_normal(4)
+        quat /= np.linalg.norm(quat)
+        gyro, dq = rng.standard_normal(3), rng.standard_normal(10)
+        q = robot.random_positions(rng)
+        q[joints.wheels] = rng.uniform(-3.0, 3.0, 2)
+        brake = q[joints.wheels] + rng.uniform(-0.5, 0.5, 2)
+        action, command, t = rng.uniform(-1, 1, ACTION_SIZE), rng.uniform(-0.1, 0.1, 3), rng.uniform(0, 5)
+        obs = observation(joints, q_stand, brake, quat, gyro, q, dq, action, command, t)
+        wheels = np.zeros(10)
+        wheels[joints.wheels] = brake
+        expected = observation(joints, q_stand, mirror.joints(wheels)[joints.wheels], mirrored_quat(quat),
+                               (-gyro[0], gyro[1], -gyro[2]), mirror.joints(q), mirror.joints(dq), mirror.action(action),
+                               (command[0], -command[1], -command[2]), t + 0.5 * GAIT_PERIOD_S)
+        assert mirror.observation(obs) == pytest.approx(expected, abs=1e-12)
+        assert mirror.action(mirror.action(action)) == pytest.approx(action)
+
+
+def test_a_sideways_policy_walks_to_its_mirrored_side_on_the_mirror_image(robot):
+    """A sideways policy whose file says ``mirrored_side = "right"``: asked to go left, its
+    left-hip-roll action drives the left hip roll; asked to go right, it acts on the mirror
+    image, so the same action drives the right hip roll (the left one holds); the change of side
+    is a handover, between two swings. Any other ``mirrored_side`` is refused."""
+    from whleaper.walker import Walker
+    q = stand_pose(robot)
+    walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways", mirrored_side="right"))
+    walker.start_policy(0.0, q)
+    left, right = robot.legs["left"].pose_idx[0], robot.legs["right"].pose_idx[0]
+    t, rolls = 0.0, {}
+    for command in ((0.0, 0.1, 0.0), (0.0, -0.1, 0.0)):
+        for _ in range(round(GAIT_PERIOD_S / POLICY_DT_S) + 1):  # a touch-down comes within a gait period
+            q_des, _, _ = walker.tick(round(t, 6), (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.asarray(command))
+            t += POLICY_DT_S
+        rolls[command[1]] = (walker.active, walker.mirrored, q_des[left] - q[left], q_des[right] - q[right])
+    assert rolls[0.1] == pytest.approx(("sideways", False, 0.3 * ACTION_SCALE_RAD, 0.0))
+    assert rolls[-0.1] == pytest.approx(("sideways", True, 0.0, 0.3 * ACTION_SCALE_RAD))
+    assert walker.handovers == 2
+    with pytest.raises(PolicyFileError, match="mirrored_side"):
+        Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, role="sideways", mirrored_side="both"))
+
+
 def test_each_policy_runs_with_the_leg_gains_it_was_trained_with_and_bad_gains_are_refused(robot):
     """A sideways policy trained with a stiffer hip roll (``leg_kp`` in its metadata) gets that
     stiffness while it acts, the walking policy the default before and after it."""
@@ -798,20 +903,22 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
 
 
-@pytest.mark.parametrize("lateral, at_least_m", [(0.1, 0.5), (-0.1, 0.15)])
-def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral, at_least_m):
+@pytest.mark.parametrize("lateral, at_least_m, forward_m", [(0.1, 0.5, 0.3), (-0.1, 0.5, 0.6)], ids=["left", "right"])
+def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral, at_least_m, forward_m):
     """The committed sideways policy (policies/walk_10dof_sideways.npz) beside the committed
     walking policy, through the controller in one process (the handover from the walking policy,
     the wheels' heading hold; IMU noise, seed 0): 10 s at 0.1 m/s after 3 s stepping in place: no
     fall, the sideways policy acting, at least ``at_least_m`` the asked way (measured 0.84 m left,
-    0.27 m right: it learnt the left far better, median 0.54 m left against 0.17 m right over 6
-    seeds; the command makes 1 m), the heading within 45° of where the command started (0°, 9°)
-    and under 0.3 m forward or back (−0.07, −0.17 m). The walking policy alone turns 118° walking
-    sideways."""
+    0.72 m right; the command makes 1 m), the heading within 45° of where the command started
+    (0°, 16°) and under ``forward_m`` forward or back (−0.07 m, 0.41 m). It learnt the left far
+    better (median 0.54 m left against 0.17 m right over 6 seeds), so its file asks for the right
+    as the mirror image of its left (``mirrored_side``): median 0.55 m right over the same seeds,
+    0.34 m forward (0.12 m left). The walking policy alone turns 118° walking sideways."""
     from services.controller import load_walk_policies
     from training.evaluate_controller import evaluate
     policies = load_walk_policies(None, ROOT / "policies")
     assert policies["10dof/sideways"].meta["role"] == "sideways"
+    assert policies["10dof/sideways"].meta["mirrored_side"] == "right"
     run = evaluate(robot, policies, (0.0, lateral, 0.0), seed=0, seconds=10.0)
     assert not run["fell"] and run["fell_after_s"] is None and run["policy"] == "sideways", run
     # one handover, said by the controller with its time: within a gait period of the command
@@ -819,7 +926,7 @@ def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_hea
     (after, who), = run["handovers_after_s"]
     assert who == "sideways" and 0.0 < after <= GAIT_PERIOD_S, run
     assert math.copysign(1.0, lateral) * run["lateral_m"] >= at_least_m, run
-    assert abs(run["turned_deg"]) <= 45.0 and abs(run["forward_m"]) <= 0.3, run
+    assert abs(run["turned_deg"]) <= 45.0 and abs(run["forward_m"]) <= forward_m, run
 
 
 def test_the_period_mean_speed_rewards_going_sideways_where_the_instantaneous_one_rewards_swaying_less():

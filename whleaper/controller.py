@@ -388,7 +388,9 @@ class Controller:
         q_des, kp, kd = walker.tick(state.t_s, state.imu_quat_wxyz, state.gyro_rad_s, state.q_rad, state.dq_rad_s,
                                     (v["speed_m_s"], v.get("lateral_speed_m_s", 0.0), v["yaw_rate_rad_s"]))
         if walker.handovers != handovers:  # said with the robot time: a fall is then placed before or after it
-            self._event("handover", f"the {walker.active} policy takes over at t={state.t_s:.2f} s", policy=walker.active)
+            side = " on the mirror image" if walker.mirrored else ""
+            self._event("handover", f"the {walker.active} policy takes over{side} at t={state.t_s:.2f} s",
+                        policy=walker.active, mirrored=walker.mirrored)
         if walker.handed_back(state.t_s):
             self._enter(Mode.SLIDE, "walk ended: the LQR takes over")
         self._last_tau = self._zeros

@@ -43,9 +43,9 @@ import pinocchio as pin
 from .estimation import _skew_mul, quat_wxyz_to_matrix
 from .ik import PoseCommand
 from .model import RobotModel
-from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, WheelHeadingHold,
-                      WheelSpeedHold, gravity_in_base, heading_of, joint_targets, observation, reference_offsets, stand_pose,
-                      walk_gains)
+from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, PolicyFileError,
+                      RobotMirror, WheelHeadingHold, WheelSpeedHold, gravity_in_base, heading_of, joint_targets, observation,
+                      reference_offsets, stand_pose, walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
@@ -171,7 +171,14 @@ class Walker:
                                      f"policy's {policy.meta.get(key)!r}: they share one reference gait")
         self.policies = {"walk": policy, "sideways": sideways}
         self.active = "walk"  # the policy acting now
-        self.handovers = 0  # changes between the walking and the sideways policy
+        self.mirrored = False  # whether it acts on the robot's mirror image (see mirrored_side)
+        self.handovers = 0  # changes between the walking and the sideways policy, or of its side
+        # The side a sideways policy walks to as the mirror image of its gait to the other side
+        # (``mirrored_side`` in its metadata: it was trained on both, and is better to one).
+        self.mirrored_side = (sideways.meta.get("mirrored_side") if sideways is not None else None)
+        if self.mirrored_side not in (None, "left", "right"):
+            raise PolicyFileError(f"the sideways policy's mirrored_side {self.mirrored_side!r}: expected 'left' or 'right'")
+        self.mirror = RobotMirror(robot) if self.mirrored_side is not None else None
         self.settings = settings or WalkSettings()
         self.joints = LegJoints.for_robot(robot)
         self.q_stand = stand_pose(robot)
@@ -269,7 +276,10 @@ class Walker:
                     cmd = self._sideways_command(cmd, quat_wxyz, gyro, q, dq)
                 obs = observation(self.joints, self.q_stand, self.wheel_hold, quat_wxyz, gyro, q, dq, self.last_action,
                                   cmd, self.policy_t)
-                action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
+                if self.mirrored:  # the policy on the mirror image; its action mirrored back
+                    action = np.clip(self.mirror.action(self.policies[self.active](self.mirror.observation(obs))), -1.0, 1.0)
+                else:
+                    action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
                 if self._wheel_held[self.active]:  # as in training: after the observation, before the targets
                     self.wheel_hold = self.wheel_hold + self.wheel_heading.update(quat_wxyz, float(cmd[2]), POLICY_DT_S)
                 if self._speed_held[self.active] and self.odometry.full:
@@ -290,15 +300,16 @@ class Walker:
 
     def _choose(self, cmd: np.ndarray) -> None:
         """The policy for the command ``cmd`` (clipped; zero when stopping): the sideways one, where
-        there is one, for a sideways command while walking, else the walking one; a change only
-        between two swings."""
+        there is one, for a sideways command while walking (on the mirror image to its
+        ``mirrored_side``), else the walking one; a change only between two swings."""
         s = self.settings
         sideways = (self.policies["sideways"] is not None and self.phase == WalkPhase.WALK
                     and abs(float(cmd[1])) >= s.sideways_min_m_s
                     and abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[2])) < s.sideways_max_other)
         want = "sideways" if sideways else "walk"
-        if want != self.active and self._double_support():
-            self.active = want
+        mirrored = sideways and self.mirrored_side == ("left" if float(cmd[1]) > 0.0 else "right")
+        if (want, mirrored) != (self.active, self.mirrored) and self._double_support():
+            self.active, self.mirrored = want, mirrored
             self.handovers += 1
             # the loops start afresh (the sideways policy's heading hold from the heading then)
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0

@@ -179,6 +179,85 @@ def joint_targets(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarra
     return q
 
 
+class RobotMirror:
+    """The robot's mirror image across its sagittal plane (the base's y → −y), in the joints'
+    and the policy's terms: a policy run on the mirrored observation, its action mirrored back,
+    does on the robot the mirror image of what it does unmirrored (to the left for a gait it has
+    to the right), on a robot that is its own mirror image.
+
+    The legs swap; each joint pair's sign comes from the joints' axes in the base frame (the
+    neutral pose): a turn θ about ``a`` is, mirrored, a turn −θ about ``M a``, so a right joint
+    whose axis is ``M a_left`` takes −θ (the hip yaws, both about +z) and one whose axis is
+    ``−M a_left`` takes θ (hip roll about −x and +x; pitch, knee, wheel all about +y).
+    Gravity, a vector, mirrors as ``M g``; the gyro's rates, a pseudovector, as ``−M ω`` (both in
+    the IMU's frame); the command as (forward, −lateral, −yaw rate); the gait phase moves half a
+    period, so the swing leg is the other one's mirror image. ModelConfigurationError for a model
+    that is not its own mirror image (joints, axes, ranges), or whose stance is not."""
+
+    def __init__(self, robot: RobotModel, tol: float = 1e-9):
+        import pinocchio as pin
+        from .errors import ModelConfigurationError
+        model, data = robot.model, robot.model.createData()
+        q0 = pin.neutral(model)
+        pin.computeJointJacobians(model, data, q0)
+        m = np.diag([1.0, -1.0, 1.0])
+        n = robot.num_joints
+        self.perm, self.sign = np.full(n, -1), np.zeros(n)  # the mirror image's q[k] = sign[k] q[perm[k]]
+        left, right = robot.legs["left"], robot.legs["right"]
+        pairs = list(zip((*left.pose_joints, left.wheel_joint), (*right.pose_joints, right.wheel_joint)))
+        if len({a for p in pairs for a in p}) != n:
+            raise ModelConfigurationError(f"mirror: the legs' joints {pairs} are not all {n} joints")
+        for a, b in pairs:
+            ja, jb = model.getJointId(a), model.getJointId(b)
+            axis_a = pin.getJointJacobian(model, data, ja, pin.ReferenceFrame.WORLD)[3:, model.joints[ja].idx_v]
+            axis_b = pin.getJointJacobian(model, data, jb, pin.ReferenceFrame.WORLD)[3:, model.joints[jb].idx_v]
+            if not np.allclose(m @ data.oMi[ja].translation, data.oMi[jb].translation, atol=tol):
+                raise ModelConfigurationError(f"mirror: joints {a} and {b} are not each other's mirror image")
+            if np.allclose(axis_b, m @ axis_a, atol=tol):
+                sign = -1.0
+            elif np.allclose(axis_b, -(m @ axis_a), atol=tol):
+                sign = 1.0
+            else:
+                raise ModelConfigurationError(f"mirror: the axes of {a} {axis_a.tolist()} and {b} "
+                                              f"{axis_b.tolist()} are not each other's mirror image")
+            ia, ib = robot.joint_index(a), robot.joint_index(b)
+            self.perm[ia], self.perm[ib], self.sign[ia], self.sign[ib] = ib, ia, sign, sign
+        self.joint_matrix = np.zeros((n, n))  # the same as a matrix: q_mirrored = joint_matrix @ q
+        self.joint_matrix[np.arange(n), self.perm] = self.sign
+        lo, hi = self.joints(robot.lower_rad), self.joints(robot.upper_rad)
+        if not np.array_equal(np.minimum(lo, hi), robot.lower_rad) or not np.array_equal(np.maximum(lo, hi), robot.upper_rad):
+            raise ModelConfigurationError("mirror: the joint ranges are not each other's mirror image")
+        if not np.allclose(self.joints(stand_pose(robot)), stand_pose(robot), atol=tol):
+            raise ModelConfigurationError("mirror: the stance is not its own mirror image")
+        joints = LegJoints.for_robot(robot)
+        order = np.concatenate([joints.legs, joints.wheels])  # the action's order
+        self.action_matrix = self.joint_matrix[np.ix_(order, order)]
+        r_imu = robot.imu_placement().rotation
+        m_imu = r_imu.T @ m @ r_imu  # the mirror in the IMU's axes
+        legs, wheels = self.joint_matrix[np.ix_(joints.legs, joints.legs)], self.joint_matrix[np.ix_(joints.wheels, joints.wheels)]
+        blocks = [m_imu, -m_imu, legs, legs, wheels, wheels, self.action_matrix, np.diag([1.0, -1.0, -1.0]), -np.eye(2)]
+        self.obs_matrix = np.zeros((OBS_SIZE, OBS_SIZE))  # the observation's table order
+        k = 0
+        for block in blocks:
+            size = block.shape[0]
+            self.obs_matrix[k:k + size, k:k + size] = block
+            k += size
+        if k != OBS_SIZE:
+            raise ModelConfigurationError(f"mirror: {k} observation entries, not {OBS_SIZE}")
+
+    def joints(self, q) -> np.ndarray:
+        """All ten joints' values (wire order) of the mirror image."""
+        return self.sign * np.asarray(q, float)[self.perm]
+
+    def observation(self, obs) -> np.ndarray:
+        """The observation of :func:`observation` the mirror image would make."""
+        return self.obs_matrix @ np.asarray(obs, float)
+
+    def action(self, action) -> np.ndarray:
+        """The action (legs' eight, wheels' two) that is the mirror image of ``action``."""
+        return self.action_matrix @ np.asarray(action, float)
+
+
 def leg_gains(meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One leg's (kp, kd), hip roll, yaw, pitch, knee: ``leg_kp`` and ``leg_kd`` of a policy's
     metadata where it has them, else :data:`WALK_KP`, :data:`WALK_KD`; PolicyFileError for
