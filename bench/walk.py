@@ -7,7 +7,10 @@ Prints one JSON line:
 - ``inference_us``: one evaluation of the policy (numpy MLP) on an observation {p50, p99, max}
   (target p99 <= 100);
 - ``walk_tick_us``: the controller's whole WALK tick (observation, policy, joint targets) on the
-  ticks that evaluate the policy (every 20th) {p50, p99, max}.
+  ticks that evaluate the policy (every 20th) {p50, p99, max};
+- ``mirrored_tick_us``: the same for the sideways policy (``--sideways-policy``, default
+  ``policies/walk_10dof_sideways.npz``) walking to the right on the robot's mirror image (the
+  observation mirrored, the policy, the action mirrored back), when its file asks for it.
 
 The policy is ``--policy`` (default ``policies/walk_10dof.npz``; a random network of the same
 shape when there is none, which costs the same).
@@ -45,6 +48,7 @@ def env_speed(physics_dt: float, steps: int) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", type=Path, default=ROOT / "policies" / "walk_10dof.npz")
+    parser.add_argument("--sideways-policy", type=Path, default=ROOT / "policies" / "walk_10dof_sideways.npz")
     parser.add_argument("--physics-dt", type=float, nargs="+", default=[0.001, 0.002, 0.005])
     parser.add_argument("--env-steps", type=int, default=2000)
     parser.add_argument("--evaluations", type=int, default=20000)
@@ -68,22 +72,34 @@ def main() -> int:
         policy(o)
         inference.append(1e6 * (time.perf_counter() - t0))
     robot = load_whleaper()
-    walker = Walker(robot, policy)
     q = stand_pose(robot)
-    walker.start_policy(0.0, q)
-    ticks = []
-    for k in range(args.evaluations):
-        t = k * 0.02
-        dq = 0.1 * rng.standard_normal(10)
-        t0 = time.perf_counter()
-        walker.tick(t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.1, 0.0), q, dq, (0.3, 0.0, 0.0))
-        ticks.append(1e6 * (time.perf_counter() - t0))
+
+    def walk_ticks(walker, command, check=None) -> list[float]:
+        walker.start_policy(0.0, q)
+        ticks = []
+        for k in range(args.evaluations):
+            t = k * 0.02
+            dq = 0.1 * rng.standard_normal(10)
+            t0 = time.perf_counter()
+            walker.tick(t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.1, 0.0), q, dq, command)
+            ticks.append(1e6 * (time.perf_counter() - t0))
+            if check is not None and k == 40 and not check(walker):
+                raise SystemExit(f"{args.sideways_policy}: not walking on the mirror image")
+        return ticks
+
+    ticks = walk_ticks(Walker(robot, policy), (0.3, 0.0, 0.0))
+    mirrored = None
+    sideways = MlpPolicy.load(args.sideways_policy) if args.sideways_policy.is_file() else None
+    if sideways is not None and sideways.meta.get("mirrored_side") == "right" and sideways.meta.get("swing_lift_m") == policy.meta.get("swing_lift_m"):
+        progress("WALK tick of the sideways policy on the mirror image ...")
+        mirrored = percentiles(walk_ticks(Walker(robot, policy, sideways=sideways), (0.0, -0.1, 0.0),
+                                          lambda w: w.active == "sideways" and w.mirrored))
     speeds = {}
     for dt in args.physics_dt:
         progress(f"training environment at {1e3 * dt:g} ms physics ...")
         speeds[f"{1e3 * dt:g}ms"] = round(env_speed(dt, args.env_steps), 1)
     print(json.dumps({"policy": source, "env_steps_per_s": speeds, "inference_us": percentiles(inference),
-                      "walk_tick_us": percentiles(ticks), "targets": {"inference_us.p99": "<= 100"}}))
+                      "walk_tick_us": percentiles(ticks), "mirrored_tick_us": mirrored, "targets": {"inference_us.p99": "<= 100"}}))
     return 0
 
 

@@ -718,6 +718,14 @@ def test_the_sideways_curriculum_draws_pure_lateral_commands_in_its_share_and_no
     for bad in ((0.0, 0.1), (0.12, 0.1), (0.1, 0.3)):  # beyond 0.15 m/s the controller would clip the command
         with pytest.raises(ValueError, match="lateral_speed_m_s"):
             WalkEnv(lateral_share=1.0, lateral_speed_m_s=bad)
+    for side, sign in (("left", 1.0), ("right", -1.0)):  # one way only: the other is the mirror image's
+        one_way = WalkEnv(seed=5, lateral_share=1.0, lateral_side=side)
+        drawn = np.array([one_way._draw_command() for _ in range(300)])
+        one_way.close()
+        lateral = drawn[drawn[:, 1] != 0, 1]
+        assert len(lateral) > 200 and np.all(sign * lateral >= 0.05)
+    with pytest.raises(ValueError, match="lateral_side"):
+        WalkEnv(lateral_share=1.0, lateral_side="up")
 
 
 def test_the_lateral_tracking_term_weighs_a_missed_sideways_command_harder_than_track_lin():
@@ -828,13 +836,14 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     # Resumed as a sideways policy with a stiffer hip roll: its file says so, for the controller.
     again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3", "--role", "sideways", "--lateral-share", "1",
                                   "--leg-kp", "150,30,40,60", "--keep-policies", "--save-every", "1024",
-                                  "--lateral-speed", "0.1,0.15"],
+                                  "--lateral-speed", "0.1,0.15", "--lateral-side", "left"],
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
     meta = MlpPolicy.load(out).meta
     assert meta["role"] == "sideways" and meta["leg_kp"] == [150.0, 30.0, 40.0, 60.0] and "leg_kd" not in meta
     assert meta["lateral_speed_m_s"] == [0.1, 0.15]
+    assert meta["lateral_side"] == "left" and meta["mirrored_side"] == "right"  # the controller mirrors it to the right
     assert (run / "policies" / "walk_2048.npz").is_file()
     bad = subprocess.run(cmd + ["--leg-kp", "150,30"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert bad.returncode == 2 and "four positive kp" in bad.stderr

@@ -86,7 +86,8 @@ def stage_setting(index: int, name: str, default: float) -> float:
 
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
-             wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None):
+             wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None,
+             lateral_side: str = "both"):
     """A picklable factory of the ``rank``-th environment (worker processes build their own);
     ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
@@ -94,7 +95,7 @@ def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lat
     extra = {} if lateral_speed_m_s is None else {"lateral_speed_m_s": lateral_speed_m_s}
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
-                   wheel_speed_hold=wheel_speed_hold, **extra)
+                   wheel_speed_hold=wheel_speed_hold, lateral_side=lateral_side, **extra)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -169,6 +170,9 @@ def main(argv=None) -> int:
                    help="share of the drawn commands that are pure sideways walking (--lateral-speed, no turning; default 0)")
     p.add_argument("--lateral-speed", metavar="LOW,HIGH",
                    help="the sideways commands' speed range [m/s], either way (default 0.05,0.15)")
+    p.add_argument("--lateral-side", choices=["both", "left", "right"], default="both",
+                   help="the way the sideways commands go (default both); a policy trained one way walks the other "
+                        "on the robot's mirror image (its metadata's mirrored_side)")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
@@ -232,7 +236,7 @@ def main(argv=None) -> int:
         except PolicyFileError as exc:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
-                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed)
+                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side)
            for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
@@ -260,6 +264,9 @@ def main(argv=None) -> int:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
     if lateral_speed:
         meta["lateral_speed_m_s"] = list(lateral_speed)
+    if args.lateral_side != "both":
+        meta["lateral_side"] = args.lateral_side
+        meta["mirrored_side"] = "right" if args.lateral_side == "left" else "left"
     meta.update(leg_gains)
     if args.wheel_heading_hold:
         meta["wheel_heading_hold"] = True

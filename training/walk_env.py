@@ -65,6 +65,8 @@ WEIGHTS = {
 
 #: the sideways commands' speed range [m/s] (``lateral_share``), either way
 LATERAL_SPEED_M_S = (0.05, 0.15)
+#: the ways the sideways commands go (``lateral_side``): their signs
+LATERAL_SIDES = {"both": (-1.0, 1.0), "left": (1.0,), "right": (-1.0,)}
 
 
 def check_lateral_speed(low_high) -> tuple[float, float]:
@@ -102,7 +104,9 @@ class WalkEnv(gym.Env):
     lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
     ``reference_stride``: whether the reference also strides with the command; ``lateral_share``:
     the share of the drawn commands that are pure sideways walking (``lateral_speed_m_s``, by
-    default 0.05-0.15 m/s, either way, no forward speed, no turning), a curriculum for the sideways gait; ``leg_gains``: ``leg_kp``,
+    default 0.05-0.15 m/s, either way, no forward speed, no turning), a curriculum for the sideways gait;
+    ``lateral_side``: ``both`` ways (the default), or only ``left`` or ``right`` (a policy for the
+    controller to run on the robot's mirror image the other way: ``mirrored_side``); ``leg_gains``: ``leg_kp``,
     ``leg_kd`` (hip roll, yaw, pitch, knee) other than :data:`whleaper.walking.WALK_KP`'s; ``lateral_yaw_rad_s``: those
     commands also turn, at a yaw rate drawn within ± this (the policy cannot see its heading, only
     its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command);
@@ -118,8 +122,12 @@ class WalkEnv(gym.Env):
                  command=None, command_every_s: float = 5.0, episode_s: float = 20.0, weights: dict | None = None,
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
                  lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
-                 wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S):
+                 wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S,
+                 lateral_side: str = "both"):
         self.weights = {**WEIGHTS, **(weights or {})}
+        if lateral_side not in LATERAL_SIDES:
+            raise ValueError(f"lateral_side {lateral_side!r}: expected one of {sorted(LATERAL_SIDES)}")
+        self._lateral_signs = LATERAL_SIDES[lateral_side]
         if not 0.0 <= lateral_share <= 1.0:
             raise ValueError(f"lateral_share {lateral_share}: expected a share in [0, 1]")
         self.lateral_speed_m_s = check_lateral_speed(lateral_speed_m_s)
@@ -261,7 +269,7 @@ class WalkEnv(gym.Env):
             return np.zeros(3)
         if self.lateral_share > 0.0 and "hip_roll" not in self.locked and self.rng.random() < self.lateral_share:
             yaw = self.rng.uniform(-self.lateral_yaw_rad_s, self.lateral_yaw_rad_s) if self.lateral_yaw_rad_s else 0.0
-            return np.array([0.0, self.rng.choice((-1.0, 1.0)) * self.rng.uniform(*self.lateral_speed_m_s), yaw])
+            return np.array([0.0, self.rng.choice(self._lateral_signs) * self.rng.uniform(*self.lateral_speed_m_s), yaw])
         cmd = self.rng.uniform(COMMAND_RANGE[:, 0], COMMAND_RANGE[:, 1])
         if "hip_roll" in self.locked:
             cmd[1] = 0.0  # lateral walking needs hip roll
@@ -349,11 +357,11 @@ class WalkEnv(gym.Env):
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
                   leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False,
-                  lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S):
+                  lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S, lateral_side: str = "both"):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
                            reference_lift_m=reference_lift_m, lateral_share=lateral_share,
                            lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
                            wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold,
-                           lateral_speed_m_s=lateral_speed_m_s))
+                           lateral_speed_m_s=lateral_speed_m_s, lateral_side=lateral_side))

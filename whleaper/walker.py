@@ -27,7 +27,9 @@ two swings, both feet down. A policy trained with the wheels holding its heading
 (``wheel_heading_hold`` in its metadata: :class:`whleaper.walking.WheelHeadingHold`) gets the
 same hold here while it acts: its wheels' brake angles turned apart by a heading PI; one trained
 with the wheels holding its forward speed too (``wheel_speed_hold``) gets that, the brake angles
-rolled together by a PI on :class:`LegOdometry`'s forward speed.
+rolled together by a PI on :class:`LegOdometry`'s forward speed. A sideways policy whose file
+names a ``mirrored_side`` walks to that side on the robot's mirror image
+(:class:`whleaper.walking.RobotMirror`): its observation mirrored, its action mirrored back.
 """
 
 from __future__ import annotations
@@ -174,7 +176,7 @@ class Walker:
         self.mirrored = False  # whether it acts on the robot's mirror image (see mirrored_side)
         self.handovers = 0  # changes between the walking and the sideways policy, or of its side
         # The side a sideways policy walks to as the mirror image of its gait to the other side
-        # (``mirrored_side`` in its metadata: it was trained on both, and is better to one).
+        # (``mirrored_side`` in its metadata: it walks the other way better, or was trained only that way).
         self.mirrored_side = (sideways.meta.get("mirrored_side") if sideways is not None else None)
         if self.mirrored_side not in (None, "left", "right"):
             raise PolicyFileError(f"the sideways policy's mirrored_side {self.mirrored_side!r}: expected 'left' or 'right'")
