@@ -1000,3 +1000,48 @@ def test_the_training_env_scores_the_base_mean_velocity_over_the_last_gait_perio
         v_fwd, v_lat = math.cos(yaw) * dx + math.sin(yaw) * dy, -math.sin(yaw) * dx + math.cos(yaw) * dy
         assert terms[k] == pytest.approx(math.exp(-(v_fwd ** 2 + (0.1 - v_lat) ** 2) / 0.01), abs=1e-6)
     assert terms[-1] < 0.1 and (xy[-1][0] - xy[-1 - period][0]) / GAIT_PERIOD_S < -0.1
+
+
+def test_slide_after_walk_starts_at_the_legs_measured_height_and_does_not_throw_the_base_up(robot):
+    """The walking legs sag under their PD gains; the hand-back gives the LQR the pose the legs
+    are in (height and roll over the ground from their kinematics) and moves it to the teleop's
+    over walk_return_s. A SLIDE pose at the stance's height straightened the legs within 0.1 s,
+    throwing the base up (0.2-0.3 m/s measured): in a run through the processes a wheel left
+    the ground and spun up under the LQR's torque (its speed estimate went to 3.5 m/s while the
+    robot stood) and the robot fell. The committed policy walks forward
+    at 0.2 m/s for 2 s here, then SLIDE: the first SLIDE pose is the legs' (within 2 mm), the
+    base rises at under 0.15 m/s over the first 0.3 s, the speed estimate stays under 1 m/s,
+    the pose is the teleop's after walk_return_s, and the robot slides on at 0.5 m/s."""
+    import pybullet
+    from whleaper.ik import LegIK
+    loop = Loop(robot, {"10dof": MlpPolicy.load(ROOT / "policies" / "walk_10dof.npz")})
+    loop.world.rng = np.random.default_rng(1)
+    loop.balance()
+    assert loop.ctl.request_mode(Mode.WALK)[0]
+    loop.run(2.5, height_m=0.52)
+    loop.run(2.0, speed_m_s=0.2, height_m=0.52)
+    assert loop.ctl.mode == Mode.WALK and not loop.ctl.fallen
+    loop.ctl.request_mode(Mode.SLIDE)
+    while loop.ctl.mode == Mode.WALK:
+        q = loop.world.read().q
+        loop.run(0.001, height_m=0.52)
+        assert loop.ctl.t_s < 20.0
+    legs = np.concatenate([q[leg.pose_idx] for leg in robot.legs.values()])
+    c = LegIK(robot).forward(legs)
+    height = robot.wheel_radius_m - 0.5 * (c["left"][0][2] + c["right"][0][2])
+    loop.run(0.001, height_m=0.52)  # the first SLIDE tick
+    assert loop.ctl._pose.base_height_m == pytest.approx(height, abs=0.002)
+    assert abs(height - 0.52) > 0.005  # the legs had sagged: the test would see a jump
+    w, rise, speed = loop.world, 0.0, 0.0
+    t0 = loop.ctl.t_s
+    while loop.ctl.t_s - t0 < 0.3:
+        loop.run(0.001, height_m=0.52)
+        rise = max(rise, pybullet.getBaseVelocity(w.body, physicsClientId=w.client)[0][2])
+        speed = max(speed, abs(loop.ctl.last.state.x_dot_m_s))
+    assert rise < 0.15 and speed < 1.0, (rise, speed)  # measured 0.03 m/s (0.20 without the return), 0.70 m/s
+    loop.run(loop.ctl.settings.walk_return_s, height_m=0.52)
+    assert loop.ctl._pose.base_height_m == pytest.approx(0.52, abs=1e-9)
+    loop.run(1.5, speed_m_s=0.5, height_m=0.52)
+    assert loop.ctl.mode == Mode.SLIDE and not loop.ctl.fallen
+    assert loop.ctl.last.state.x_dot_m_s > 0.3
+    loop.world.close()

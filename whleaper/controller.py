@@ -18,8 +18,10 @@ Modes (DESIGN §3)::
   flight, land, back to SLIDE.
 - WALK (from SLIDE only, :mod:`whleaper.walker`): to the walking stance at standstill under the LQR,
   wheels braked, then the trained policy at 50 Hz on the teleop's forward and lateral speed and yaw
-  rate; a SLIDE request walks back (the policy stands, the stance, the LQR). Refused with a reason
-  when the controller has no policy for the robot's joint locks.
+  rate; a SLIDE request walks back (the policy stands, the stance, the LQR, which starts at the
+  height and roll the legs are in, moves to the teleop's pose over ``walk_return_s`` and ramps the
+  speeds from zero at their rate limits). Refused with a reason when the controller has no policy
+  for the robot's joint locks.
 - In SLIDE a manoeuvre (:mod:`whleaper.manoeuvres`) may run: its offsets are added to the teleop
   command, clamped to the teleop ranges; leaving SLIDE drops it. :meth:`Controller.lock` plans the
   legs without locked joint kinds (a 6- or 8-DOF robot), and manoeuvres that need them are refused.
@@ -39,7 +41,7 @@ import numpy as np
 
 from .core import BalanceCore, CoreOutput
 from .errors import InvalidInputError
-from .ik import PoseCommand
+from .ik import LegIK, PoseCommand
 from .jump import Jump, JumpPhase, JumpPoses, JumpSettings
 from .lqr import GainSchedule
 from .manoeuvres import Manoeuvre, ManoeuvreRunner
@@ -69,6 +71,7 @@ class ControllerSettings:
     fall_tilt_rad: float = 0.6  # pendulum tilt (from its equilibrium) or base roll beyond which SLIDE falls
     max_state_gap_s: float = 0.05  # robot-time gap between states that invalidates the estimate
     telemetry_period_s: float = 0.01
+    walk_return_s: float = 1.0  # [s] after WALK, SLIDE's pose from the legs' measured one to the teleop's
     limits: TeleopLimits = field(default_factory=TeleopLimits)
     jump: JumpSettings = field(default_factory=JumpSettings)
 
@@ -94,6 +97,8 @@ class Controller:
         self.walker: Walker | None = None
         # Set up once (an IK problem), not in the tick that accepts a WALK request.
         self._walk_stance = stance_pose(robot) if self.walk_policies else None
+        self._legs_fk = LegIK(robot) if self.walk_policies else None  # the measured pose at the hand-back
+        self._return: tuple[float, PoseCommand] | None = None  # (start time, pose) of SLIDE after WALK
         s = self.settings
         self.core = BalanceCore(robot, schedule=schedule, dt=s.dt)
         self.teleop = TeleopFilter(s.limits)
@@ -340,6 +345,8 @@ class Controller:
         core, s = self.core, self.settings
         if values is None:
             values, pose = self._command_now()
+            if self._return is not None:
+                values, pose = self._returning(values, pose)
         self._command, self._pose = values, pose
         # A twist's reaction on the legs turns the wheels the other way: the wheels' torque
         # difference cancels it, (M_r − M_l) d / (2R) = I_twist ψ̈_twist.
@@ -392,9 +399,49 @@ class Controller:
             self._event("handover", f"the {walker.active} policy takes over{side} at t={state.t_s:.2f} s",
                         policy=walker.active, mirrored=walker.mirrored)
         if walker.handed_back(state.t_s):
-            self._enter(Mode.SLIDE, "walk ended: the LQR takes over")
+            start = self._measured_pose(state.q_rad)
+            self._enter(Mode.SLIDE, f"walk ended: the LQR takes over at the legs' height {start.base_height_m:.3f} m "
+                        f"and roll {math.degrees(start.base_roll_rad):.1f}°, to the teleop's pose in "
+                        f"{self.settings.walk_return_s:.1f} s")
+            self._return = (state.t_s, start)
         self._last_tau = self._zeros
         return MotorCommand(True, q_des, self._zeros, kp, kd, self._zeros)
+
+    def _measured_pose(self, q: np.ndarray) -> PoseCommand:
+        """The SLIDE pose the legs are in (height and roll over the ground; the rest at the
+        stance): the walking legs sag under their PD gains (0.8-5 cm measured at the hand-back),
+        and a SLIDE pose at the stance's height straightened them within 0.1 s, throwing the base
+        up at 0.2-0.3 m/s; a wheel left the ground and spun up under the LQR's torque (its speed
+        estimate went to 3.8 m/s while the robot stood) and the robot fell or nearly did."""
+        legs = np.concatenate([q[leg.pose_idx] for leg in self.robot.legs.values()])
+        c = self._legs_fk.forward(legs)
+        (cl, _), (cr, _) = c["left"], c["right"]
+        height = self.robot.wheel_radius_m - 0.5 * (cl[2] + cr[2])
+        roll = math.atan2(cr[2] - cl[2], cl[1] - cr[1])
+        lim = self.teleop.limits.fields
+        return PoseCommand(base_height_m=min(max(height, lim["height_m"].lower), lim["height_m"].upper),
+                           base_roll_rad=min(max(roll, lim["roll_rad"].lower), lim["roll_rad"].upper))
+
+    def _returning(self, values: dict, pose: PoseCommand) -> tuple[dict, PoseCommand]:
+        """SLIDE after WALK: the pose from the measured one at the hand-back to ``pose`` (the
+        teleop's), smoothly over ``walk_return_s``; the speeds from zero at their rate limits (a
+        speed asked while walking is not a step for the LQR)."""
+        t0, start = self._return
+        elapsed = self.t_s - t0
+        a = elapsed / self.settings.walk_return_s
+        if a >= 1.0:
+            self._return = None
+            return values, pose
+        a = max(0.0, a) ** 2 * (3.0 - 2.0 * max(0.0, a))
+        b = 1.0 - a
+        mixed = PoseCommand(b * start.base_height_m + a * pose.base_height_m, b * start.base_roll_rad + a * pose.base_roll_rad,
+                            a * pose.leg_split_m, a * pose.wheel_heading_rad, a * pose.base_twist_rad,
+                            a * pose.wheel_forward_m, a * pose.wheel_toe_rad)
+        values = dict(values)
+        for key in ("speed_m_s", "yaw_rate_rad_s"):
+            bound = self.teleop.limits.fields[key].rate * max(0.0, elapsed)
+            values[key] = min(max(values[key], -bound), bound)
+        return values, mixed
 
     def _jump(self, state: State) -> MotorCommand:
         jump, s = self.jump, self.settings
@@ -468,6 +515,7 @@ class Controller:
     def _enter(self, mode: Mode, reason: str, keep_core: bool = False) -> None:
         """``keep_core``: SLIDE goes on with the LQR's state (from WALK's settling, still sliding)."""
         previous = self.mode
+        self._return = None
         if mode == Mode.STAND and previous != Mode.STAND:
             self._stand_q = None  # start from the measured pose
         if mode == Mode.SLIDE and not keep_core:

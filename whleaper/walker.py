@@ -9,7 +9,8 @@ angle: ankles, not drive). WALK → SLIDE: the policy is commanded to stand for
 ``stop_s`` (it steps in place) and until its reference gait is between two swings (both feet
 down) with the base level and not rocking (at most ``stop_max_s``: the LQR catches a pendulum
 near rest), then the legs are brought to the stance with the wheels braked for ``handback_s`` and the
-LQR takes over, its references from the first estimate.
+LQR takes over, its references from the first estimate, at the pose the legs are in (the
+controller's ``walk_return_s``).
 
 The policy runs every :data:`whleaper.walking.POLICY_DECIMATION` ticks (50 Hz) on the observation
 of :func:`whleaper.walking.observation`; between two evaluations the leg targets hold. For a policy
