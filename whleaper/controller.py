@@ -427,21 +427,16 @@ class Controller:
         teleop's), smoothly over ``walk_return_s``; the speeds from zero at their rate limits (a
         speed asked while walking is not a step for the LQR)."""
         t0, start = self._return
-        elapsed = self.t_s - t0
+        elapsed = max(0.0, self.t_s - t0)
         a = elapsed / self.settings.walk_return_s
         if a >= 1.0:
             self._return = None
             return values, pose
-        a = max(0.0, a) ** 2 * (3.0 - 2.0 * max(0.0, a))
-        b = 1.0 - a
-        mixed = PoseCommand(b * start.base_height_m + a * pose.base_height_m, b * start.base_roll_rad + a * pose.base_roll_rad,
-                            a * pose.leg_split_m, a * pose.wheel_heading_rad, a * pose.base_twist_rad,
-                            a * pose.wheel_forward_m, a * pose.wheel_toe_rad)
         values = dict(values)
         for key in ("speed_m_s", "yaw_rate_rad_s"):
-            bound = self.teleop.limits.fields[key].rate * max(0.0, elapsed)
+            bound = self.teleop.limits.fields[key].rate * elapsed
             values[key] = min(max(values[key], -bound), bound)
-        return values, mixed
+        return values, start.towards(pose, a * a * (3.0 - 2.0 * a))  # smoothstep
 
     def _jump(self, state: State) -> MotorCommand:
         jump, s = self.jump, self.settings

@@ -318,6 +318,15 @@ class PoseCommand:
     wheel_forward_m: float = 0.0
     wheel_toe_rad: float = 0.0
 
+    def towards(self, other: "PoseCommand", a: float) -> "PoseCommand":
+        """The pose ``a`` of the way (0 to 1) from this one to ``other``, field by field."""
+        b = 1.0 - a
+        return PoseCommand(b * self.base_height_m + a * other.base_height_m, b * self.base_roll_rad + a * other.base_roll_rad,
+                           b * self.leg_split_m + a * other.leg_split_m,
+                           b * self.wheel_heading_rad + a * other.wheel_heading_rad,
+                           b * self.base_twist_rad + a * other.base_twist_rad,
+                           b * self.wheel_forward_m + a * other.wheel_forward_m, b * self.wheel_toe_rad + a * other.wheel_toe_rad)
+
     def checked(self) -> "PoseCommand":
         values = (self.base_height_m, self.base_roll_rad, self.leg_split_m, self.wheel_heading_rad,
                   self.base_twist_rad, self.wheel_forward_m, self.wheel_toe_rad)

@@ -228,11 +228,7 @@ class Walker:
         pose, speed, yaw_rate = self._from
         a = min(1.0, max(0.0, (t_s - self.t_phase) / self.settings.settle_min_s))
         b = 1.0 - a
-        st = self.stance
-        mixed = PoseCommand(b * pose.base_height_m + a * st.base_height_m, b * pose.base_roll_rad, b * pose.leg_split_m,
-                            b * pose.wheel_heading_rad, b * pose.base_twist_rad, b * pose.wheel_forward_m,
-                            b * pose.wheel_toe_rad)
-        return mixed, b * speed, b * yaw_rate
+        return pose.towards(self.stance, a), b * speed, b * yaw_rate
 
     def settled(self, t_s: float, pitch_rate_rad_s: float, speed_m_s: float) -> bool | None:
         """In SETTLE: True when the policy may start, None to keep settling, False to give up."""
