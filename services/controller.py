@@ -220,7 +220,8 @@ class ControllerService(Service):
                 started = ctl.start_manoeuvre(make_manoeuvre(spec["name"], **params))
                 out["manoeuvre_duration_s"] = started.duration_s
         out.update(mode=ctl.mode.name, estop=ctl.estop, manoeuvre=ctl.manoeuvre.name, locked=list(ctl.locked),
-                   slope_deg=math.degrees(ctl.core.slope_rad), fallen=ctl.fallen, counters=dict(ctl.counters),
+                   slope_deg=math.degrees(ctl.core.slope_rad), fallen=ctl.fallen,
+                   counters={**ctl.counters, "wheel_slip_ticks": ctl.core.estimator.slip_ticks},
                    errors=dict(self.errors), dropped_states=self.dropped_states, teleop_holder=ctl.teleop.holder,
                    teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served,
                    zenoh=self.links())

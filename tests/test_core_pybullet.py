@@ -121,3 +121,47 @@ def test_drives_at_the_commanded_speed_with_split_legs(robot, sim):
     assert np.mean(speeds[-1000:]) == pytest.approx(0.5, abs=0.03)
     assert abs(out.state.theta_rad - out.gain.theta_eq_rad) < 0.02
     assert math.isfinite(out.state.x_m) and out.state.x_m > 1.2
+
+
+@pytest.mark.parametrize("guarded", [True, False])
+def test_a_sideways_push_that_lifts_a_wheel_does_not_send_the_speed_estimate_running(robot, monkeypatch, guarded):
+    """Balancing in SLIDE on the simulator's world, a sideways push (50 N for 0.1 s at the base)
+    tips the robot onto one wheel; the lifted wheel spins free under the LQR's torque. The
+    speed estimate discounts it (the slip guard counts the ticks) and stays within 0.15 m/s of
+    the wheels' true speed: the base pitches under 5° and the wheels stay within 10 cm. Without
+    the guard (its dead band made huge) the estimate ran to 5.8 m/s here and the LQR braked the
+    robot over: what this test would see (pitch past 15°, or a fall)."""
+    import whleaper.estimation as estimation
+    import whleaper.native.bridge as bridge
+    from services.inprocess import InProcessLoop
+    if not guarded:
+        monkeypatch.setattr(estimation, "SLIP_DEADBAND_M_S", 1e9)
+        monkeypatch.setattr(bridge, "SLIP_DEADBAND_M_S", 1e9)
+    loop = InProcessLoop(robot)
+    try:
+        loop.balance()
+        w = loop.world
+        start = prev = np.array(w.truth()["wheel_centre_m"][:2])
+        w.push([0.0, 50.0, 0.0], 0.1)
+        error = pitch = far = 0.0
+        for k in range(3000):
+            loop.run(0.001)
+            truth = w.truth()
+            centre, yaw = np.array(truth["wheel_centre_m"][:2]), truth["base_rpy_rad"][2]
+            v = (centre - prev) / 0.001 @ np.array([math.cos(yaw), math.sin(yaw)])
+            prev = centre
+            if loop.ctl.mode.name != "SLIDE":
+                break
+            error = max(error, abs(loop.ctl.last.state.x_dot_m_s - v)) if k > 5 else error
+            pitch, far = max(pitch, abs(truth["base_rpy_rad"][1])), max(far, float(np.linalg.norm(centre - start)))
+        slips = loop.ctl.core.estimator.slip_ticks
+        if guarded:
+            assert loop.ctl.mode.name == "SLIDE"
+            assert slips > 50, slips  # a wheel was off the ground and discounted (124 ticks measured)
+            assert error < 0.15, error  # measured 0.11 m/s
+            assert math.degrees(pitch) < 5.0 and far < 0.1, (math.degrees(pitch), far)  # 1.8°, 3 cm
+        else:
+            assert slips == 0
+            assert loop.ctl.mode.name != "SLIDE" or math.degrees(pitch) > 15.0, math.degrees(pitch)
+    finally:
+        loop.world.close()

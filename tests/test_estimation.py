@@ -106,6 +106,56 @@ def test_without_noise_the_estimate_is_exact(robot, rng):
         assert s.psi_dot_rad_s == pytest.approx(psid, abs=1e-6)
 
 
+def _spin(t):
+    """An unloaded left wheel spinning up under its torque and gripping again: its encoder's
+    extra angle and rate [rad, rad/s] over the rolling, 0.1 s up to 40 rad/s (3.6 m/s at the
+    rim), held to 1.4 s, 0.1 s down (1.0–1.5 s)."""
+    if not 1.0 <= t <= 1.5:
+        return 0.0, 0.0
+    up, top, down = min(t - 1.0, 0.1), max(0.0, min(t, 1.4) - 1.1), max(0.0, t - 1.4)
+    angle = 200.0 * up ** 2 + 40.0 * top + 40.0 * down - 200.0 * down ** 2
+    rate = 400.0 * up if t < 1.1 else (40.0 if t <= 1.4 else 40.0 - 400.0 * down)
+    return angle, rate
+
+
+@pytest.mark.parametrize("guarded", [True, False])
+def test_a_wheel_spinning_without_grip_is_not_read_as_speed(robot, rng, monkeypatch, guarded):
+    """Driving, turning, squatting and rocking (the trajectory above), the left wheel loses its
+    grip for half a second and spins up to 40 rad/s: the speed estimate follows the right
+    wheel and stays within half the dead band (0.1 m/s) of the truth, and nearer once the slip
+    is plain (the mean of the two would be 1.8 m/s off);
+    no update is discounted while both wheels roll. Unguarded (the dead band made huge) the
+    same run is more than 1.5 m/s off: what the guard prevents."""
+    import whleaper.estimation as estimation
+    if not guarded:
+        monkeypatch.setattr(estimation, "SLIP_DEADBAND_M_S", 1e9)
+    est = StateEstimator(robot)
+    wheel = robot.joint_index("left_wheel")
+    errors, rolling_slips = [], 0
+    for k in range(2000):
+        t = k * DT
+        quat, gyro, qj, dqj = _sensors(robot, t, rng)
+        angle, rate = _spin(t)
+        qj[wheel] += angle
+        dqj[wheel] += rate
+        s = est.update(t, quat, gyro, qj, dqj)
+        if k == 0:
+            est.reset(x_m=_truth(t)[0], psi_rad=s.psi_rad)
+            continue
+        errors.append(abs(s.x_dot_m_s - _truth(t)[1]))
+        if t < 1.0 or t > 1.6:
+            rolling_slips = est.slip_ticks if t < 1.0 else rolling_slips
+    worst = max(errors)
+    if guarded:
+        assert worst < 0.5 * estimation.SLIP_DEADBAND_M_S + 0.01, worst
+        assert max(errors[1150:1350]) < 0.02  # spinning at 40 rad/s: the right wheel's alone
+        assert rolling_slips == 0  # nothing discounted before the slip
+        assert 0.3 * 500 < est.slip_ticks <= 500  # the half second of slip, and nothing after it
+        assert max(errors[1600:]) < 0.02  # rolling again: the two wheels' mean, as before
+    else:
+        assert worst > 1.5, worst
+
+
 def test_pitching_the_body_in_place_is_not_read_as_motion(robot, rng):
     """Odometry corrected for pitch: the encoders turn as the body rocks, the robot does not move."""
     est = StateEstimator(robot)

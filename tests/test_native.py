@@ -49,12 +49,19 @@ def _error(a, b) -> float:
 
 
 def test_native_tick_equals_the_python_tick(robot, schedule, module):
+    """Over a synthetic run (squatting, splitting, rocking, driving, and from 0.5 to 0.9 s the
+    left wheel spinning up to 40 rad/s without grip, which the estimators' slip guard
+    discounts): every output the same to 1e-9, the same updates discounted."""
     py_core, nat_core = _cores(robot, schedule)
     held = PoseCommand(base_height_m=0.48)
+    wheel = robot.joint_index("left_wheel")
     worst = {}
     for k, (t, quat, gyro, qj, dqj, pose) in enumerate(synthetic_inputs(robot, 3000, DT)):
         if k >= 2000:  # then the command is held: the IK converges and is skipped
             pose = held
+        if 500 <= k < 900:
+            dqj = dqj.copy()
+            dqj[wheel] += min(40.0, 0.4 * (k - 500))
         a = py_core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
         b = nat_core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
         sa, sb, pa, pb = a.state, b.state, a.state.pendulum, b.state.pendulum
@@ -78,6 +85,7 @@ def test_native_tick_equals_the_python_tick(robot, schedule, module):
     print("\nworst native-vs-Python difference:", {k: f"{v:.1e}" for k, v in worst.items()})
     assert max(worst.values()) <= TOL, worst
     assert (nat_core.ik.solves, nat_core.ik.failures) == (py_core.ik.solves, py_core.ik.failures)
+    assert nat_core.estimator.slip_ticks == py_core.estimator.slip_ticks > 300  # most of the spin's 400
     assert py_core._ik_converged  # the held pose was reached: the last ticks skipped the QP
     assert (nat_core.x_ref, nat_core.psi_ref) == pytest.approx((py_core.x_ref, py_core.psi_ref), abs=TOL)
 

@@ -81,7 +81,10 @@ def _yaw_unwrapped(yaws):
 def test_balances_30_s_at_nominal_height(run):
     start = run.start_balancing()
     run.wait(1.0)  # settling
+    slips = run.client.mode()["counters"]["wheel_slip_ticks"]
     samples = run.sample(29.0, every_s=0.05)
+    # both wheels rolled: the speed estimate discounted neither (its slip guard stayed out)
+    assert run.client.mode()["counters"]["wheel_slip_ticks"] == slips
     tilt = np.array([tel["lqr_state"][2] - tel["lqr_reference"][2] for tel, _ in samples])
     pitch = np.array([tr["base_rpy_rad"][1] for _, tr in samples])
     end = samples[-1][1]

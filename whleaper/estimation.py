@@ -74,6 +74,12 @@ def _skew_mul(a, b) -> tuple[float, float, float]:
     return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
+#: The wheels' rolling speeds may disagree by this much [m/s] (measurement noise, scrub in a
+#: turn; 0.03 at most in the simulated scenarios) before the one running away from the last
+#: estimate is discounted (StateEstimator). The estimate can be off by half of it as a slip starts.
+SLIP_DEADBAND_M_S = 0.2
+
+
 class StateEstimator:
     """Estimates the LQR state ``[x, ẋ, θ, θ̇]`` and ``[ψ, ψ̇]`` from IMU and encoders."""
 
@@ -92,6 +98,7 @@ class StateEstimator:
                            - data.oMf[leg.wheel_center_frame_id].translation) < 1e-12
             for leg in robot.legs.values())
         self._left, self._right = robot.legs["left"], robot.legs["right"]
+        self.slip_ticks = 0  # updates where a wheel's slip was discounted (see _slip_guarded_speed)
         self.reset()
 
     def reset(self, x_m: float = 0.0, psi_rad: float | None = None) -> None:
@@ -99,6 +106,28 @@ class StateEstimator:
         self._psi = psi_rad
         self._x_dot_prev: float | None = None
         self._t_prev: float | None = None
+
+    def _slip_guarded_speed(self, roll_l: float, roll_r: float, kin_diff: float) -> float:
+        """The wheel midpoint's forward speed from the wheels' rolling speeds ``roll_l``, ``roll_r``
+        (each centre's, if its wheel rolls without slipping) and ``kin_diff``, the difference of
+        the centres' forward speeds the legs and the base's rotation make (kinematics, no wheel).
+
+        Rolling, each wheel says the midpoint moves at its rolling speed plus half the
+        kinematic difference; both say the same, and the speed is their mean. A wheel that spins
+        (unloaded, under its torque) or skids makes them disagree: past a dead band of
+        ``SLIP_DEADBAND_M_S`` the speed moves from the mean to the wheel nearer the last
+        estimate (the other runs away), wholly so at twice the band; ``slip_ticks`` counts the
+        updates with a wheel discounted."""
+        s_l, s_r = roll_l - 0.5 * kin_diff, roll_r + 0.5 * kin_diff
+        mean = 0.5 * (s_l + s_r)
+        excess = abs(s_l - s_r) - SLIP_DEADBAND_M_S
+        prev = self._x_dot_prev
+        if excess <= 0.0 or prev is None:
+            return mean
+        self.slip_ticks += 1
+        nearer = s_l if abs(s_l - prev) <= abs(s_r - prev) else s_r
+        w = min(1.0, excess / SLIP_DEADBAND_M_S)
+        return (1.0 - w) * mean + w * nearer
 
     def update(self, t_s: float, imu_quat_wxyz, gyro_rad_s, joint_positions, joint_velocities, *,
                checked: bool = False) -> EstimatedState:
@@ -150,10 +179,11 @@ class StateEstimator:
         rdx, rdz = _dot(rdot, x_ax), _dot(rdot, z_ax)
         theta_dot = (rdx * rz - rdz * rx) / (rx * rx + rz * rz)
         # Rolling: centre velocity = ω_wheel × (c − p_contact), ω_wheel absolute, in base axes.
-        speed = 0.0
+        rolling = []
         for c, p, jid in ((cl, p_l, wl), (cr, p_r, wr)):
             w_abs = pin.getVelocity(model, data, jid, _LWA).angular.tolist()
-            speed += 0.5 * _dot(_skew_mul(w_abs, (c[0] - p[0], c[1] - p[1], c[2] - p[2])), x_ax)
+            rolling.append(_dot(_skew_mul(w_abs, (c[0] - p[0], c[1] - p[1], c[2] - p[2])), x_ax))
+        speed = self._slip_guarded_speed(rolling[0], rolling[1], _dot(vc_l, x_ax) - _dot(vc_r, x_ax))
         # Axle heading in the world and its rate: rotation of the centre line about the up axis.
         lx, ly, lz = cl[0] - cr[0], cl[1] - cr[1], cl[2] - cr[2]
         inv = 1.0 / math.sqrt(lx * lx + ly * ly + lz * lz)

@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..estimation import EstimatedState
+from ..estimation import SLIP_DEADBAND_M_S, EstimatedState
 from ..lqr import ScheduledGain
 from ..pendulum import EquivalentPendulum
 
@@ -25,7 +25,7 @@ _NAN = math.nan
 _SCALARS = ("wheel_torque_left", "wheel_torque_right", "roll", "pitch", "yaw", "theta", "theta_dot", "x", "x_dot",
             "psi", "psi_dot", "m_p", "I_p", "l_p", "tilt_offset", "wheel_track", "yaw_inertia", "theta_eq",
             "torque_eq", "in_range", "x_ref", "psi_ref", "ik_steps", "ik_failures", "ik_converged",
-            "refresh_targets")
+            "refresh_targets", "slip")
 
 
 def native_spec(core) -> dict:
@@ -48,6 +48,7 @@ def native_spec(core) -> dict:
         cont_k=robot._cont_k.tolist(), cont_q=robot._cont_q.tolist(), idx_v=robot.idx_v.tolist(),
         q_neutral=robot._q_neutral, effort=robot.effort_nm, legs=legs,
         imu_aligned=est._imu_aligned, base_r_imu=est._base_r_imu, wheel_com_at_centre=est._wheel_com_at_centre,
+        slip_deadband=SLIP_DEADBAND_M_S,
         wheel_radius=robot.wheel_radius_m, wheel_mass=robot.wheel_mass_kg, wheel_spin_inertia=robot.wheel_spin_inertia,
         gravity=ff._g, weight=ff._weight, dt=core.dt,
         l_grid=schedule.l_grid.tolist(), i_grid=schedule.i_grid.tolist(), b_grid=schedule.b_grid.tolist(),
@@ -113,8 +114,9 @@ class NativeTick:
         s = self._s
         (m_l, m_r, roll, pitch, yaw, theta, theta_dot, x, x_dot, psi, psi_dot, m_p, i_p, l_p, tilt, track,
          yaw_inertia, theta_eq, torque_eq, in_range, x_ref, psi_ref, steps, failures, converged,
-         refresh) = out[s["scalars"]].tolist()
+         refresh, slip) = out[s["scalars"]].tolist()
         est.x_m, est._psi, est._t_prev, est._x_dot_prev = x, psi, t_s, x_dot
+        est.slip_ticks += int(slip)
         core.x_ref, core.psi_ref = x_ref, psi_ref
         if run_ik:
             ik.solves += int(steps)

@@ -134,11 +134,11 @@ const char* const kScalarNames[] = {
     "wheel_torque_left", "wheel_torque_right", "roll", "pitch", "yaw", "theta", "theta_dot", "x",
     "x_dot", "psi", "psi_dot", "m_p", "I_p", "l_p", "tilt_offset", "wheel_track", "yaw_inertia",
     "theta_eq", "torque_eq", "in_range", "x_ref", "psi_ref", "ik_steps", "ik_failures",
-    "ik_converged", "refresh_targets"};
+    "ik_converged", "refresh_targets", "slip"};
 enum Scalar : int {
   kTorqueL, kTorqueR, kRoll, kPitch, kYaw, kTheta, kThetaDot, kX, kXDot, kPsi, kPsiDot, kMp, kIp,
   kLp, kTilt, kTrack, kYawInertia, kThetaEq, kTorqueEq, kInRange, kXRef, kPsiRef, kIkSteps,
-  kIkFailures, kIkConverged, kRefreshTargets, kNumScalars};
+  kIkFailures, kIkConverged, kRefreshTargets, kSlip, kNumScalars};
 
 struct Leg {  // model.Leg
   std::vector<int> pose_idx, pose_idx_v;  // joint-array indices, Pinocchio velocity indices
@@ -212,6 +212,7 @@ class NativeCore {
     imu_aligned_ = spec["imu_aligned"].cast<bool>();
     base_r_imu_ = spec["base_r_imu"].cast<Eigen::Matrix3d>();
     wheel_com_at_centre_ = spec["wheel_com_at_centre"].cast<bool>();
+    slip_deadband_ = spec["slip_deadband"].cast<double>();
     radius_ = spec["wheel_radius"].cast<double>();
     wheel_mass_ = spec["wheel_mass"].cast<double>();
     spin_inertia_ = spec["wheel_spin_inertia"].cast<double>();
@@ -368,7 +369,7 @@ class NativeCore {
     const double rdx = dot(rdot, x_ax), rdz = dot(rdot, z_ax);
     const double theta_dot = (rdx * rz - rdz * rx) / (rx * rx + rz * rz);
     // Rolling: centre velocity = ω_wheel × (c − p_contact), ω_wheel absolute, in base axes.
-    double x_dot = 0.0;
+    double rolling[2];
     const Vec3* centres[2] = {&cl, &cr};
     const Vec3* contacts[2] = {&p_l, &p_r};
     const int wheels[2] = {wl, wr};
@@ -376,7 +377,19 @@ class NativeCore {
       const Vec3 w_abs = to_vec3(pin::getVelocity(model_, data_, wheels[i], kLWA).angular());
       const Vec3& c = *centres[i];
       const Vec3& p = *contacts[i];
-      x_dot += 0.5 * dot(cross(w_abs, {c[0] - p[0], c[1] - p[1], c[2] - p[2]}), x_ax);
+      rolling[i] = dot(cross(w_abs, {c[0] - p[0], c[1] - p[1], c[2] - p[2]}), x_ax);
+    }
+    // StateEstimator._slip_guarded_speed: each wheel's midpoint speed; past the dead band, the
+    // one nearer the last estimate.
+    const double kin_diff = dot(vc_l, x_ax) - dot(vc_r, x_ax);
+    const double s_l = rolling[0] - 0.5 * kin_diff, s_r = rolling[1] + 0.5 * kin_diff;
+    double x_dot = 0.5 * (s_l + s_r);
+    const double excess = std::abs(s_l - s_r) - slip_deadband_;
+    const bool slip = excess > 0.0 && !std::isnan(t_prev);
+    if (slip) {
+      const double nearer = std::abs(s_l - x_dot_prev) <= std::abs(s_r - x_dot_prev) ? s_l : s_r;
+      const double w = std::min(1.0, excess / slip_deadband_);
+      x_dot = (1.0 - w) * x_dot + w * nearer;
     }
     // Axle heading in the world and its rate.
     const double lx = cl[0] - cr[0], ly = cl[1] - cr[1], lz = cl[2] - cr[2];
@@ -473,7 +486,8 @@ class NativeCore {
     const double scalars[kNumScalars] = {
         m_wl, m_wr, roll, pitch, yaw, theta, theta_dot, x_m, x_dot, psi, psi_dot, m_p, I_p, l_p, tilt,
         track, yaw_inertia, theta_eq, torque_eq, in_range ? 1.0 : 0.0, x_ref, psi_ref,
-        static_cast<double>(steps), static_cast<double>(failures), converged ? 1.0 : 0.0, refresh ? 1.0 : 0.0};
+        static_cast<double>(steps), static_cast<double>(failures), converged ? 1.0 : 0.0, refresh ? 1.0 : 0.0,
+        slip ? 1.0 : 0.0};
     std::copy(scalars, scalars + kNumScalars, sc);
     return result;
   }
@@ -639,6 +653,7 @@ class NativeCore {
   VectorXd q_neutral_, effort_, q_, v_;
   std::vector<Leg> legs_;
   bool imu_aligned_ = true, wheel_com_at_centre_ = true;
+  double slip_deadband_ = 0.2;  // estimation.SLIP_DEADBAND_M_S
   Eigen::Matrix3d base_r_imu_;
   double radius_ = 0.0, wheel_mass_ = 0.0, spin_inertia_ = 0.0, g_ = 0.0, weight_ = 0.0, dt_ = 0.0;
   double l0_ = 0.0, dl_ = 0.0, i0_ = 0.0, di_ = 0.0, b0_ = 0.0, db_ = 0.0;
