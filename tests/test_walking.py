@@ -117,6 +117,65 @@ def test_the_striding_reference_places_the_swing_foot_ahead_by_the_commanded_spe
     assert still == pytest.approx(reference_offsets(joints, 0.1, 0.04), abs=1e-12)
 
 
+def test_a_lateral_stride_gain_widens_the_sideways_step_only(robot):
+    """``lateral_gain`` 1.6 at 0.3 m/s forward, 0.1 m/s left: each wheel's sideways excursion at
+    the start of a swing is 1.6 × the 1.5 cm of the plain stride (2.4 cm), its forward one the
+    same 4.5 cm, its lift the same 4 cm; a policy file's gain outside [0.5, 3] is refused."""
+    from whleaper.walking import lateral_stride_gain
+    joints = LegJoints.for_robot(robot)
+    q_stand = stand_pose(robot)
+    stand = wheel_centres(robot, q_stand)
+    quarter = 0.25 * GAIT_PERIOD_S * np.array([0.3, 1.6 * 0.1])
+
+    def offsets(t, gain):
+        q = joint_targets(joints, q_stand, np.zeros(2), robot.lower_rad, robot.upper_rad, np.zeros(ACTION_SIZE),
+                          reference_offsets(joints, t, 0.04, (0.3, 0.1, 0.0), gain))
+        return {side: c - stand[side] for side, c in wheel_centres(robot, q).items()}
+
+    start, mid = offsets(0.0, 1.6), offsets(0.25 * GAIT_PERIOD_S, 1.6)
+    assert start["right"][:2] == pytest.approx(-quarter, abs=1e-3)
+    assert start["left"][:2] == pytest.approx(quarter, abs=1e-3)
+    assert mid["right"][2] == pytest.approx(0.04, abs=1e-6)
+    plain = offsets(0.0, 1.0)["left"]
+    assert plain[1] == pytest.approx(0.015, abs=1e-3) and start["left"][1] / plain[1] == pytest.approx(1.6, abs=0.01)
+    assert lateral_stride_gain({}) == 1.0 and lateral_stride_gain({"lateral_stride_gain": 1.6}) == 1.6
+    for bad in (0.2, 4.0, "wide", True, float("nan")):
+        with pytest.raises(PolicyFileError, match="lateral_stride_gain"):
+            lateral_stride_gain({"lateral_stride_gain": bad})
+    with pytest.raises(PolicyFileError, match="lateral_stride_gain"):  # a policy file with one does not load
+        constant_policy(0.0, lateral_stride_gain=9.0)
+
+
+def test_the_walker_strides_sideways_as_wide_as_the_acting_policy_was_trained(robot):
+    """The walking policy (gain 1) and a sideways one trained on a 1.6× sideways stride: while
+    the sideways policy acts on a 0.1 m/s lateral command, the hip rolls' targets are the
+    reference's with its gain (the actions are zero), not the walking policy's."""
+    from whleaper.walker import Walker
+    joints = LegJoints.for_robot(robot)
+    wide = constant_policy(0.0, role="sideways", stride=True, lateral_stride_gain=1.6)
+    walker = Walker(robot, constant_policy(0.0, stride=True), sideways=wide)
+    q = stand_pose(robot)
+    walker.start_policy(0.0, q)
+    cmd = np.array([0.0, 0.1, 0.0])
+    t = 0.0
+    walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), cmd)
+    while walker.active == "walk":
+        t = round(t + 0.02, 6)
+        walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), cmd)
+    rolls = [joints.legs[0], joints.legs[4]]
+    widened = []
+    for _ in range(15):  # half a gait period and more
+        t = round(t + 0.02, 6)
+        phase = walker.policy_t
+        q_des, _, _ = walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), cmd)
+        ref = {gain: joint_targets(joints, walker.q_stand, walker.wheel_hold, robot.lower_rad, robot.upper_rad,
+                                   np.zeros(ACTION_SIZE), reference_offsets(joints, phase, walker.lift_m, cmd, gain))
+               for gain in (1.6, 1.0)}
+        assert q_des == pytest.approx(ref[1.6], abs=1e-9)
+        widened.append(np.abs(ref[1.6][rolls] - ref[1.0][rolls]).max())
+    assert max(widened) > 0.015  # 0.6 × the 0.037 rad of hip roll a 1.5 cm sideways stride asks
+
+
 def test_policy_file_round_trips_and_bad_files_are_refused(tmp_path):
     policy = random_policy()
     path = tmp_path / "p.npz"
@@ -771,6 +830,26 @@ def test_the_heading_term_rewards_holding_the_heading_the_command_turns_and_drop
     assert turning.heading_ref - ref0 == pytest.approx(0.5 * 10 * POLICY_DT_S)
 
 
+def test_the_training_environment_strides_sideways_with_its_lateral_stride_gain():
+    """Asked 0.1 m/s to the left with the striding reference and ``lateral_stride_gain`` 1.6, the
+    environment's reference (which the actions are added to, and imitation rewards) is the
+    library's with that gain; a gain out of [0.5, 3] is refused."""
+    from training.walk_env import WalkEnv
+    env = WalkEnv(seed=2, randomize=False, command=(0.0, 0.1, 0.0), reference_lift_m=0.04, reference_stride=True,
+                  lateral_stride_gain=1.6)
+    env.reset(seed=2)
+    widths = []
+    for _ in range(8):
+        phase = env.phase_t
+        env.step(np.zeros(ACTION_SIZE))
+        assert env.reference == pytest.approx(reference_offsets(env.joints, phase, 0.04, (0.0, 0.1, 0.0), 1.6), abs=1e-12)
+        widths.append(np.abs(env.reference - reference_offsets(env.joints, phase, 0.04, (0.0, 0.1, 0.0))).max())
+    env.close()
+    assert max(widths) > 0.015
+    with pytest.raises(PolicyFileError, match="lateral_stride_gain"):
+        WalkEnv(lateral_stride_gain=0.1)
+
+
 def test_the_imitation_term_rewards_legs_on_the_reference_gait_and_drops_for_legs_off_it():
     """Standing still on the reference gait's own pose (no lift) keeps ``imitation`` near 1; with
     the 4 cm lift asked and the legs held straight, the swing knee is 2δ ≈ 0.4 rad off it at
@@ -836,17 +915,19 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     # Resumed as a sideways policy with a stiffer hip roll: its file says so, for the controller.
     again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3", "--role", "sideways", "--lateral-share", "1",
                                   "--leg-kp", "150,30,40,60", "--keep-policies", "--save-every", "1024",
-                                  "--lateral-speed", "0.1,0.15", "--lateral-side", "left"],
+                                  "--lateral-speed", "0.1,0.15", "--lateral-side", "left", "--lateral-stride-gain", "1.6"],
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
     meta = MlpPolicy.load(out).meta
     assert meta["role"] == "sideways" and meta["leg_kp"] == [150.0, 30.0, 40.0, 60.0] and "leg_kd" not in meta
-    assert meta["lateral_speed_m_s"] == [0.1, 0.15]
+    assert meta["lateral_speed_m_s"] == [0.1, 0.15] and meta["lateral_stride_gain"] == 1.6
     assert meta["lateral_side"] == "left" and meta["mirrored_side"] == "right"  # the controller mirrors it to the right
     assert (run / "policies" / "walk_2048.npz").is_file()
     bad = subprocess.run(cmd + ["--leg-kp", "150,30"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert bad.returncode == 2 and "four positive kp" in bad.stderr
+    too_wide = subprocess.run(cmd + ["--lateral-stride-gain", "5"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert too_wide.returncode == 2 and "--lateral-stride-gain 5.0" in too_wide.stderr
     too_fast = subprocess.run(cmd + ["--lateral-speed", "0.1,0.3"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert too_fast.returncode == 2 and "command range" in too_fast.stderr
     # Exploration reset to a standard deviation of e^-2.3 ≈ 0.10 (from the initial e^-1.5 ≈ 0.22),

@@ -87,7 +87,7 @@ def stage_setting(index: int, name: str, default: float) -> float:
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
              wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None,
-             lateral_side: str = "both"):
+             lateral_side: str = "both", lateral_stride_gain: float = 1.0):
     """A picklable factory of the ``rank``-th environment (worker processes build their own);
     ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
@@ -95,7 +95,8 @@ def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lat
     extra = {} if lateral_speed_m_s is None else {"lateral_speed_m_s": lateral_speed_m_s}
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
-                   wheel_speed_hold=wheel_speed_hold, lateral_side=lateral_side, **extra)
+                   wheel_speed_hold=wheel_speed_hold, lateral_side=lateral_side,
+                   lateral_stride_gain=lateral_stride_gain, **extra)
 
 
 def export(model, vecnorm, path: Path, meta: dict) -> Path:
@@ -173,6 +174,10 @@ def main(argv=None) -> int:
     p.add_argument("--lateral-side", choices=["both", "left", "right"], default="both",
                    help="the way the sideways commands go (default both); a policy trained one way walks the other "
                         "on the robot's mirror image (its metadata's mirrored_side)")
+    p.add_argument("--lateral-stride-gain", type=float, default=1.0, metavar="G",
+                   help="the reference gait's sideways stride scaled by G (in [0.5, 3]; default 1: the stride that "
+                        "moves the base at the commanded speed over a standing wheel that does not slip); kept in "
+                        "the policy's metadata")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
@@ -222,6 +227,8 @@ def main(argv=None) -> int:
             lateral_speed = check_lateral_speed(args.lateral_speed.split(","))
         except ValueError as exc:
             p.error(f"--lateral-speed {args.lateral_speed}: {exc}")
+    if not 0.5 <= args.lateral_stride_gain <= 3.0:
+        p.error(f"--lateral-stride-gain {args.lateral_stride_gain}: expected a number in [0.5, 3]")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:
@@ -236,7 +243,8 @@ def main(argv=None) -> int:
         except PolicyFileError as exc:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
-                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side)
+                    leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side,
+                    args.lateral_stride_gain)
            for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
@@ -260,6 +268,8 @@ def main(argv=None) -> int:
     meta = {"config": name, "locked": sorted(args.lock), "physics_dt": args.physics_dt, "algorithm": "PPO (stable-baselines3)"}
     if args.lateral_share:
         meta["lateral_share"] = args.lateral_share
+    if args.lateral_stride_gain != 1.0:
+        meta["lateral_stride_gain"] = args.lateral_stride_gain
     if args.lateral_yaw:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
     if lateral_speed:

@@ -32,6 +32,7 @@ from whleaper.model import load_whleaper
 from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
                               LegJoints, WheelHeadingHold, WheelSpeedHold, gravity_in_base, joint_targets, observation,
                               reference_offsets, stand_pose, walk_gains)
+from whleaper.walking import lateral_stride_gain as check_stride_gain
 
 #: Reward weights (per policy step).
 WEIGHTS = {
@@ -113,7 +114,8 @@ class WalkEnv(gym.Env):
     ``wheel_heading_hold``: the heading held by the wheels outside the policy
     (:class:`whleaper.walking.WheelHeadingHold`, from each drawn command's start, turned at its yaw
     rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata);
-    ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
+    ``lateral_stride_gain``: the reference's sideways stride scaled by this
+    (:func:`whleaper.walking.reference_offsets`); ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
     on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start)."""
 
     metadata = {"render_modes": []}
@@ -123,7 +125,7 @@ class WalkEnv(gym.Env):
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
                  lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
                  wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S,
-                 lateral_side: str = "both"):
+                 lateral_side: str = "both", lateral_stride_gain: float = 1.0):
         self.weights = {**WEIGHTS, **(weights or {})}
         if lateral_side not in LATERAL_SIDES:
             raise ValueError(f"lateral_side {lateral_side!r}: expected one of {sorted(LATERAL_SIDES)}")
@@ -135,6 +137,7 @@ class WalkEnv(gym.Env):
         self.lateral_yaw_rad_s = float(lateral_yaw_rad_s)
         self.reference_lift_m = float(reference_lift_m)
         self.reference_stride = bool(reference_stride)
+        self.lateral_stride_gain = check_stride_gain({"lateral_stride_gain": lateral_stride_gain})
         self.robot = load_whleaper()
         self.world = SimWorld(self.robot, dt=physics_dt, seed=seed)
         self.substeps = max(1, round(POLICY_DT_S / physics_dt))
@@ -212,7 +215,7 @@ class WalkEnv(gym.Env):
             if self.odometry.full:
                 self.wheel_hold = self.wheel_hold + self.speed_hold.update(float(v[0]), self.command[0], POLICY_DT_S)
         self.reference = reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
-                                           self.command if self.reference_stride else None)
+                                           self.command if self.reference_stride else None, self.lateral_stride_gain)
         q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action, self.reference)
         command = (q_des, self._zero, self.kp, self.kd, self._zero)
         tau_sq = 0.0
@@ -357,11 +360,13 @@ class WalkEnv(gym.Env):
 def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict | None = None,
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
                   leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False,
-                  lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S, lateral_side: str = "both"):
+                  lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S, lateral_side: str = "both",
+                  lateral_stride_gain: float = 1.0):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
                            reference_lift_m=reference_lift_m, lateral_share=lateral_share,
                            lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
                            wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold,
-                           lateral_speed_m_s=lateral_speed_m_s, lateral_side=lateral_side))
+                           lateral_speed_m_s=lateral_speed_m_s, lateral_side=lateral_side,
+                           lateral_stride_gain=lateral_stride_gain))

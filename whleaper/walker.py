@@ -48,7 +48,7 @@ from .ik import PoseCommand
 from .model import RobotModel
 from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, PolicyFileError,
                       RobotMirror, WheelHeadingHold, WheelSpeedHold, gravity_in_base, heading_of, joint_targets, observation,
-                      reference_offsets, stand_pose, walk_gains)
+                      lateral_stride_gain, reference_offsets, stand_pose, walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
@@ -198,6 +198,8 @@ class Walker:
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
         self.stride = bool(policy.meta.get("stride", False))
+        # each policy's sideways stride in the reference (the shared gait clock, its own width)
+        self._lateral_gain = {role: lateral_stride_gain(p.meta) for role, p in self.policies.items() if p is not None}
         # The speed and heading loops of _track, for a policy checked with them through the
         # processes (its file's metadata says so; the 8- and 6-DOF policies fell with them).
         self.loops = bool(policy.meta.get("tracking_loops", False))
@@ -286,7 +288,8 @@ class Walker:
                                                                                 float(cmd[0]), POLICY_DT_S)
                 self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
                                            reference_offsets(self.joints, self.policy_t, self.lift_m,
-                                                             cmd if self.stride else None))
+                                                             cmd if self.stride else None,
+                                                             self._lateral_gain[self.active]))
                 self.last_action = action
                 self.policy_t += POLICY_DT_S
                 self.next_policy_t += POLICY_DT_S

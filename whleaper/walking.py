@@ -133,7 +133,8 @@ def swing_foot(phase_t_s: float) -> tuple[int, float]:
     return (1, 2.0 * phi) if phi < 0.5 else (0, 2.0 * phi - 1.0)
 
 
-def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, command=None) -> np.ndarray:
+def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, command=None,
+                      lateral_gain: float = 1.0) -> np.ndarray:
     """The reference gait the policy's leg actions are added to. Eight offsets [rad], the legs'
     order of :class:`LegJoints`; zero when ``lift_m`` is 0 (a policy trained without a reference).
 
@@ -142,7 +143,9 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, comman
     - Stride, when ``command`` (forward, lateral m/s, …) is given: each wheel's position under its
       hip goes from ``v T/4`` ahead to ``v T/4`` behind over its stance (so the base moves at ``v``
       over the standing foot) and back over its swing, by a cosine: hip pitch (forward) and hip roll
-      (sideways) turn the whole leg about the hip."""
+      (sideways) turn the whole leg about the hip. ``lateral_gain`` scales the sideways stride
+      (a policy's ``lateral_stride_gain``: a wheel's sideways step lands short of where the
+      reference puts it, so a gait trained on a wider one walks nearer the commanded speed)."""
     out = np.zeros(len(joints.legs))
     if lift_m <= 0.0:
         return out
@@ -155,6 +158,7 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, comman
     out[swing * per_leg + 3] = 2.0 * delta  # knee
     if command is not None:
         half = 0.25 * GAIT_PERIOD_S * np.clip(np.asarray(command, float)[:2], COMMAND_RANGE[:2, 0], COMMAND_RANGE[:2, 1])
+        half[1] *= lateral_gain
         for leg in (0, 1):
             # Where the wheel is under the hip, in units of ``half``: −1 (behind) → +1 (ahead) in swing.
             where = -math.cos(math.pi * s) if leg == swing else math.cos(math.pi * s)
@@ -269,6 +273,16 @@ def leg_gains(meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
         raise PolicyFileError(f"leg gains kp {kp.tolist()}, kd {kd.tolist()}: expected four positive kp "
                               "and four non-negative kd (hip roll, yaw, pitch, knee)")
     return kp, kd
+
+
+def lateral_stride_gain(meta: dict | None = None) -> float:
+    """The sideways stride's scale in a policy's reference gait (``lateral_stride_gain`` of its
+    metadata, else 1: :func:`reference_offsets`' ``lateral_gain``); PolicyFileError unless it is
+    a number in [0.5, 3]."""
+    value = (meta or {}).get("lateral_stride_gain", 1.0)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.5 <= value <= 3.0:
+        raise PolicyFileError(f"lateral_stride_gain {value!r}: expected a number in [0.5, 3]")
+    return float(value)
 
 
 def walk_gains(robot: RobotModel, joints: LegJoints, meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -403,6 +417,7 @@ class MlpPolicy:
         self.clip_obs = float(clip_obs)
         self.meta = dict(meta or {})
         leg_gains(self.meta)  # a file with bad leg gains is refused when it loads, not when WALK starts
+        lateral_stride_gain(self.meta)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = np.clip((obs - self.obs_mean) * self.obs_scale, -self.clip_obs, self.clip_obs)
