@@ -3,8 +3,8 @@ committed policies (policies/walk_10dof.npz, walk_8dof.npz, walk_6dof.npz) run b
 the simulator's robot. Seeded runs with IMU noise (gyro 0.005 rad/s, accelerometer 0.05 m/s² std).
 
 The committed policies step, stay up and stop; walking forward, the controller's heading and
-speed loops around the 10-DOF one (whleaper.walker) bring it near the commanded speed (see the
-README). Walking sideways, the controller hands the pure sideways command to the committed sideways
+speed loops around the 10-DOF one (whleaper.walker) bring it near the commanded speed, and after
+a stop a hold keeps it from drifting (see the README). Walking sideways, the controller hands the pure sideways command to the committed sideways
 policy (policies/walk_10dof_sideways.npz; to the right, on the robot's mirror image); the test
 checks its runs against bounds below the figures of seeded runs, not the scenario's 0.6 m in
 10 s, which it reaches in 13 of 20 to the left."""
@@ -44,8 +44,9 @@ def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(
     """0.3 m/s for 20 s, then zero: 25 s in WALK without a fall, at least 1.5 m forward along its
     first heading (measured 1.8–5.2 m, median 4.6 m, in 10 seeds, and 2.1–5.5 m in 35 runs of
     earlier versions; 0.9–4.1 m without the heading and speed loops; the scenario asks 4), and
-    within 0.3 m of standing still over the last 1.5 s (it steps in place; measured 0.04–0.28 m;
-    the scenario asks 0.15).
+    within the scenario's 0.15 m of standing still over the last 1.5 s (it steps in place, held
+    against its drift after the stop: 0.04–0.13 m in 10 seeds, 0.04–0.17 m in 9 more on a loaded
+    machine; 0.06–0.28 m without the hold, within 0.15 m in 5 of 9).
 
     A policy that falls in one run of ten fails a single run one time in ten (a fresh-clone CI
     run had seed 7 fall after 4.9 s), so a second seed runs when the first misses: the test fails
@@ -55,7 +56,7 @@ def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(
         code, fig, out = run_scenario(noisy, "walk_forward", "--seed", seed, timeout_s=300.0)
         ok = (figure(fig, "fell") == 0.0 and figure(fig, "walk_s") >= 24.0
               and figure(fig, "forward_m") >= 1.5  # the same seed went 2.5-5.5 m: the low tail is a turn
-              and figure(fig, "distance_m") <= 0.3 and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)
+              and figure(fig, "distance_m") <= 0.15 and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)
         runs.append((seed, fig))
         if ok:
             break

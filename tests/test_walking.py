@@ -695,6 +695,43 @@ def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):
         Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, swing_lift_m=0.02, role="sideways"))
 
 
+def test_stopped_after_walking_the_policy_is_asked_back_against_its_drift_but_not_before_walking(robot):
+    """A robot whose odometry says it rolls forward (both wheels turning), asked to stand:
+    before any walk it is asked exactly that (stepping in place, no loop); after a forward
+    command and then a stop it is, after a gait period, asked to walk backwards: the hold PI's
+    proportional part (1.0 × the speed) growing with the integral to at most 0.15 m/s; never
+    sideways; a sideways command is the teleop's and ends the hold (the policy alone went on
+    0.06-0.28 m over 1.5 s, 1.5 s after a stop; with the hold 0.04-0.13 m)."""
+    from whleaper.walker import LegOdometry, WalkSettings
+    walker, q = looped_walker(robot)
+    dq = np.zeros(10)
+    dq[[robot.legs[s].wheel_idx for s in ("left", "right")]] = 1.0
+    v = LegOdometry(robot).update((1, 0, 0, 0), np.zeros(3), q, dq)[0]
+    assert v > 0.05  # rolling forward
+    window = round(GAIT_PERIOD_S / POLICY_DT_S)
+    t = 0.0
+    for _ in range(3 * window):  # stepping in place before walking: the policy as trained
+        walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
+        assert walker.policy_command == pytest.approx([0.0, 0.0, 0.0])
+        t = round(t + POLICY_DT_S, 6)
+    walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.2, 0.0, 0.0]))  # walks
+    t = round(t + POLICY_DT_S, 6)
+    asked = []
+    for _ in range(300):  # stopped
+        walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
+        asked.append(walker.policy_command.copy())
+        t = round(t + POLICY_DT_S, 6)
+    asked = np.array(asked)
+    s = WalkSettings()
+    assert asked[0, 0] == pytest.approx(-(s.hold_kp + s.hold_ki * POLICY_DT_S) * v, rel=0.05)  # the window is full
+    assert asked[-1, 0] == pytest.approx(-s.hold_max_m_s, abs=1e-3) and asked[:, 0].min() >= -s.hold_max_m_s - 1e-12
+    assert np.all(asked[:, 1:] == 0.0)
+    walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.0, 0.1, 0.0]))
+    assert walker.policy_command == pytest.approx([0.0, 0.1, 0.0])
+    walker.tick(round(t + POLICY_DT_S, 6), (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
+    assert walker.policy_command == pytest.approx([0.0, 0.0, 0.0])  # sideways ended the hold
+
+
 def test_leg_odometry_follows_the_simulated_base_velocity_while_the_policy_walks():
     """The committed policy walking at 0.3 m/s in the training environment (pybullet, no
     randomisation): the odometry's forward and lateral speed (median over a gait period) against

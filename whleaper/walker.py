@@ -16,7 +16,8 @@ The policy runs every :data:`whleaper.walking.POLICY_DECIMATION` ticks (50 Hz) o
 of :func:`whleaper.walking.observation`; between two evaluations the leg targets hold. For a policy
 file that asks for them (``tracking_loops`` in its metadata), two loops close around the policy
 walking forward or turning: a heading hold on the IMU's yaw and a forward-speed PI on
-:class:`LegOdometry`; they change only the command the policy sees, within its trained range.
+:class:`LegOdometry`; stopped after walking, a PI holds it against its forward drift. They change
+only the command the policy sees, within its trained range.
 The policy's joint targets are clamped to the joint ranges here and, like every command, by the
 robot side's limits.
 
@@ -78,6 +79,9 @@ class WalkSettings:
     speed_ki: float = 0.5  # [1/s] its integral (the policy walks slower than it is asked)
     speed_loop_min_m_s: float = 0.05  # the speed loop acts when asked at least this fast (forward)
     speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
+    hold_kp: float = 1.0  # stopped after walking: forward speed [m/s] → speed command [m/s]
+    hold_ki: float = 0.5  # [1/s] its integral (the displacement since the hold began)
+    hold_max_m_s: float = 0.15  # the most it asks, either way
     turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
     sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
@@ -218,6 +222,8 @@ class Walker:
         st = self.settings
         self._speed = _PI(st.speed_kp, st.speed_ki, *COMMAND_RANGE[0])
         self._heading = _PI(st.heading_kp, st.heading_ki, *COMMAND_RANGE[2])
+        self._hold = _PI(st.hold_kp, st.hold_ki, -st.hold_max_m_s, st.hold_max_m_s)
+        self._walked = False  # a forward speed or a turn was asked in WALK since the last standstill command
 
     def begin(self, t_s: float, pose: PoseCommand, speed_m_s: float, yaw_rate_rad_s: float) -> None:
         """Starts settling from the SLIDE command in force (``pose``, speeds)."""
@@ -321,7 +327,7 @@ class Walker:
                 self.wheel_speed.reset()
 
     def _track(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
-        """The command asked of the policy, still in its trained range: the teleop's, with two
+        """The command asked of the policy, still in its trained range: the teleop's, with
         loops closed around the policy while no lateral speed is asked.
 
         - **Forward speed**, PI on :class:`LegOdometry`'s, while a forward speed is asked: the
@@ -331,7 +337,16 @@ class Walker:
           (a forward speed or a yaw rate asked), turned at the commanded yaw rate: the policy
           drifts on its own (70-170° in 20 s walking forward, without this).
 
-        Standing (stepping in place), stopping and walking sideways, neither loop acts.
+        - **Stopped after walking** (a zero command in WALK after a forward speed or a turn), a
+          PI on the odometry's forward speed asks the policy back against its drift, at most
+          ``hold_max_m_s`` either way: 1.5 s after a stop, 0.04-0.13 m over 1.5 s with it (10
+          seeds of ``walk_forward`` through the processes), 0.06-0.28 m without. Not while it
+          steps in place before walking: a hold acting there too was followed by falls walking
+          forward (the switch test passed 8 of 10 twice on 2026-12-16; 1 of 14 runs fell on
+          2026-12-18).
+
+        Otherwise (stepping in place before walking, the stop before the hand-back, walking
+        sideways) no loop acts.
 
         Walking sideways the policy turns as it goes (its lateral gait is also a turn: 160-230°
         in 10 s at 0.1 m/s to the left): holding the heading against it (and a lateral speed PI
@@ -348,7 +363,17 @@ class Walker:
         heading = heading_of(quat_wxyz)
         c = float(cmd[0])
         moving = abs(c) >= s.speed_loop_min_m_s or abs(float(cmd[2])) >= s.turn_loop_min_rad_s
-        if self.phase != WalkPhase.WALK or not moving or abs(cmd[1]) >= s.speed_loop_min_m_s:
+        sideways = abs(cmd[1]) >= s.speed_loop_min_m_s
+        if self.phase != WalkPhase.WALK or sideways:
+            self._walked = False
+        elif moving:
+            self._walked = True
+        if self._walked and not moving:
+            if self.odometry.full:  # stopped after walking: back against the forward drift
+                out[0] = self._hold(float(cmd[0]), -float(v[0]), dt)
+        else:
+            self._hold.integral = 0.0
+        if self.phase != WalkPhase.WALK or not moving or sideways:
             # standing, stopping or sideways: the policy as trained; the loops start afresh
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
             self.policy_command = out
