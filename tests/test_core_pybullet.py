@@ -132,11 +132,9 @@ def test_a_sideways_push_that_lifts_a_wheel_does_not_send_the_speed_estimate_run
     the guard (its dead band made huge) the estimate ran to 5.8 m/s here and the LQR braked the
     robot over: what this test would see (pitch past 15°, or a fall)."""
     import whleaper.estimation as estimation
-    import whleaper.native.bridge as bridge
     from services.inprocess import InProcessLoop
-    if not guarded:
+    if not guarded:  # the Python and the native tick read it there
         monkeypatch.setattr(estimation, "SLIP_DEADBAND_M_S", 1e9)
-        monkeypatch.setattr(bridge, "SLIP_DEADBAND_M_S", 1e9)
     loop = InProcessLoop(robot)
     try:
         loop.balance()

@@ -227,8 +227,11 @@ def main(argv=None) -> int:
             lateral_speed = check_lateral_speed(args.lateral_speed.split(","))
         except ValueError as exc:
             p.error(f"--lateral-speed {args.lateral_speed}: {exc}")
-    if not 0.5 <= args.lateral_stride_gain <= 3.0:
-        p.error(f"--lateral-stride-gain {args.lateral_stride_gain}: expected a number in [0.5, 3]")
+    from whleaper.walking import PolicyFileError, lateral_stride_gain
+    try:
+        lateral_stride_gain({"lateral_stride_gain": args.lateral_stride_gain})
+    except PolicyFileError as exc:
+        p.error(f"--lateral-stride-gain {args.lateral_stride_gain}: {exc}")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:
@@ -237,7 +240,7 @@ def main(argv=None) -> int:
             except ValueError:
                 p.error(f"--{key.replace('_', '-')} {text}: expected four numbers")
     if leg_gains:
-        from whleaper.walking import PolicyFileError, leg_gains as check_leg_gains
+        from whleaper.walking import leg_gains as check_leg_gains
         try:
             check_leg_gains(leg_gains)
         except PolicyFileError as exc:

@@ -32,7 +32,7 @@ from whleaper.model import load_whleaper
 from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
                               LegJoints, WheelHeadingHold, WheelSpeedHold, gravity_in_base, joint_targets, observation,
                               reference_offsets, stand_pose, walk_gains)
-from whleaper.walking import lateral_stride_gain as check_stride_gain
+from whleaper.walking import lateral_stride_gain as check_stride_gain  # the name is the argument's below
 
 #: Reward weights (per policy step).
 WEIGHTS = {
@@ -114,9 +114,9 @@ class WalkEnv(gym.Env):
     ``wheel_heading_hold``: the heading held by the wheels outside the policy
     (:class:`whleaper.walking.WheelHeadingHold`, from each drawn command's start, turned at its yaw
     rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata);
-    ``lateral_stride_gain``: the reference's sideways stride scaled by this
-    (:func:`whleaper.walking.reference_offsets`); ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
-    on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start)."""
+    ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
+    on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start); ``lateral_stride_gain``:
+    the reference's sideways stride scaled by this (:func:`whleaper.walking.reference_offsets`)."""
 
     metadata = {"render_modes": []}
 

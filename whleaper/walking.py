@@ -144,8 +144,8 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, comman
       hip goes from ``v T/4`` ahead to ``v T/4`` behind over its stance (so the base moves at ``v``
       over the standing foot) and back over its swing, by a cosine: hip pitch (forward) and hip roll
       (sideways) turn the whole leg about the hip. ``lateral_gain`` scales the sideways stride
-      (a policy's ``lateral_stride_gain``: a wheel's sideways step lands short of where the
-      reference puts it, so a gait trained on a wider one walks nearer the commanded speed)."""
+      (a policy's ``lateral_stride_gain``; the policies walk sideways slower than the stride
+      says, and this widens it for training: see the README on what that did)."""
     out = np.zeros(len(joints.legs))
     if lift_m <= 0.0:
         return out

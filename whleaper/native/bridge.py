@@ -16,7 +16,8 @@ import math
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..estimation import SLIP_DEADBAND_M_S, EstimatedState
+from .. import estimation
+from ..estimation import EstimatedState
 from ..lqr import ScheduledGain
 from ..pendulum import EquivalentPendulum
 
@@ -48,7 +49,7 @@ def native_spec(core) -> dict:
         cont_k=robot._cont_k.tolist(), cont_q=robot._cont_q.tolist(), idx_v=robot.idx_v.tolist(),
         q_neutral=robot._q_neutral, effort=robot.effort_nm, legs=legs,
         imu_aligned=est._imu_aligned, base_r_imu=est._base_r_imu, wheel_com_at_centre=est._wheel_com_at_centre,
-        slip_deadband=SLIP_DEADBAND_M_S,
+        slip_deadband=estimation.SLIP_DEADBAND_M_S,
         wheel_radius=robot.wheel_radius_m, wheel_mass=robot.wheel_mass_kg, wheel_spin_inertia=robot.wheel_spin_inertia,
         gravity=ff._g, weight=ff._weight, dt=core.dt,
         l_grid=schedule.l_grid.tolist(), i_grid=schedule.i_grid.tolist(), b_grid=schedule.b_grid.tolist(),
