@@ -96,8 +96,13 @@ def live():
     # Lockstep: the browser's software rendering competes for this machine's two cores, and a
     # real-time simulator starved of its answers would damp the motors; in lockstep the robot
     # waits for its controller, and the page's behaviour is what is tested (bench/dashboard.py
-    # measures the real-time loop with the page open).
-    with Stack(timing="lockstep") as stack, StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
+    # measures the real-time loop with the page open). The control processes on the first CPU and
+    # the dashboard and browser on the others: a lockstep stack runs flat out (the simulator spins
+    # for its answers), and on both cores it left the niced browser so little that a fresh-clone
+    # CI run had a one-line script time out after 30 s.
+    cpus = sorted(os.sched_getaffinity(0))
+    with Stack(timing="lockstep", control_cpus=frozenset(cpus[:1])) as stack, \
+            StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
         client.start_balancing()
         port = free_port()
         dash = stack.start_child("dashboard", "clients.dashboard", stack.common() + ["--port", str(port)])
@@ -123,9 +128,13 @@ PITCH = "//*[normalize-space(text())='pitch [°]']/following::input[1]"
 def _page(driver) -> tuple[str, float, float] | None:
     """The status line, its robot time and the pitch shown, read in one go (one JS call: the page
     cannot change between them)."""
-    got = driver.execute_script(
-        "const x = (p) => document.evaluate(p, document, null, XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;"
-        f"const s = x(\"{STATUS}\"), p = x(\"{PITCH}\"); return s && p ? [s.innerText, p.value] : null;")
+    from selenium.common.exceptions import TimeoutException
+    try:
+        got = driver.execute_script(
+            "const x = (p) => document.evaluate(p, document, null, XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;"
+            f"const s = x(\"{STATUS}\"), p = x(\"{PITCH}\"); return s && p ? [s.innerText, p.value] : null;")
+    except TimeoutException:
+        return None  # the page's thread was busy past the script timeout: not read this time
     if not got:
         return None
     m = re.search(r"robot time ([0-9.]+) s", got[0])

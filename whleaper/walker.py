@@ -85,6 +85,7 @@ class WalkSettings:
     turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
     sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
+    sideways_ramp_s: float = 1.0  # [s] the sideways policy's lateral command ramps up over this after it takes over
 
 
 class _PI:
@@ -180,6 +181,7 @@ class Walker:
         self.active = "walk"  # the policy acting now
         self.mirrored = False  # whether it acts on the robot's mirror image (see mirrored_side)
         self.handovers = 0  # changes between the walking and the sideways policy, or of its side
+        self.handover_t = 0.0  # the gait clock (policy_t) at the last handover
         # The side a sideways policy walks to as the mirror image of its gait to the other side
         # (``mirrored_side`` in its metadata: it walks the other way better, or was trained only that way).
         self.mirrored_side = (sideways.meta.get("mirrored_side") if sideways is not None else None)
@@ -309,16 +311,24 @@ class Walker:
     def _choose(self, cmd: np.ndarray) -> None:
         """The policy for the command ``cmd`` (clipped; zero when stopping): the sideways one, where
         there is one, for a sideways command while walking (on the mirror image to its
-        ``mirrored_side``), else the walking one; a change only between two swings."""
+        ``mirrored_side``), else the walking one; a change only between two swings. A zero
+        command leaves the sideways policy acting, on its side: it stands where it walked and
+        keeps the stop before the hand-back (trained with a zero command in a fifth of its
+        commands; the walking policy taking over there was followed by falls, see the README)."""
         s = self.settings
         sideways = (self.policies["sideways"] is not None and self.phase == WalkPhase.WALK
                     and abs(float(cmd[1])) >= s.sideways_min_m_s
                     and abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[2])) < s.sideways_max_other)
+        still = (abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[1])) < s.sideways_min_m_s
+                 and abs(float(cmd[2])) < s.sideways_max_other)
+        if still and self.active == "sideways":
+            return  # it stops where it walked, on the same side
         want = "sideways" if sideways else "walk"
         mirrored = sideways and self.mirrored_side == ("left" if float(cmd[1]) > 0.0 else "right")
         if (want, mirrored) != (self.active, self.mirrored) and self._double_support():
             self.active, self.mirrored = want, mirrored
             self.handovers += 1
+            self.handover_t = self.policy_t
             # the loops start afresh (the sideways policy's heading hold from the heading then)
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
             if self.wheel_heading is not None:
@@ -388,7 +398,9 @@ class Walker:
         return out
 
     def _sideways_command(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
-        """The command asked of the sideways policy: the teleop's, with the heading held where
+        """The command asked of the sideways policy: the teleop's, its lateral speed ramped in over
+        ``sideways_ramp_s`` from the handover (asked the full speed at once it lurched and fell
+        in 6 of 40 runs to the right, 1 of 40 ramped), with the heading held where
         the policy was trained to follow a yaw rate while walking sideways (``lateral_yaw_rad_s``
         in its metadata: the authority of the hold); a policy trained without turning gets it
         unchanged (it cannot see its heading, only its yaw rate), and so does one whose heading the
@@ -396,6 +408,9 @@ class Walker:
         if self.loops or self._speed_held["sideways"]:
             self.odometry.update(quat_wxyz, gyro, q, dq)  # its window current for the hand-back and the speed hold
         out = np.array(cmd, float)
+        ramp = self.settings.sideways_ramp_s
+        if ramp > 0.0:
+            out[1] *= min(1.0, (self.policy_t - self.handover_t) / ramp)
         authority = float(self.policies["sideways"].meta.get("lateral_yaw_rad_s", 0.0))
         if authority > 0.0 and not self._wheel_held["sideways"]:
             out[2] = self._hold_heading(float(cmd[2]), heading_of(quat_wxyz),
