@@ -96,7 +96,9 @@ def test_the_8_and_6_dof_policies_walk_forward_on_robots_with_their_hips_locked(
 def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_heading(noisy, scenario, side, seeds):
     """0.1 m/s to the left (to the right) for 10 s, handed to the sideways policy (to the right on
     the robot's mirror image, as its file asks), then told to stand: no fall, at least 0.35 m the
-    asked way, the heading within 45° of where it started and less than 0.6 m forward or back.
+    asked way, the heading within 45° of where it started and less than 0.6 m forward or back,
+    and stopped: within 0.2 m of standing still over the last 1.5 s (measured 0.007-0.134 m,
+    median 0.06 m, in 20 runs, seeds 80-89 each way; the scenario asks 0.15 m).
     Measured (2026-12-18, with a recording client beside the stack; right seeds 40-79, left
     40-59): no fall in 37 of 40 to the right, 18 of 20 to the left; see the README's walking table. The command makes 1 m; the walking policy alone turned
     89-227° in an arc.
@@ -110,7 +112,8 @@ def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_he
         code, fig, out = run_scenario(noisy, scenario, "--seed", seed, timeout_s=300.0)
         ok = (figure(fig, "fell") == 0.0 and side * figure(fig, "lateral_m") >= 0.35
               and -45.0 <= figure(fig, "yaw_min_deg") and figure(fig, "yaw_max_deg") <= 45.0
-              and abs(figure(fig, "forward_m")) < 0.6 and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)
+              and abs(figure(fig, "forward_m")) < 0.6 and figure(fig, "distance_m") <= 0.2
+              and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)
         runs.append((seed, fig))
         if ok:
             break
