@@ -316,13 +316,11 @@ class Walker:
         keeps the stop before the hand-back (trained with a zero command in a fifth of its
         commands; the walking policy taking over there was followed by falls, see the README)."""
         s = self.settings
-        sideways = (self.policies["sideways"] is not None and self.phase == WalkPhase.WALK
-                    and abs(float(cmd[1])) >= s.sideways_min_m_s
-                    and abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[2])) < s.sideways_max_other)
-        still = (abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[1])) < s.sideways_min_m_s
-                 and abs(float(cmd[2])) < s.sideways_max_other)
-        if still and self.active == "sideways":
+        no_other = abs(float(cmd[0])) < s.sideways_max_other and abs(float(cmd[2])) < s.sideways_max_other
+        lateral = abs(float(cmd[1])) >= s.sideways_min_m_s
+        if no_other and not lateral and self.active == "sideways":
             return  # it stops where it walked, on the same side
+        sideways = self.policies["sideways"] is not None and self.phase == WalkPhase.WALK and lateral and no_other
         want = "sideways" if sideways else "walk"
         mirrored = sideways and self.mirrored_side == ("left" if float(cmd[1]) > 0.0 else "right")
         if (want, mirrored) != (self.active, self.mirrored) and self._double_support():
