@@ -944,6 +944,32 @@ def test_the_imitation_term_rewards_legs_on_the_reference_gait_and_drops_for_leg
     assert min(dips) < 0.33
 
 
+def test_a_narrow_swing_kernel_stops_paying_a_wheel_left_on_the_ground():
+    """The swing foot's height term against the reference's 4 cm half sine: a wheel kept on the
+    ground through the first swing (the actions cancelling the lift) still earns
+    exp(-(4/5)^2) = 53 % of it at the top on the default 5 cm kernel, and under 5 % on a 2 cm one
+    (``swing_kernel_m``); a width outside (0, 0.2] m is refused."""
+    from training.walk_env import SWING_KERNEL_M, WalkEnv
+    assert SWING_KERNEL_M == 0.05
+    lows = {}
+    for width in (0.05, 0.02):
+        env = WalkEnv(seed=1, randomize=False, command=(0.0, 0.0, 0.0), reference_lift_m=0.04,
+                      weights={"swing_height": 1.0}, swing_kernel_m=width)
+        env.reset(seed=1)
+        cancel = np.zeros(ACTION_SIZE)
+        terms = []
+        for _ in range(15):
+            cancel[:8] = -reference_offsets(env.joints, env.phase_t, 0.04) / ACTION_SCALE_RAD
+            env.step(cancel)
+            terms.append(env.reward_terms["swing_height"])
+        env.close()
+        lows[width] = min(terms)
+    assert lows[0.05] == pytest.approx(math.exp(-(0.04 / 0.05) ** 2), abs=0.12)
+    assert lows[0.02] < 0.05
+    with pytest.raises(ValueError, match="swing_kernel_m"):
+        WalkEnv(swing_kernel_m=0.0)
+
+
 def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
     from training.train_walk import CURRICULUM, stage_weights
     assert stage_weights(0, {}) == (0, {}, 0.0, False)

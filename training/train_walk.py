@@ -87,12 +87,14 @@ def stage_setting(index: int, name: str, default: float) -> float:
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
              wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None,
-             lateral_side: str = "both", lateral_stride_gain: float = 1.0):
+             lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float | None = None):
     """A picklable factory of the ``rank``-th environment (worker processes build their own);
     ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
     from training.walk_env import monitored_env
     extra = {} if lateral_speed_m_s is None else {"lateral_speed_m_s": lateral_speed_m_s}
+    if swing_kernel_m is not None:
+        extra["swing_kernel_m"] = swing_kernel_m
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
                    wheel_speed_hold=wheel_speed_hold, lateral_side=lateral_side,
@@ -178,6 +180,9 @@ def main(argv=None) -> int:
                    help="the reference gait's sideways stride scaled by G (in [0.5, 3]; default 1: the stride that "
                         "moves the base at the commanded speed over a standing wheel that does not slip); kept in "
                         "the policy's metadata")
+    p.add_argument("--swing-kernel-m", type=float, metavar="M",
+                   help="the width of the swing_height reward's kernel [m] (default training.walk_env.SWING_KERNEL_M, "
+                        "5 cm; narrower pays a wheel left on the ground less); kept in the policy's metadata")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
@@ -232,6 +237,8 @@ def main(argv=None) -> int:
         lateral_stride_gain({"lateral_stride_gain": args.lateral_stride_gain})
     except PolicyFileError as exc:
         p.error(f"--lateral-stride-gain {args.lateral_stride_gain}: {exc}")
+    if args.swing_kernel_m is not None and not 0.0 < args.swing_kernel_m <= 0.2:
+        p.error(f"--swing-kernel-m {args.swing_kernel_m}: expected a width in (0, 0.2] m")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:
@@ -247,7 +254,7 @@ def main(argv=None) -> int:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
                     leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side,
-                    args.lateral_stride_gain)
+                    args.lateral_stride_gain, args.swing_kernel_m)
            for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
@@ -273,6 +280,8 @@ def main(argv=None) -> int:
         meta["lateral_share"] = args.lateral_share
     if args.lateral_stride_gain != 1.0:
         meta["lateral_stride_gain"] = args.lateral_stride_gain
+    if args.swing_kernel_m is not None:
+        meta["swing_kernel_m"] = args.swing_kernel_m
     if args.lateral_yaw:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
     if lateral_speed:

@@ -64,6 +64,8 @@ WEIGHTS = {
 #: cancels the reference's lift and stride with its residuals loses it.
 
 
+#: the width of the swing foot's height kernel (``swing_height``) [m], by default
+SWING_KERNEL_M = 0.05
 #: the sideways commands' speed range [m/s] (``lateral_share``), either way
 LATERAL_SPEED_M_S = (0.05, 0.15)
 #: the ways the sideways commands go (``lateral_side``): their signs
@@ -116,7 +118,9 @@ class WalkEnv(gym.Env):
     rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata);
     ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
     on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start); ``lateral_stride_gain``:
-    the reference's sideways stride scaled by this (:func:`whleaper.walking.reference_offsets`)."""
+    the reference's sideways stride scaled by this (:func:`whleaper.walking.reference_offsets`);
+    ``swing_kernel_m``: the width of ``swing_height``'s kernel [m] (the default 5 cm pays a wheel
+    left on the ground 61 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %)."""
 
     metadata = {"render_modes": []}
 
@@ -125,8 +129,11 @@ class WalkEnv(gym.Env):
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
                  lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
                  wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S,
-                 lateral_side: str = "both", lateral_stride_gain: float = 1.0):
+                 lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M):
         self.weights = {**WEIGHTS, **(weights or {})}
+        if not 0.0 < swing_kernel_m <= 0.2:
+            raise ValueError(f"swing_kernel_m {swing_kernel_m}: expected a width in (0, 0.2] m")
+        self.swing_kernel_m = float(swing_kernel_m)
         if lateral_side not in LATERAL_SIDES:
             raise ValueError(f"lateral_side {lateral_side!r}: expected one of {sorted(LATERAL_SIDES)}")
         self._lateral_signs = LATERAL_SIDES[lateral_side]
@@ -334,7 +341,7 @@ class WalkEnv(gym.Env):
             z = pybullet.getLinkState(w.body, w.wheel_links[swing], physicsClientId=c)[0][2] - self.robot.wheel_radius_m
             lift = self.reference_lift_m or SWING_LIFT_M  # the reference's own lift where there is one
             ref = lift * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
-            swing_height = math.exp(-((z - ref) / 0.05) ** 2)
+            swing_height = math.exp(-((z - ref) / self.swing_kernel_m) ** 2)
         q = s.q
         legs = self.joints.legs
         off_reference = float(np.sum((q[legs] - self.q_stand[legs] - self.reference) ** 2))
@@ -361,7 +368,7 @@ def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
                   leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False,
                   lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S, lateral_side: str = "both",
-                  lateral_stride_gain: float = 1.0):
+                  lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
@@ -369,4 +376,4 @@ def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict
                            lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
                            wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold,
                            lateral_speed_m_s=lateral_speed_m_s, lateral_side=lateral_side,
-                           lateral_stride_gain=lateral_stride_gain))
+                           lateral_stride_gain=lateral_stride_gain, swing_kernel_m=swing_kernel_m))
