@@ -6,8 +6,8 @@ The committed policies step, stay up and stop; walking forward, the controller's
 speed loops around the 10-DOF one (whleaper.walker) bring it near the commanded speed, and after
 a stop a hold keeps it from drifting (see the README). Walking sideways, the controller hands the pure sideways command to the committed sideways
 policy (policies/walk_10dof_sideways.npz; to the right, on the robot's mirror image); the test
-checks its runs against bounds below the figures of seeded runs, not the scenario's 0.6 m in
-10 s, which it reaches in 13 of 20 to the left."""
+checks its runs against bounds below the figures of seeded runs, not every one of the scenario's
+checks (its 0.3 m forward and 2 mrad joint-stop bounds are missed in about half the runs)."""
 
 import pytest
 
@@ -95,22 +95,24 @@ def test_the_8_and_6_dof_policies_walk_forward_on_robots_with_their_hips_locked(
                                                     ("walk_sideways_right", -1.0, ("2", "4", "6"))], ids=["left", "right"])
 def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_heading(noisy, scenario, side, seeds):
     """0.1 m/s to the left (to the right) for 10 s, handed to the sideways policy (to the right on
-    the robot's mirror image, as its file asks), then told to stand: no fall, at least 0.35 m the
+    the robot's mirror image, as its file asks), then told to stand: no fall, at least 0.5 m the
     asked way, the heading within 45° of where it started and less than 0.6 m forward or back,
-    and stopped: within 0.2 m of standing still over the last 1.5 s (measured 0.007-0.134 m,
-    median 0.06 m, in 20 runs, seeds 80-89 each way; the scenario asks 0.15 m).
-    Measured (2026-12-18, with a recording client beside the stack; right seeds 40-79, left
-    40-59): no fall in 37 of 40 to the right, 18 of 20 to the left; see the README's walking table. The command makes 1 m; the walking policy alone turned
-    89-227° in an arc.
+    and stopped: within 0.2 m of standing still over the last 1.5 s.
+    Measured (2026-12-18, the committed file): without a recording client (left seeds 0, 4, 6,
+    80-94, right 2, 4, 6, 80-94) no fall in 36 of 36, 0.52-0.92 m to the left (median 0.77 m),
+    0.70-1.02 m to the right (median 0.88 m), stopped within 0.02-0.19 m; with a recording client
+    beside the stack (seeds 40-59 each way) a fall in 1 of 20 each way, median 0.75 and 0.80 m.
+    The command makes 0.95 m (ramped in over 1 s); the walking policy alone turned 89-227° in an
+    arc.
 
-    The sideways policy misses these bounds in about one run in seven (9 of 60: a fall, or a
-    forward drift past 0.6 m), and the same seed varies from run to run: a fresh-clone CI run
-    had seeds 2 and 4 both fall to the right (before the changes above). So up to three seeds run, each when the one before missed: the test fails when all
-    three do (about one time in 300 at that rate)."""
+    The sideways policy misses these bounds in about one run in eleven (7 of 76: two falls, a run of
+    0.43 m and four forward drifts past 0.6 m), and the same seed varies from run to run (a fresh-clone
+    CI run once had seeds 2 and 4 both fall to the right, with an earlier file). So up to three
+    seeds run, each when the one before missed: the test fails when all three do."""
     runs = []
     for seed in seeds:
         code, fig, out = run_scenario(noisy, scenario, "--seed", seed, timeout_s=300.0)
-        ok = (figure(fig, "fell") == 0.0 and side * figure(fig, "lateral_m") >= 0.35
+        ok = (figure(fig, "fell") == 0.0 and side * figure(fig, "lateral_m") >= 0.5
               and -45.0 <= figure(fig, "yaw_min_deg") and figure(fig, "yaw_max_deg") <= 45.0
               and abs(figure(fig, "forward_m")) < 0.6 and figure(fig, "distance_m") <= 0.2
               and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)

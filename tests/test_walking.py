@@ -1089,19 +1089,18 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
 
 
-@pytest.mark.parametrize("lateral, at_least_m, forward_m", [(0.1, 0.35, 0.3), (-0.1, 0.35, 0.6)], ids=["left", "right"])
+@pytest.mark.parametrize("lateral, at_least_m, forward_m", [(0.1, 0.6, 0.4), (-0.1, 0.6, 0.4)], ids=["left", "right"])
 def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral, at_least_m, forward_m):
     """The committed sideways policy (policies/walk_10dof_sideways.npz) beside the committed
     walking policy, through the controller in one process (the handover from the walking policy,
-    the wheels' heading hold; IMU noise, seed 0): 10 s at 0.1 m/s after 3 s stepping in place: no
-    fall, the sideways policy acting, at least ``at_least_m`` the asked way (measured 0.38 m left,
-    0.72 m right; the command makes 1 m; seeds 0-5, 2026-12-18, since the lateral command ramps
-    in over 1 s after the handover: left 0.38-0.76 m with one fall (seed 4), right 0.47-0.72 m,
-    the stack test's 0.35 m), the heading within 45° of where the command started (8°, 0°) and
-    under ``forward_m`` forward or back (0.23 m, 0.01 m). It learnt the left far
-    better (median 0.54 m left against 0.17 m right over 6 seeds), so its file asks for the right
-    as the mirror image of its left (``mirrored_side``): median 0.55 m right over the same seeds,
-    0.34 m forward (0.12 m left). The walking policy alone turns 118° walking sideways."""
+    the wheels' heading hold, the lateral command ramped in over 1 s; IMU noise, seed 0): 10 s at
+    0.1 m/s after 3 s stepping in place: no fall, the sideways policy acting, at least
+    ``at_least_m`` the asked way (measured 0.80 m either way; the command makes 0.95 m with the
+    ramp; seeds 0-5, 2026-12-18: left 0.61-0.85 m, right 0.79-0.98 m, no fall in 12; the previous
+    file went 0.38-0.76 m left with one fall and 0.47-0.72 m right), the heading within 45° of
+    where the command started (3°, 15°) and under ``forward_m`` forward or back (0.22 m, 0.13 m).
+    The policy was trained to the left only; its file asks for the right as the mirror image of
+    its left (``mirrored_side``). The walking policy alone turns 118° walking sideways."""
     from services.controller import load_walk_policies
     from training.evaluate_controller import evaluate
     policies = load_walk_policies(None, ROOT / "policies")
