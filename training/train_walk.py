@@ -237,8 +237,12 @@ def main(argv=None) -> int:
         lateral_stride_gain({"lateral_stride_gain": args.lateral_stride_gain})
     except PolicyFileError as exc:
         p.error(f"--lateral-stride-gain {args.lateral_stride_gain}: {exc}")
-    if args.swing_kernel_m is not None and not 0.0 < args.swing_kernel_m <= 0.2:
-        p.error(f"--swing-kernel-m {args.swing_kernel_m}: expected a width in (0, 0.2] m")
+    if args.swing_kernel_m is not None:
+        from training.walk_env import check_swing_kernel
+        try:
+            check_swing_kernel(args.swing_kernel_m)
+        except ValueError as exc:
+            p.error(f"--swing-kernel-m: {exc}")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:

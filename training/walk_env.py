@@ -86,6 +86,14 @@ def check_lateral_speed(low_high) -> tuple[float, float]:
     return lo, hi
 
 
+def check_swing_kernel(width_m) -> float:
+    """``width_m`` [m] as a float, or ValueError unless in (0, 0.2] (``swing_height``'s kernel)."""
+    width = float(width_m)
+    if not 0.0 < width <= 0.2:
+        raise ValueError(f"swing_kernel_m {width_m}: expected a width in (0, 0.2] m")
+    return width
+
+
 def period_mean_velocity(positions, yaw_rad: float, dt_s: float) -> np.ndarray:
     """(forward, lateral) [m/s]: the base's mean planar velocity over ``positions`` (its (x, y)
     [m] every ``dt_s``, oldest first; zero for fewer than two), in the frame of heading ``yaw_rad``."""
@@ -120,7 +128,7 @@ class WalkEnv(gym.Env):
     on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start); ``lateral_stride_gain``:
     the reference's sideways stride scaled by this (:func:`whleaper.walking.reference_offsets`);
     ``swing_kernel_m``: the width of ``swing_height``'s kernel [m] (the default 5 cm pays a wheel
-    left on the ground 61 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %)."""
+    left on the ground 53 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %)."""
 
     metadata = {"render_modes": []}
 
@@ -131,9 +139,7 @@ class WalkEnv(gym.Env):
                  wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S,
                  lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M):
         self.weights = {**WEIGHTS, **(weights or {})}
-        if not 0.0 < swing_kernel_m <= 0.2:
-            raise ValueError(f"swing_kernel_m {swing_kernel_m}: expected a width in (0, 0.2] m")
-        self.swing_kernel_m = float(swing_kernel_m)
+        self.swing_kernel_m = check_swing_kernel(swing_kernel_m)
         if lateral_side not in LATERAL_SIDES:
             raise ValueError(f"lateral_side {lateral_side!r}: expected one of {sorted(LATERAL_SIDES)}")
         self._lateral_signs = LATERAL_SIDES[lateral_side]
