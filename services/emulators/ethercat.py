@@ -73,6 +73,7 @@ class FakeSlave:
         self.can_bus_off = False
         self.refused: dict[int, int] = {}  # state → AL code the firmware refuses it with
         self.exchanges = 0
+        self.watchdog_trips = 0  # times the process-data watchdog dropped it from OP
         self.frames_forwarded = 0
         self._counts = [0] * pdo.MOTORS_PER_SLAVE
         self._replies: list[bytes | None] = [None] * pdo.MOTORS_PER_SLAVE
@@ -198,6 +199,7 @@ class FakeSlave:
             return 0, []
         if self._state == OP and self._last_exchange is not None and now - self._last_exchange > 1e-3 * self.watchdog_ms:
             self._state, self.al_status = SAFEOP | ERROR, AL_SM_WATCHDOG
+            self.watchdog_trips += 1
             for motor in self.motors.values():
                 motor.advance(now)
                 motor.last = FIRMWARE_DAMPING
