@@ -970,6 +970,37 @@ def test_a_narrow_swing_kernel_stops_paying_a_wheel_left_on_the_ground():
         WalkEnv(swing_kernel_m=0.0)
 
 
+def test_a_narrow_mean_speed_kernel_pays_the_last_fifth_of_a_sideways_command_and_costs_a_creep():
+    """``track_mean`` on its default 0.1 m/s kernel keeps 96 % of the term for a sideways gait
+    going 0.08 m/s of the 0.1 asked (the committed sideways policy's speed) and 78 % for one
+    creeping forward 0.05 m/s at the asked speed; on a 0.05 m/s kernel (``mean_kernel_m_s``) 85 %
+    and 37 %. In the environment the same base trajectory scores the narrow kernel's term as the
+    wide one's to the fourth power (the kernels' variances' ratio); a width outside [0.02, 0.5] m/s
+    is refused."""
+    from training.walk_env import MEAN_KERNEL_M_S, WalkEnv, mean_tracking
+    assert MEAN_KERNEL_M_S == 0.1
+    cmd = (0.0, 0.1, 0.0)
+    assert mean_tracking(cmd, (0.0, 0.08)) == pytest.approx(0.96, abs=0.005)
+    assert mean_tracking(cmd, (0.05, 0.1)) == pytest.approx(0.78, abs=0.005)
+    assert mean_tracking(cmd, (0.0, 0.08), 0.05) == pytest.approx(0.85, abs=0.005)
+    assert mean_tracking(cmd, (0.05, 0.1), 0.05) == pytest.approx(0.37, abs=0.005)
+    runs = {}
+    for width in (0.1, 0.05):
+        env = WalkEnv(seed=2, randomize=False, command=cmd, weights={"track_mean": 1.0}, mean_kernel_m_s=width)
+        env.reset(seed=2)
+        terms = []
+        for _ in range(10):
+            env.step(np.zeros(ACTION_SIZE))
+            terms.append(env.reward_terms["track_mean"])
+        env.close()
+        runs[width] = np.array(terms)
+    assert 0.2 < runs[0.1].min() < 0.9  # the standing base is short of the command
+    assert np.allclose(np.log(runs[0.05]), 4.0 * np.log(runs[0.1]), rtol=1e-6)
+    for bad in (0.0, 0.01, 0.6, math.nan):
+        with pytest.raises(ValueError, match="mean_kernel_m_s"):
+            WalkEnv(mean_kernel_m_s=bad)
+
+
 def test_the_curriculum_first_balances_then_steps_then_raises_the_reference_gait_and_overrides_hold():
     from training.train_walk import CURRICULUM, stage_weights
     assert stage_weights(0, {}) == (0, {}, 0.0, False)

@@ -87,7 +87,8 @@ def stage_setting(index: int, name: str, default: float) -> float:
 def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lateral_share: float = 0.0,
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
              wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None,
-             lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float | None = None):
+             lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float | None = None,
+             mean_kernel_m_s: float | None = None):
     """A picklable factory of the ``rank``-th environment (worker processes build their own);
     ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
@@ -95,6 +96,8 @@ def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lat
     extra = {} if lateral_speed_m_s is None else {"lateral_speed_m_s": lateral_speed_m_s}
     if swing_kernel_m is not None:
         extra["swing_kernel_m"] = swing_kernel_m
+    if mean_kernel_m_s is not None:
+        extra["mean_kernel_m_s"] = mean_kernel_m_s
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
                    wheel_speed_hold=wheel_speed_hold, lateral_side=lateral_side,
@@ -183,6 +186,10 @@ def main(argv=None) -> int:
     p.add_argument("--swing-kernel-m", type=float, metavar="M",
                    help="the width of the swing_height reward's kernel [m] (default training.walk_env.SWING_KERNEL_M, "
                         "5 cm; narrower pays a wheel left on the ground less); kept in the policy's metadata")
+    p.add_argument("--mean-kernel-m-s", type=float, metavar="M_S",
+                   help="the width of the track_mean reward's kernel [m/s] (default training.walk_env.MEAN_KERNEL_M_S, "
+                        "0.1; narrower pays the last of the commanded speed more, and costs a creep more); kept in "
+                        "the policy's metadata")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
@@ -243,6 +250,12 @@ def main(argv=None) -> int:
             check_swing_kernel(args.swing_kernel_m)
         except ValueError as exc:
             p.error(f"--swing-kernel-m: {exc}")
+    if args.mean_kernel_m_s is not None:
+        from training.walk_env import check_mean_kernel
+        try:
+            check_mean_kernel(args.mean_kernel_m_s)
+        except ValueError as exc:
+            p.error(f"--mean-kernel-m-s: {exc}")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:
@@ -258,7 +271,7 @@ def main(argv=None) -> int:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
                     leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side,
-                    args.lateral_stride_gain, args.swing_kernel_m)
+                    args.lateral_stride_gain, args.swing_kernel_m, args.mean_kernel_m_s)
            for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
@@ -286,6 +299,8 @@ def main(argv=None) -> int:
         meta["lateral_stride_gain"] = args.lateral_stride_gain
     if args.swing_kernel_m is not None:
         meta["swing_kernel_m"] = args.swing_kernel_m
+    if args.mean_kernel_m_s is not None:
+        meta["mean_kernel_m_s"] = args.mean_kernel_m_s
     if args.lateral_yaw:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
     if lateral_speed:

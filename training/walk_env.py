@@ -66,6 +66,9 @@ WEIGHTS = {
 
 #: the width of the swing foot's height kernel (``swing_height``) [m], by default
 SWING_KERNEL_M = 0.05
+#: the width of ``track_mean``'s kernel [m/s], by default (its 0.01 (m/s)² variance: a sideways gait
+#: going 0.08 m/s of 0.1 keeps 96 % of the term, so the last fifth of the speed earns little)
+MEAN_KERNEL_M_S = 0.1
 #: the sideways commands' speed range [m/s] (``lateral_share``), either way
 LATERAL_SPEED_M_S = (0.05, 0.15)
 #: the ways the sideways commands go (``lateral_side``): their signs
@@ -92,6 +95,21 @@ def check_swing_kernel(width_m) -> float:
     if not 0.0 < width <= 0.2:
         raise ValueError(f"swing_kernel_m {width_m}: expected a width in (0, 0.2] m")
     return width
+
+
+def check_mean_kernel(width_m_s) -> float:
+    """``width_m_s`` [m/s] as a float, or ValueError unless in [0.02, 0.5] (``track_mean``'s kernel)."""
+    width = float(width_m_s)
+    if not 0.02 <= width <= 0.5:
+        raise ValueError(f"mean_kernel_m_s {width_m_s}: expected a width in [0.02, 0.5] m/s")
+    return width
+
+
+def mean_tracking(command, mean_v, width_m_s: float = MEAN_KERNEL_M_S) -> float:
+    """``track_mean``: exp(-|command - mean_v|² / width²), the commanded (forward, lateral) [m/s]
+    against the base's mean over the last gait period."""
+    err = np.asarray(command, float)[:2] - np.asarray(mean_v, float)[:2]
+    return math.exp(-float(err @ err) / width_m_s ** 2)
 
 
 def period_mean_velocity(positions, yaw_rad: float, dt_s: float) -> np.ndarray:
@@ -128,7 +146,9 @@ class WalkEnv(gym.Env):
     on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start); ``lateral_stride_gain``:
     the reference's sideways stride scaled by this (:func:`whleaper.walking.reference_offsets`);
     ``swing_kernel_m``: the width of ``swing_height``'s kernel [m] (the default 5 cm pays a wheel
-    left on the ground 53 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %)."""
+    left on the ground 53 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %);
+    ``mean_kernel_m_s``: the width of ``track_mean``'s kernel [m/s] (:func:`mean_tracking`; the default
+    0.1 keeps 96 % of it at 0.08 m/s of 0.1, 0.05 keeps 85 %)."""
 
     metadata = {"render_modes": []}
 
@@ -137,9 +157,11 @@ class WalkEnv(gym.Env):
                  reference_lift_m: float = 0.0, reference_stride: bool = False, lateral_share: float = 0.0,
                  lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
                  wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S,
-                 lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M):
+                 lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M,
+                 mean_kernel_m_s: float = MEAN_KERNEL_M_S):
         self.weights = {**WEIGHTS, **(weights or {})}
         self.swing_kernel_m = check_swing_kernel(swing_kernel_m)
+        self.mean_kernel_m_s = check_mean_kernel(mean_kernel_m_s)
         if lateral_side not in LATERAL_SIDES:
             raise ValueError(f"lateral_side {lateral_side!r}: expected one of {sorted(LATERAL_SIDES)}")
         self._lateral_signs = LATERAL_SIDES[lateral_side]
@@ -358,7 +380,7 @@ class WalkEnv(gym.Env):
             "track_lat": math.exp(-(cmd[1] - v_lat) ** 2 / 0.01),
             "heading": math.exp(-heading_error ** 2 / 0.05),
             "imitation": math.exp(-off_reference / 0.05),
-            "track_mean": math.exp(-float((cmd[0] - mean_v[0]) ** 2 + (cmd[1] - mean_v[1]) ** 2) / 0.01),
+            "track_mean": mean_tracking(cmd, mean_v, self.mean_kernel_m_s),
             "track_mean_yaw": math.exp(-(cmd[2] - mean_yaw_rate) ** 2 / 0.01),
             "air_time": air, "gait": gait, "alive": 1.0,
             "lin_vel_z": lin[2] ** 2, "ang_vel_xy": ang[0] ** 2 + ang[1] ** 2,
@@ -374,7 +396,8 @@ def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict
                   reference_lift_m: float = 0.0, lateral_share: float = 0.0, lateral_yaw_rad_s: float = 0.0,
                   leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False,
                   lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S, lateral_side: str = "both",
-                  lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M):
+                  lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M,
+                  mean_kernel_m_s: float = MEAN_KERNEL_M_S):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
@@ -382,4 +405,5 @@ def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict
                            lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains,
                            wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold,
                            lateral_speed_m_s=lateral_speed_m_s, lateral_side=lateral_side,
-                           lateral_stride_gain=lateral_stride_gain, swing_kernel_m=swing_kernel_m))
+                           lateral_stride_gain=lateral_stride_gain, swing_kernel_m=swing_kernel_m,
+                           mean_kernel_m_s=mean_kernel_m_s))
