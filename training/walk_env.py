@@ -49,7 +49,8 @@ WEIGHTS = {
 #: where the base pointed when the command was drawn (0.3 rad off keeps 17 %); the yaw-rate
 #: kernel alone lets a slow turn through (0.3 rad/s off keeps 70 % of ``track_yaw``).
 #: ``track_mean`` (off by default): the commanded planar velocity against the base's mean over the
-#: last gait period (:func:`period_mean_velocity`), on ``track_lat``'s narrow kernel. A stepping
+#: last gait period (:func:`period_mean_velocity`), by default on ``track_lat``'s narrow kernel
+#: (``mean_kernel_m_s``, :func:`mean_tracking`). A stepping
 #: base sways sideways at the step rate (0.135 m/s std about a 0.03 m/s mean, the stiff-roll
 #: sideways policy): on the instantaneous kernels that sway costs more than the mean speed earns
 #: (its 0.03 → 0.1 m/s mean gains ``track_lat`` 10 %, halving the sway 50 %), so they teach a
