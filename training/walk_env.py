@@ -90,20 +90,24 @@ def check_lateral_speed(low_high) -> tuple[float, float]:
     return lo, hi
 
 
+def _check_width(name: str, value, low: float, high: float, unit: str, low_open: bool = False) -> float:
+    """``value`` as a float, or ValueError naming ``name`` unless within [low, high] (low excluded
+    when ``low_open``): a reward kernel's width."""
+    width = float(value)
+    if not ((low < width) if low_open else (low <= width)) or not width <= high:
+        span = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
+        raise ValueError(f"{name} {value}: expected a width in {span} {unit}")
+    return width
+
+
 def check_swing_kernel(width_m) -> float:
     """``width_m`` [m] as a float, or ValueError unless in (0, 0.2] (``swing_height``'s kernel)."""
-    width = float(width_m)
-    if not 0.0 < width <= 0.2:
-        raise ValueError(f"swing_kernel_m {width_m}: expected a width in (0, 0.2] m")
-    return width
+    return _check_width("swing_kernel_m", width_m, 0.0, 0.2, "m", low_open=True)
 
 
 def check_mean_kernel(width_m_s) -> float:
     """``width_m_s`` [m/s] as a float, or ValueError unless in [0.02, 0.5] (``track_mean``'s kernel)."""
-    width = float(width_m_s)
-    if not 0.02 <= width <= 0.5:
-        raise ValueError(f"mean_kernel_m_s {width_m_s}: expected a width in [0.02, 0.5] m/s")
-    return width
+    return _check_width("mean_kernel_m_s", width_m_s, 0.02, 0.5, "m/s")
 
 
 def mean_tracking(command, mean_v, width_m_s: float = MEAN_KERNEL_M_S) -> float:
