@@ -66,12 +66,19 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     assert last.q_rad[3] == pytest.approx(raw_left, abs=0.01) and last.q_rad[8] == pytest.approx(-raw_right, abs=0.01)
     assert last.q_rad[3] == pytest.approx(target, abs=0.05) and last.q_rad[8] == pytest.approx(target, abs=0.05)
     assert last.imu_quat_wxyz == pytest.approx((1, 0, 0, 0)) and last.accel_m_s2[2] == pytest.approx(9.80665, abs=1e-3)
-    # A state each tick of the bridge's clock: a loop of about 1 kHz, not one driven by the
-    # commands or 100 Hz. How near 1 kHz it keeps is bench/bridge.py's figure, not this test's:
-    # on this shared 2-core machine, loaded, fresh-clone CI runs measured 777, 784, 691 and 596 Hz
-    # (the target is issue 5's), against 924 (EtherCAT) and 980 Hz (CAN) run alone.
+    # A state each tick of the bridge's clock, every one of them delivered: none missing between
+    # the first and the last seen (zenoh's "drop" under a stall of this shared machine may cost one
+    # in a hundred, as tests/test_recording.py tolerates).
+    seqs = [s.seq for s in states]
+    assert seqs == sorted(seqs) and len(states) >= 0.99 * (seqs[-1] - seqs[0] + 1), (len(states), seqs[0], seqs[-1])
+    # Clocked, not free-running on the controller's answers: never faster than 1 kHz (up to 10 %
+    # over in a window the loop spends catching up a lag under 0.1 s). How near 1 kHz it keeps is
+    # bench/bridge.py's figure (issue 5's target), not this test's: on this shared 2-core machine,
+    # loaded, fresh-clone CI runs measured 777, 784, 691, 596, 399 and 358 Hz, against 924
+    # (EtherCAT) and 980 Hz (CAN) run alone; the floor only says the loop runs (the 100 Hz of
+    # telemetry is not it).
     rate = (states[-1].seq - states[0].seq) / (states[-1].t_s - states[0].t_s)
-    assert len(states) > 100 and rate > 500, rate
+    assert len(states) > 100 and 150 < rate < 1100, rate
 
 
 def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(rig):
@@ -94,8 +101,7 @@ def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(
     except AssertionError:
         raise AssertionError(f"not all counted: errors {last['s']['errors']}, imu {last['s']['imu']}") from None
     seq = st["seq"]
-    time.sleep(0.2)
-    assert bridge(client, "status")["seq"] > seq + 100  # still ticking
+    wait_until(lambda: bridge(client, "status")["seq"] > seq + 100, 5.0)  # still ticking (0.1 s at 1 kHz)
     assert "bridge" not in stack.dead()
 
 
@@ -150,8 +156,12 @@ def test_every_motor_frame_the_bridge_sends_reaches_the_emulated_motors(rig):
     stack, client = rig
     first = bridge(client, "emulate", stats=True)
     time.sleep(1.0)
-    sent = bridge(client, "emulate", stats=True)["can_frames_sent"]
+    then = bridge(client, "emulate", stats=True)
+    sent = then["can_frames_sent"]
     time.sleep(0.3)
     received = bridge(client, "emulate", stats=True)["emulator_frames"]
-    assert sent - first["can_frames_sent"] > 5_000  # 10 motors at ~1 kHz
+    # A frame to each of the 10 motors every tick (the requests are served between ticks, so the
+    # counts are whole ticks), over the hundreds of ticks of a second at any load of this machine.
+    ticks = then["seq"] - first["seq"]
+    assert ticks > 100 and sent - first["can_frames_sent"] >= 10 * ticks, (ticks, sent - first["can_frames_sent"])
     assert received >= sent  # none lost
