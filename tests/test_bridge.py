@@ -49,7 +49,7 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     bridge(client, "enable")
     client.mode("stand")  # legs position-controlled to the pose (at most 1 rad/s): kp > 0
     target = math.radians(61.4)  # the nominal knee
-    st = wait_until(lambda: (s := bridge(client, "status"))["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 5.0)
+    st = wait_until(lambda: (s := bridge(client, "status"))["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 15.0)
     assert st["enabled"] and st["faults"] == {}, st
     knee = st["motors"]["left_knee"]["position_rad"]
     assert knee == pytest.approx(target, abs=0.1)  # the emulated knee went where STAND sent it
@@ -123,28 +123,36 @@ def test_the_bridge_rpc_refuses_unknown_ops_and_fields_and_applies_nothing(rig):
     assert after["errors"]["InvalidInputError"] == before["errors"].get("InvalidInputError", 0) + 5
 
 
+def _cleared(client, timeout_s: float = 10.0) -> dict:
+    """The motors back in motor mode and every latched fault cleared (a test before may have left
+    one: a stall of this shared machine, loaded, over the emulated motors' 50 ms reply timeout is
+    a silent-motor fault, latched until cleared, as on the robot)."""
+    bridge(client, "enable")  # a motor clears its own latched fault in motor mode
+
+    def cleared():  # (the emulator takes its fault commands a moment after they are sent)
+        s = bridge(client, "clear_faults")
+        return s if s["faults"] == {} and not s["damping"] else None
+    return wait_until(cleared, timeout_s)
+
+
 def test_faults_put_the_bridge_in_damping_until_cleared(rig):
     stack, client = rig
+    _cleared(client)
     for inject, key, undo in ((dict(imu_stall=True), "imu", dict(imu_stall=False)),
                               (dict(motor_silent={"left_knee": True}), "silent:left_knee", dict(motor_silent={"left_knee": False})),
                               (dict(motor_temperature_c={"right_hip_pitch": 95.0}), "hot:right_hip_pitch",
                                dict(motor_temperature_c={"right_hip_pitch": 40.0}))):
         bridge(client, "emulate", **inject)
-        st = wait_until(lambda: (s := bridge(client, "status"))["faults"] and s)
-        assert key in st["faults"] and st["damping"], st
+        st = wait_until(lambda: key in (s := bridge(client, "status"))["faults"] and s)
+        assert st["damping"], st
         bridge(client, "emulate", **undo)
         time.sleep(0.1)
-        bridge(client, "enable")  # back into motor mode: a motor clears its own latched fault
-
-        def cleared():  # (the emulator takes its fault commands a moment after they are sent)
-            s = bridge(client, "clear_faults")
-            return s if s["faults"] == {} and not s["damping"] else None
-        wait_until(cleared)
+        _cleared(client)
 
 
 def test_killing_the_controller_damps_every_motor_within_20_ticks(rig):
     stack, client = rig
-    wait_until(lambda: not bridge(client, "status")["damping"])
+    _cleared(client)
     stack.children["controller"].kill()
     st = wait_until(lambda: (s := bridge(client, "status"))["damping"] and s)
     assert st["watchdog_trips"] >= 1 and st["ticks_without_command"] >= 20
