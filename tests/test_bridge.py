@@ -20,12 +20,13 @@ from conftest import wait_until
 
 @pytest.fixture(scope="module", params=["can", "ethercat"])
 def rig(request):
-    # The devices' timeouts at 50 ms (the robot's: IMU 20 ms, motors 10 ms): this shared machine,
-    # loaded, once stalled the emulated IMU 22 ms in a test that is not about stalls.
-    args = ["--reply-timeout", "0.05", "--imu-timeout", "0.05", "--transport", request.param]
+    # The devices' timeouts at 200 ms (the robot's: IMU 20 ms, motors 10 ms): this shared machine,
+    # loaded, stalls the emulated devices tens of milliseconds (22 ms once; in a CI run one over
+    # 50 ms latched a silent-motor fault on a leg) in tests that are not about stalls.
+    args = ["--reply-timeout", "0.2", "--imu-timeout", "0.2", "--transport", request.param]
     with Stack(robot_side="emulated-hardware", bridge_args=args) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
         st = bridge(client, "status")
-        assert st["transport"] == request.param and st["imu"]["timeout_s"] == 0.05
+        assert st["transport"] == request.param and st["imu"]["timeout_s"] == 0.2
         yield stack, client
 
 
@@ -49,7 +50,12 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     bridge(client, "enable")
     client.mode("stand")  # legs position-controlled to the pose (at most 1 rad/s): kp > 0
     target = math.radians(61.4)  # the nominal knee
-    st = wait_until(lambda: (s := bridge(client, "status"))["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 15.0)
+    try:  # (a safety trip on the way, see _standing, is put back: the knee then goes on)
+        st = wait_until(lambda: (s := _standing(client)) and s["motors"]["left_knee"]["position_rad"] > target - 0.1 and s, 20.0)
+    except AssertionError:
+        s, mode = bridge(client, "status"), client.mode()
+        raise AssertionError(f"knee at {s['motors']['left_knee']['position_rad']:.3f} rad: controller {mode['mode']} "
+                             f"({mode['reason'] if 'reason' in mode else ''}), bridge damping {s['damping']}, faults {s['faults']}") from None
     assert st["enabled"] and st["faults"] == {}, st
     knee = st["motors"]["left_knee"]["position_rad"]
     assert knee == pytest.approx(target, abs=0.1)  # the emulated knee went where STAND sent it
@@ -123,16 +129,39 @@ def test_the_bridge_rpc_refuses_unknown_ops_and_fields_and_applies_nothing(rig):
     assert after["errors"]["InvalidInputError"] == before["errors"].get("InvalidInputError", 0) + 5
 
 
-def _cleared(client, timeout_s: float = 10.0) -> dict:
-    """The motors back in motor mode and every latched fault cleared (a test before may have left
-    one: a stall of this shared machine, loaded, over the emulated motors' 50 ms reply timeout is
-    a silent-motor fault, latched until cleared, as on the robot)."""
-    bridge(client, "enable")  # a motor clears its own latched fault in motor mode
+def _standing(client) -> dict | None:
+    """One step back to the motors in motor mode, undamped, under a standing controller: the
+    bridge's status once there, else None after putting back what is not. A test before, or this
+    shared machine loaded, may have left a safety trip, each counted and reported as on the robot:
+    a stall over the emulated motors' reply timeout is a silent-motor fault (latched until
+    cleared), one over the EtherCAT slaves' watchdog a link fault, a state gap over 50 ms ends
+    STAND in the controller (its estimate invalid: DAMP), and ``enable`` is refused (typed) when
+    the motors' replies are not all back within its 0.2 s."""
+    s = bridge(client, "status")
+    if s["faults"] == {} and not s["damping"] and s["enabled"]:
+        return s
+    if client.mode()["mode"] != "STAND":
+        client.mode("stand")
+    if not s["enabled"] or s["faults"]:
+        from clients.api import RpcError
+        try:
+            bridge(client, "enable")  # a motor clears its own latched fault in motor mode
+        except RpcError as exc:  # the motors' replies to it not all back within 0.2 s: again at the next poll
+            if exc.type != "MotorTimeoutError":
+                raise
+        bridge(client, "clear_faults")  # (the emulator takes its fault commands a moment after they are sent)
+    return None
 
-    def cleared():  # (the emulator takes its fault commands a moment after they are sent)
-        s = bridge(client, "clear_faults")
-        return s if s["faults"] == {} and not s["damping"] else None
-    return wait_until(cleared, timeout_s)
+
+def _cleared(client, timeout_s: float = 15.0) -> dict:
+    """:func:`_standing`, waited for; an error saying what is left when it does not come."""
+    try:
+        return wait_until(lambda: _standing(client), timeout_s)
+    except AssertionError:
+        s = bridge(client, "status")
+        raise AssertionError(f"not cleared in {timeout_s} s: controller {client.mode()['mode']}, faults {s['faults']}, "
+                             f"damping {s['damping']}, enabled {s['enabled']}, estop {s['estop']}, "
+                             f"watchdog trips {s['watchdog_trips']}") from None
 
 
 def test_faults_put_the_bridge_in_damping_until_cleared(rig):
