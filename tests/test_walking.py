@@ -191,6 +191,11 @@ def test_policy_file_round_trips_and_bad_files_are_refused(tmp_path):
         MlpPolicy.load(tmp_path / "bad.npz")
     with pytest.raises(PolicyFileError, match="inputs"):
         MlpPolicy([(np.zeros((4, 5)), np.zeros(4))], np.zeros(5), np.ones(5))
+    arrays = dict(np.load(path))
+    for key, bad in (("gait_period_s", 0.5), ("lateral_stride_gain", 9.0)):  # a gait no walker can run
+        np.savez(tmp_path / f"{key}.npz", **{**arrays, "meta": np.array(json.dumps({**policy.meta, key: bad}))})
+        with pytest.raises(PolicyFileError, match=f"policy file .*{key}"):
+            MlpPolicy.load(tmp_path / f"{key}.npz")
 
 
 def test_configurations_are_named_by_their_locks():
@@ -726,6 +731,80 @@ def test_a_sideways_policy_of_another_reference_gait_is_refused(robot):
     from whleaper.walker import Walker
     with pytest.raises(ValueError, match="swing_lift_m"):
         Walker(robot, constant_policy(0.0), sideways=constant_policy(0.0, swing_lift_m=0.02, role="sideways"))
+
+
+def test_a_sideways_policy_on_a_faster_gait_clock_steps_at_its_period_and_hands_over_between_two_swings(robot):
+    """A sideways policy trained on a 0.48 s gait period (``gait_period_s`` in its metadata) beside
+    a walking one on 0.6 s: the shared clock counts gait cycles, so the sideways command asked
+    mid-swing goes to it at the walking gait's touch-down (0.6 s); from there its reference swings
+    a foot every 0.24 s (the right foot up by the full lift at mid-swing, 0.72 s, down at 0.84 s)
+    and its observation's phase turns at its period; a forward command goes back to the walking
+    policy at the sideways gait's touch-down (1.08 s), whose next touch-down comes 0.3 s later. A
+    period that is not a whole number of policy steps a half is refused."""
+    from whleaper.walker import Walker
+    seen = []
+
+    class Recording(MlpPolicy):
+        def __call__(self, obs):
+            seen.append((self.meta.get("role", "walk"), np.array(obs)))
+            return super().__call__(obs)
+
+    def recording(roll: float, **meta) -> MlpPolicy:
+        p = constant_policy(roll, **meta)
+        return Recording(p.weights, p.obs_mean, np.ones(OBS_SIZE), p.clip_obs, p.meta)
+
+    walker = Walker(robot, recording(0.0), sideways=recording(0.3, role="sideways", gait_period_s=0.48))
+    joints = LegJoints.for_robot(robot)
+    q = stand_pose(robot)
+    walker.start_policy(0.0, q)
+    knee_r = joints.legs[7]
+    acted = {}
+    t = 0.0
+    while t < 1.7:
+        cmd = (0.2, 0.0, 0.0) if t >= 0.9 else (0.0, 0.1 if t >= 0.47 else 0.0, 0.0)
+        q_des, _, _ = walker.tick(round(t, 6), (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.asarray(cmd, float))
+        acted[round(t, 3)] = (walker.active, q_des[knee_r] - q[knee_r])
+        t += POLICY_DT_S
+    took = min(k for k, (who, _) in acted.items() if who == "sideways")
+    back = min(k for k, (who, _) in acted.items() if k > 0.9 and who == "walk")
+    assert took == pytest.approx(0.6, abs=1e-6) and back == pytest.approx(1.08, abs=1e-6) and walker.handovers == 2
+    full = reference_offsets(joints, 0.12, SWING_LIFT_M, None, 1.0, 0.48)[7]  # the knee's at mid-swing
+    assert full > 0.1
+    assert acted[0.72][1] == pytest.approx(full, abs=1e-9)  # mid-swing of the right foot, 0.12 s after 0.6
+    assert abs(acted[0.84][1]) < 1e-9 and abs(acted[1.08][1]) < 1e-9  # touch-downs, both feet down
+    sideways_obs = [obs for who, obs in seen if who == "sideways"]
+    assert len(sideways_obs) == 24  # 0.6 to 1.06 s
+    phases = np.unwrap([math.atan2(o[39], o[40]) for o in sideways_obs])
+    assert np.diff(phases) == pytest.approx(2 * math.pi * POLICY_DT_S / 0.48, abs=1e-9)  # its own period
+    assert sideways_obs[0][39:41] == pytest.approx([0.0, 1.0], abs=1e-9)  # a whole cycle in at 0.6 s
+    walk_after = [obs for who, obs in seen if who == "walk"][-30:]
+    assert np.diff(np.unwrap([math.atan2(o[39], o[40]) for o in walk_after])) == pytest.approx(
+        2 * math.pi * POLICY_DT_S / GAIT_PERIOD_S, abs=1e-9)
+    assert abs(acted[1.38][1]) < 1e-9 and acted[1.24][1] == pytest.approx(
+        reference_offsets(joints, 0.16, SWING_LIFT_M)[7], abs=1e-9)  # the walking gait's swing, 0.3 s long
+    for bad in (0.5, 0.3, "0.48", True):
+        with pytest.raises(PolicyFileError, match="gait_period_s"):
+            Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways", gait_period_s=bad))
+
+
+def test_the_training_environment_runs_its_gait_clock_at_its_period():
+    """``gait_period_s`` 0.48: the environment's phase, reference and mean-speed window follow
+    that period (a swing 0.24 s long; the window 24 steps and one), and one that is not a whole
+    number of policy steps a half is refused."""
+    from training.walk_env import WalkEnv
+    env = WalkEnv(seed=2, randomize=False, command=(0.0, 0.1, 0.0), reference_lift_m=0.04, reference_stride=True,
+                  gait_period_s=0.48)
+    obs, _ = env.reset(seed=2)
+    assert env.positions.maxlen == 25
+    for k in range(30):
+        phase = env.phase_t
+        assert obs[39] == pytest.approx(math.sin(2 * math.pi * k * POLICY_DT_S / 0.48), abs=1e-6)
+        obs, *_ = env.step(np.zeros(ACTION_SIZE))
+        assert env.reference == pytest.approx(reference_offsets(env.joints, phase, 0.04, (0.0, 0.1, 0.0), 1.0, 0.48),
+                                              abs=1e-12)
+    env.close()
+    with pytest.raises(PolicyFileError, match="gait_period_s"):
+        WalkEnv(gait_period_s=0.5)
 
 
 def test_stopped_after_walking_the_policy_is_asked_back_against_its_drift_but_not_before_walking(robot):

@@ -28,11 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool = False) -> dict:
     import pybullet
     from training.walk_env import WalkEnv
-    from whleaper.walking import POLICY_DT_S, lateral_stride_gain
+    from whleaper.walking import POLICY_DT_S, gait_period, lateral_stride_gain
     env = WalkEnv(seed=seed, locked=tuple(policy.meta.get("locked", ())), randomize=randomize, command=command,
                   episode_s=seconds + 1.0, reference_lift_m=float(policy.meta.get("swing_lift_m", 0.0)),
                   reference_stride=bool(policy.meta.get("stride", False)),
-                  lateral_stride_gain=lateral_stride_gain(policy.meta),
+                  lateral_stride_gain=lateral_stride_gain(policy.meta), gait_period_s=gait_period(policy.meta),
                   leg_gains={k: policy.meta[k] for k in ("leg_kp", "leg_kd") if k in policy.meta},
                   wheel_heading_hold=bool(policy.meta.get("wheel_heading_hold", False)),
                   wheel_speed_hold=bool(policy.meta.get("wheel_speed_hold", False)))

@@ -88,7 +88,7 @@ def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lat
              lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
              wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] | None = None,
              lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float | None = None,
-             mean_kernel_m_s: float | None = None):
+             mean_kernel_m_s: float | None = None, gait_period_s: float | None = None):
     """A picklable factory of the ``rank``-th environment (worker processes build their own);
     ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
@@ -98,6 +98,8 @@ def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lat
         extra["swing_kernel_m"] = swing_kernel_m
     if mean_kernel_m_s is not None:
         extra["mean_kernel_m_s"] = mean_kernel_m_s
+    if gait_period_s is not None:
+        extra["gait_period_s"] = gait_period_s
     return partial(monitored_env, seed + 1000 * rank, tuple(locked), physics_dt, weights, lateral_share=lateral_share,
                    lateral_yaw_rad_s=lateral_yaw_rad_s, leg_gains=leg_gains, wheel_heading_hold=wheel_heading_hold,
                    wheel_speed_hold=wheel_speed_hold, lateral_side=lateral_side,
@@ -190,6 +192,10 @@ def main(argv=None) -> int:
                    help="the width of the track_mean reward's kernel [m/s] (default training.walk_env.MEAN_KERNEL_M_S, "
                         "0.1; narrower pays the last of the commanded speed more, and costs a creep more); kept in "
                         "the policy's metadata")
+    p.add_argument("--gait-period", type=float, metavar="S",
+                   help="the gait clock's period [s] (default whleaper.walking.GAIT_PERIOD_S, 0.6; a multiple of 0.04 "
+                        "in [0.4, 1]): the phase the policy sees and its reference gait's; kept in the policy's metadata "
+                        "(gait_period_s), which the controller runs it with")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
@@ -256,6 +262,12 @@ def main(argv=None) -> int:
             check_mean_kernel(args.mean_kernel_m_s)
         except ValueError as exc:
             p.error(f"--mean-kernel-m-s: {exc}")
+    if args.gait_period is not None:
+        from whleaper.walking import gait_period
+        try:
+            gait_period({"gait_period_s": args.gait_period})
+        except PolicyFileError as exc:
+            p.error(f"--gait-period: {exc}")
     leg_gains = {}
     for key, text in (("leg_kp", args.leg_kp), ("leg_kd", args.leg_kd)):
         if text:
@@ -271,7 +283,7 @@ def main(argv=None) -> int:
             p.error(str(exc))
     fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
                     leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side,
-                    args.lateral_stride_gain, args.swing_kernel_m, args.mean_kernel_m_s)
+                    args.lateral_stride_gain, args.swing_kernel_m, args.mean_kernel_m_s, args.gait_period)
            for i in range(args.envs)]
     overrides = weights
     venv = SubprocVecEnv(fns) if args.subproc else DummyVecEnv(fns)
@@ -301,6 +313,8 @@ def main(argv=None) -> int:
         meta["swing_kernel_m"] = args.swing_kernel_m
     if args.mean_kernel_m_s is not None:
         meta["mean_kernel_m_s"] = args.mean_kernel_m_s
+    if args.gait_period is not None:
+        meta["gait_period_s"] = args.gait_period
     if args.lateral_yaw:
         meta["lateral_yaw_rad_s"] = args.lateral_yaw
     if lateral_speed:

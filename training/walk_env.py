@@ -30,7 +30,8 @@ import pybullet
 from services.sim_world import Sensors, SimWorld
 from whleaper.model import load_whleaper
 from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
-                              LegJoints, WheelHeadingHold, WheelSpeedHold, gravity_in_base, joint_targets, observation,
+                              LegJoints, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, joint_targets,
+                              observation,
                               reference_offsets, stand_pose, walk_gains)
 from whleaper.walking import lateral_stride_gain as check_stride_gain  # the name is the argument's below
 
@@ -153,7 +154,10 @@ class WalkEnv(gym.Env):
     ``swing_kernel_m``: the width of ``swing_height``'s kernel [m] (the default 5 cm pays a wheel
     left on the ground 53 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %);
     ``mean_kernel_m_s``: the width of ``track_mean``'s kernel [m/s] (:func:`mean_tracking`; the default
-    0.1 keeps 96 % of it at 0.08 m/s of 0.1, 0.05 keeps 85 %)."""
+    0.1 keeps 96 % of it at 0.08 m/s of 0.1, 0.05 keeps 85 %); ``gait_period_s``: the gait clock's
+    period [s] (:func:`whleaper.walking.gait_period`; the phase, the reference, the gait and swing
+    rewards, the period the mean speeds are taken over, and the air time a swing must pass,
+    0.25 s at 0.6 s, scaled with it)."""
 
     metadata = {"render_modes": []}
 
@@ -163,8 +167,9 @@ class WalkEnv(gym.Env):
                  lateral_yaw_rad_s: float = 0.0, leg_gains: dict | None = None, wheel_heading_hold: bool = False,
                  wheel_speed_hold: bool = False, lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S,
                  lateral_side: str = "both", lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M,
-                 mean_kernel_m_s: float = MEAN_KERNEL_M_S):
+                 mean_kernel_m_s: float = MEAN_KERNEL_M_S, gait_period_s: float = GAIT_PERIOD_S):
         self.weights = {**WEIGHTS, **(weights or {})}
+        self.period_s = gait_period({"gait_period_s": gait_period_s})
         self.swing_kernel_m = check_swing_kernel(swing_kernel_m)
         self.mean_kernel_m_s = check_mean_kernel(mean_kernel_m_s)
         if lateral_side not in LATERAL_SIDES:
@@ -229,13 +234,13 @@ class WalkEnv(gym.Env):
         self.wheel_hold = np.array([s[0] for s in pybullet.getJointStates(w.body, [w.idx[i] for i in self.joints.wheels],
                                                                           physicsClientId=c)])
         self.t_steps = 0
-        self.phase_t = float(rng.uniform(0, GAIT_PERIOD_S)) if self.randomize else 0.0
+        self.phase_t = float(rng.uniform(0, self.period_s)) if self.randomize else 0.0
         self.last_action = np.zeros(ACTION_SIZE)
         self.air_time = np.zeros(2)
         self.in_contact = np.ones(2, bool)
         self.command = self._draw_command()
         self.heading_ref: float | None = None  # set from the base's heading at the first reward
-        self.positions = deque(maxlen=round(GAIT_PERIOD_S / POLICY_DT_S) + 1)  # the base's (x, y), a gait period
+        self.positions = deque(maxlen=round(self.period_s / POLICY_DT_S) + 1)  # the base's (x, y), a gait period
         self.headings = deque(maxlen=self.positions.maxlen)  # and its heading, unwrapped
         self._reset_holds()
         self.next_push = self._draw_push_step()
@@ -255,7 +260,8 @@ class WalkEnv(gym.Env):
             if self.odometry.full:
                 self.wheel_hold = self.wheel_hold + self.speed_hold.update(float(v[0]), self.command[0], POLICY_DT_S)
         self.reference = reference_offsets(self.joints, self.phase_t, self.reference_lift_m,
-                                           self.command if self.reference_stride else None, self.lateral_stride_gain)
+                                           self.command if self.reference_stride else None, self.lateral_stride_gain,
+                                           self.period_s)
         q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action, self.reference)
         command = (q_des, self._zero, self.kp, self.kd, self._zero)
         tau_sq = 0.0
@@ -328,7 +334,7 @@ class WalkEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         s = self.sensors
         return observation(self.joints, self.q_stand, self.wheel_hold, s.quat_wxyz, s.gyro, s.q, s.dq, self.last_action,
-                           self.command, self.phase_t)
+                           self.command, self.phase_t, self.period_s)
 
     def _reward(self, action: np.ndarray, tau_sq: float) -> tuple[float, bool]:
         w, c, s = self.world, self.world.client, self.sensors
@@ -358,14 +364,15 @@ class WalkEnv(gym.Env):
         self.headings.append(yaw if not self.headings else
                              self.headings[-1] + math.remainder(yaw - self.headings[-1], 2.0 * math.pi))
         mean_yaw_rate = (self.headings[-1] - self.headings[0]) / (max(1, len(self.headings) - 1) * POLICY_DT_S)
-        # Feet air time: on touch-down, the time in the air less 0.25 s (short shuffles cost).
+        # Feet air time: on touch-down, the time in the air less 0.25 s at the 0.6 s period (short
+        # shuffles cost).
         first = foot & ~self.in_contact
         self.air_time += POLICY_DT_S
-        air = float(np.sum((self.air_time - 0.25) * first)) * moving
+        air = float(np.sum((self.air_time - 0.25 * self.period_s / GAIT_PERIOD_S) * first)) * moving
         self.air_time[foot] = 0.0
         self.in_contact = foot
         # Gait: the left foot stands in the first half period, the right in the second.
-        left_stance = math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S) >= 0.0
+        left_stance = math.sin(2 * math.pi * self.phase_t / self.period_s) >= 0.0
         expected = np.array([left_stance, not left_stance])
         gait = float(np.mean(foot == expected))
         swing_height = 0.0  # the swing foot's wheel off the ground as a half sine of the lift
@@ -373,7 +380,7 @@ class WalkEnv(gym.Env):
             swing = 1 if left_stance else 0
             z = pybullet.getLinkState(w.body, w.wheel_links[swing], physicsClientId=c)[0][2] - self.robot.wheel_radius_m
             lift = self.reference_lift_m or SWING_LIFT_M  # the reference's own lift where there is one
-            ref = lift * abs(math.sin(2 * math.pi * self.phase_t / GAIT_PERIOD_S))
+            ref = lift * abs(math.sin(2 * math.pi * self.phase_t / self.period_s))
             swing_height = math.exp(-((z - ref) / self.swing_kernel_m) ** 2)
         q = s.q
         legs = self.joints.legs
@@ -402,7 +409,7 @@ def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict
                   leg_gains: dict | None = None, wheel_heading_hold: bool = False, wheel_speed_hold: bool = False,
                   lateral_speed_m_s: tuple[float, float] = LATERAL_SPEED_M_S, lateral_side: str = "both",
                   lateral_stride_gain: float = 1.0, swing_kernel_m: float = SWING_KERNEL_M,
-                  mean_kernel_m_s: float = MEAN_KERNEL_M_S):
+                  mean_kernel_m_s: float = MEAN_KERNEL_M_S, gait_period_s: float = GAIT_PERIOD_S):
     """A :class:`WalkEnv` under stable-baselines3's episode monitor (what training steps)."""
     from stable_baselines3.common.monitor import Monitor
     return Monitor(WalkEnv(seed=seed, locked=locked, physics_dt=physics_dt, weights=weights,
@@ -411,4 +418,4 @@ def monitored_env(seed: int, locked=(), physics_dt: float = 0.005, weights: dict
                            wheel_heading_hold=wheel_heading_hold, wheel_speed_hold=wheel_speed_hold,
                            lateral_speed_m_s=lateral_speed_m_s, lateral_side=lateral_side,
                            lateral_stride_gain=lateral_stride_gain, swing_kernel_m=swing_kernel_m,
-                           mean_kernel_m_s=mean_kernel_m_s))
+                           mean_kernel_m_s=mean_kernel_m_s, gait_period_s=gait_period_s))

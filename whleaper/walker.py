@@ -48,7 +48,8 @@ from .estimation import _skew_mul, quat_wxyz_to_matrix
 from .ik import PoseCommand
 from .model import RobotModel
 from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, PolicyFileError,
-                      RobotMirror, WheelHeadingHold, WheelSpeedHold, gravity_in_base, heading_of, joint_targets, observation,
+                      RobotMirror, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, heading_of, joint_targets,
+                      observation,
                       lateral_stride_gain, reference_offsets, stand_pose, walk_gains)
 
 
@@ -169,8 +170,10 @@ class Walker:
     def __init__(self, robot: RobotModel, policy: MlpPolicy, settings: WalkSettings | None = None,
                  stance: PoseCommand | None = None, sideways: MlpPolicy | None = None):
         """``stance``: :func:`stance_pose` of ``robot``, when the caller has it (it costs an IK set-up);
-        ``sideways``: the configuration's sideways policy, if it has one (its reference gait must
-        be the walking policy's: the two share the gait clock)."""
+        ``sideways``: the configuration's sideways policy, if it has one (its reference gait's lift
+        and stride must be the walking policy's; each runs at its own gait period, ``gait_period_s``
+        in its metadata, on a shared clock counted in gait cycles, so a handover between two swings
+        lands between two swings of the other)."""
         self.robot = robot
         if sideways is not None:
             for key in ("swing_lift_m", "stride"):
@@ -181,7 +184,7 @@ class Walker:
         self.active = "walk"  # the policy acting now
         self.mirrored = False  # whether it acts on the robot's mirror image (see mirrored_side)
         self.handovers = 0  # changes between the walking and the sideways policy, or of its side
-        self.handover_t = 0.0  # the gait clock (policy_t) at the last handover
+        self.handover_t = 0.0  # policy_t at the last handover
         # The side a sideways policy walks to as the mirror image of its gait to the other side
         # (``mirrored_side`` in its metadata: it walks the other way better, or was trained only that way).
         self.mirrored_side = (sideways.meta.get("mirrored_side") if sideways is not None else None)
@@ -206,6 +209,8 @@ class Walker:
         self.stride = bool(policy.meta.get("stride", False))
         # each policy's sideways stride in the reference (the shared gait clock, its own width)
         self._lateral_gain = {role: lateral_stride_gain(p.meta) for role, p in self.policies.items() if p is not None}
+        # and its gait period [s] (PolicyFileError for one that is not a whole number of steps a half)
+        self._period = {role: gait_period(p.meta) for role, p in self.policies.items() if p is not None}
         # The speed and heading loops of _track, for a policy checked with them through the
         # processes (its file's metadata says so; the 8- and 6-DOF policies fell with them).
         self.loops = bool(policy.meta.get("tracking_loops", False))
@@ -215,7 +220,8 @@ class Walker:
         self.wheel_hold = np.zeros(2)
         self.last_action = np.zeros(ACTION_SIZE)
         self.q_des = self.q_stand.copy()
-        self.policy_t = 0.0
+        self.policy_t = 0.0  # [s] of policy steps since the policy started
+        self.gait_cycles = 0.0  # the gait clock [periods]: the active policy's phase time is this × its period
         self.next_policy_t = 0.0
         self.evaluations = 0
         self.odometry = LegOdometry(robot)
@@ -256,7 +262,7 @@ class Walker:
         self.phase, self.t_phase = WalkPhase.WALK, t_s
         self.wheel_hold = np.asarray(q, float)[self.joints.wheels].copy()
         self.last_action = np.zeros(ACTION_SIZE)
-        self.policy_t, self.next_policy_t = 0.0, t_s
+        self.policy_t, self.gait_cycles, self.next_policy_t = 0.0, 0.0, t_s
         self.q_des = np.asarray(q, float).copy()
         self.odometry.reset()
 
@@ -283,8 +289,10 @@ class Walker:
                     cmd = self._track(cmd, quat_wxyz, gyro, q, dq)
                 else:
                     cmd = self._sideways_command(cmd, quat_wxyz, gyro, q, dq)
+                period = self._period[self.active]
+                phase_t = self.gait_cycles * period
                 obs = observation(self.joints, self.q_stand, self.wheel_hold, quat_wxyz, gyro, q, dq, self.last_action,
-                                  cmd, self.policy_t)
+                                  cmd, phase_t, period)
                 if self.mirrored:  # the policy on the mirror image; its action mirrored back
                     action = np.clip(self.mirror.action(self.policies[self.active](self.mirror.observation(obs))), -1.0, 1.0)
                 else:
@@ -295,11 +303,12 @@ class Walker:
                     self.wheel_hold = self.wheel_hold + self.wheel_speed.update(float(self.odometry.velocity[0]),
                                                                                 float(cmd[0]), POLICY_DT_S)
                 self.q_des = joint_targets(self.joints, self.q_stand, self.wheel_hold, self.lower, self.upper, action,
-                                           reference_offsets(self.joints, self.policy_t, self.lift_m,
+                                           reference_offsets(self.joints, phase_t, self.lift_m,
                                                              cmd if self.stride else None,
-                                                             self._lateral_gain[self.active]))
+                                                             self._lateral_gain[self.active], period))
                 self.last_action = action
                 self.policy_t += POLICY_DT_S
+                self.gait_cycles += POLICY_DT_S / period
                 self.next_policy_t += POLICY_DT_S
                 if t_s > self.next_policy_t:  # states were missed: keep the rate, do not catch up
                     self.next_policy_t = t_s + POLICY_DT_S
@@ -443,9 +452,9 @@ class Walker:
         policy step now due would start a swing, so the last one has just touched down."""
         if self.lift_m <= 0.0:
             return True
-        half = 0.5 * GAIT_PERIOD_S
-        into = self.policy_t % half
-        return into < 0.5 * POLICY_DT_S or half - into < 0.5 * POLICY_DT_S
+        into = self.gait_cycles % 0.5
+        tol = 0.5 * POLICY_DT_S / self._period[self.active]  # half a step of the active clock
+        return into < tol or 0.5 - into < tol
 
     def handed_back(self, t_s: float) -> bool:
         return self.phase == WalkPhase.HANDBACK and t_s - self.t_phase >= self.settings.handback_s

@@ -17,7 +17,7 @@ wheel dq × 0.05       2     [rad/s]
 wheel q − q_brake     2     [rad] each wheel's angle from where it was braked (WALK's start)
 last action           10    the previous output (unitless, in [-1, 1])
 command               3     forward speed / 0.5, lateral speed / 0.2, yaw rate / 1.0
-gait phase            2     sin, cos of 2π t / GAIT_PERIOD_S
+gait phase            2     sin, cos of 2π t / T (T: the policy's gait period, GAIT_PERIOD_S by default)
 ====================  ====  ===================================================================
 
 Action: 10 values in [-1, 1], the legs' 8 (wire order, wheels left out) then the wheels' 2: leg
@@ -26,7 +26,8 @@ controller, by every limit the command path applies); wheel target = q_brake +
 ``WHEEL_ACTION_SCALE_RAD`` × action. The reference (:func:`reference_offsets`) is a gait clock's
 stepping in place: the swing foot lifted by a half sine, the feet alternating every half
 ``GAIT_PERIOD_S``; the policy's actions are residuals about it (a policy file states its
-reference's lift in its metadata, ``swing_lift_m``; 0, no reference, when absent)."""
+reference's lift in its metadata, ``swing_lift_m``; 0, no reference, when absent, and its gait
+period when it was trained on another, ``gait_period_s``: :func:`gait_period`)."""
 
 from __future__ import annotations
 
@@ -106,10 +107,10 @@ def gravity_in_base(quat_wxyz) -> np.ndarray:
 
 
 def observation(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarray, quat_wxyz, gyro, q, dq,
-                last_action, command, phase_t_s: float) -> np.ndarray:
+                last_action, command, phase_t_s: float, period_s: float = GAIT_PERIOD_S) -> np.ndarray:
     """The policy's input (see the module's table). ``q``, ``dq``: all ten joints, wire order;
     ``wheel_brake``: the wheels' angles when braked; ``command``: (forward m/s, lateral m/s, yaw
-    rate rad/s)."""
+    rate rad/s); ``phase_t_s``: the gait clock, of period ``period_s``."""
     out = np.empty(OBS_SIZE)
     out[0:3] = gravity_in_base(quat_wxyz)
     out[3:6] = 0.25 * np.asarray(gyro, float)
@@ -120,21 +121,21 @@ def observation(joints: LegJoints, q_stand: np.ndarray, wheel_brake: np.ndarray,
     out[24:26] = q[joints.wheels] - wheel_brake
     out[26:36] = last_action
     out[36:39] = np.asarray(command, float) / COMMAND_SCALE
-    phase = 2.0 * math.pi * phase_t_s / GAIT_PERIOD_S
+    phase = 2.0 * math.pi * phase_t_s / period_s
     out[39], out[40] = math.sin(phase), math.cos(phase)
     return out
 
 
-def swing_foot(phase_t_s: float) -> tuple[int, float]:
+def swing_foot(phase_t_s: float, period_s: float = GAIT_PERIOD_S) -> tuple[int, float]:
     """(swing leg: 0 left, 1 right; progress through its swing in [0, 1)) at gait time
-    ``phase_t_s``: the right foot swings in the first half period (while sin(phase) ≥ 0), the left
-    in the second."""
-    phi = (phase_t_s / GAIT_PERIOD_S) % 1.0
+    ``phase_t_s`` of a gait of period ``period_s``: the right foot swings in the first half period
+    (while sin(phase) ≥ 0), the left in the second."""
+    phi = (phase_t_s / period_s) % 1.0
     return (1, 2.0 * phi) if phi < 0.5 else (0, 2.0 * phi - 1.0)
 
 
 def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, command=None,
-                      lateral_gain: float = 1.0) -> np.ndarray:
+                      lateral_gain: float = 1.0, period_s: float = GAIT_PERIOD_S) -> np.ndarray:
     """The reference gait the policy's leg actions are added to. Eight offsets [rad], the legs'
     order of :class:`LegJoints`; zero when ``lift_m`` is 0 (a policy trained without a reference).
 
@@ -145,11 +146,13 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, comman
       over the standing foot) and back over its swing, by a cosine: hip pitch (forward) and hip roll
       (sideways) turn the whole leg about the hip. ``lateral_gain`` scales the sideways stride
       (a policy's ``lateral_stride_gain``; the policies walk sideways slower than the stride
-      says, and this widens it for training: see the README on what that did)."""
+      says, and this widens it for training: see the README on what that did).
+    - ``period_s``: the gait's period ``T`` (a policy's :func:`gait_period`); the stride is
+      ``v T/2`` long, so a faster clock at the same speed takes shorter steps."""
     out = np.zeros(len(joints.legs))
     if lift_m <= 0.0:
         return out
-    swing, s = swing_foot(phase_t_s)
+    swing, s = swing_foot(phase_t_s, period_s)
     h = lift_m * math.sin(math.pi * s)
     a0 = -STAND_HIP_PITCH_RAD  # the stance's half knee angle
     delta = math.acos(max(-1.0, math.cos(a0) - h / (2.0 * LEG_LINK_M))) - a0
@@ -157,7 +160,7 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, comman
     out[swing * per_leg + 2] = -delta  # hip pitch
     out[swing * per_leg + 3] = 2.0 * delta  # knee
     if command is not None:
-        half = 0.25 * GAIT_PERIOD_S * np.clip(np.asarray(command, float)[:2], COMMAND_RANGE[:2, 0], COMMAND_RANGE[:2, 1])
+        half = 0.25 * period_s * np.clip(np.asarray(command, float)[:2], COMMAND_RANGE[:2, 0], COMMAND_RANGE[:2, 1])
         half[1] *= lateral_gain
         for leg in (0, 1):
             # Where the wheel is under the hip, in units of ``half``: −1 (behind) → +1 (ahead) in swing.
@@ -282,6 +285,25 @@ def lateral_stride_gain(meta: dict | None = None) -> float:
     value = (meta or {}).get("lateral_stride_gain", 1.0)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.5 <= value <= 3.0:
         raise PolicyFileError(f"lateral_stride_gain {value!r}: expected a number in [0.5, 3]")
+    return float(value)
+
+
+#: The gait periods a policy may be trained on [s]: whole numbers of policy steps in a half
+#: period (a touch-down on a policy step: the walker's handovers and stop wait for one).
+GAIT_PERIOD_RANGE_S = (0.4, 1.0)
+
+
+def gait_period(meta: dict | None = None) -> float:
+    """The gait period [s] of a policy's reference and phase (``gait_period_s`` of its metadata,
+    else :data:`GAIT_PERIOD_S`); PolicyFileError unless it is a number in
+    :data:`GAIT_PERIOD_RANGE_S` whose half is a whole number of policy steps (2 × ``POLICY_DT_S``
+    = 0.04 s apart: 0.48, 0.52, 0.56, 0.6, …)."""
+    value = (meta or {}).get("gait_period_s", GAIT_PERIOD_S)
+    lo, hi = GAIT_PERIOD_RANGE_S
+    steps = value / (2.0 * POLICY_DT_S) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+    if not (lo <= steps * 2.0 * POLICY_DT_S <= hi and abs(steps - round(steps)) < 1e-6):
+        raise PolicyFileError(f"gait_period_s {value!r}: expected a period in [{lo:g}, {hi:g}] s, "
+                              f"a multiple of {2.0 * POLICY_DT_S:g} s (a whole number of policy steps each half)")
     return float(value)
 
 
@@ -418,6 +440,7 @@ class MlpPolicy:
         self.meta = dict(meta or {})
         leg_gains(self.meta)  # a file with bad leg gains is refused when it loads, not when WALK starts
         lateral_stride_gain(self.meta)
+        gait_period(self.meta)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = np.clip((obs - self.obs_mean) * self.obs_scale, -self.clip_obs, self.clip_obs)
