@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.api import StackClient
+from clients.api import RpcError, StackClient
 from services.processes import Stack
 from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, decode_state
 from conftest import wait_until
@@ -55,7 +55,7 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     except AssertionError:
         s, mode = bridge(client, "status"), client.mode()
         raise AssertionError(f"knee at {s['motors']['left_knee']['position_rad']:.3f} rad: controller {mode['mode']} "
-                             f"({mode['reason'] if 'reason' in mode else ''}), bridge damping {s['damping']}, faults {s['faults']}") from None
+                             f"({mode.get('reason', '')}), bridge damping {s['damping']}, faults {s['faults']}") from None
     assert st["enabled"] and st["faults"] == {}, st
     knee = st["motors"]["left_knee"]["position_rad"]
     assert knee == pytest.approx(target, abs=0.1)  # the emulated knee went where STAND sent it
@@ -114,7 +114,6 @@ def test_bad_input_on_the_command_key_and_the_imu_port_does_not_stop_the_bridge(
 def test_the_bridge_rpc_refuses_unknown_ops_and_fields_and_applies_nothing(rig):
     """``{"op": "enable", "joints": [...]}`` must not enable every motor: a field an op does not
     take is refused (typed, counted), as is an unknown op, and the motors stay as they were."""
-    from clients.api import RpcError
     stack, client = rig
     before = bridge(client, "status")
     for op, fields in (("enable", {"joints": ["left_knee"]}), ("stats", {"reset": True}),
@@ -143,7 +142,6 @@ def _standing(client) -> dict | None:
     if client.mode()["mode"] != "STAND":
         client.mode("stand")
     if not s["enabled"] or s["faults"]:
-        from clients.api import RpcError
         try:
             bridge(client, "enable")  # a motor clears its own latched fault in motor mode
         except RpcError as exc:  # the motors' replies to it not all back within 0.2 s: again at the next poll
