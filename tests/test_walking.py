@@ -1122,14 +1122,14 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     again = subprocess.run(cmd + ["--resume", "--reset-log-std", "-2.3", "--role", "sideways", "--lateral-share", "1",
                                   "--leg-kp", "150,30,40,60", "--keep-policies", "--save-every", "1024",
                                   "--lateral-speed", "0.1,0.15", "--lateral-side", "left", "--lateral-stride-gain", "1.6",
-                                  "--mean-kernel-m-s", "0.05"],
+                                  "--mean-kernel-m-s", "0.05", "--gait-period", "0.52"],
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 2048  # went on from the checkpoint
     meta = MlpPolicy.load(out).meta
     assert meta["role"] == "sideways" and meta["leg_kp"] == [150.0, 30.0, 40.0, 60.0] and "leg_kd" not in meta
     assert meta["lateral_speed_m_s"] == [0.1, 0.15] and meta["lateral_stride_gain"] == 1.6
-    assert meta["mean_kernel_m_s"] == 0.05
+    assert meta["mean_kernel_m_s"] == 0.05 and meta["gait_period_s"] == 0.52  # the walker runs its clock at that
     assert meta["lateral_side"] == "left" and meta["mirrored_side"] == "right"  # the controller mirrors it to the right
     assert (run / "policies" / "walk_2048.npz").is_file()
     bad = subprocess.run(cmd + ["--leg-kp", "150,30"], capture_output=True, text=True, timeout=300, cwd=ROOT)
@@ -1140,6 +1140,8 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     assert too_fast.returncode == 2 and "command range" in too_fast.stderr
     too_narrow = subprocess.run(cmd + ["--mean-kernel-m-s", "0.01"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert too_narrow.returncode == 2 and "--mean-kernel-m-s: mean_kernel_m_s 0.01" in too_narrow.stderr
+    uneven = subprocess.run(cmd + ["--gait-period", "0.5"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert uneven.returncode == 2 and "--gait-period: gait_period_s 0.5" in uneven.stderr  # 12.5 steps a half
     # Exploration reset to a standard deviation of e^-2.3 ≈ 0.10 (from the initial e^-1.5 ≈ 0.22),
     # then one update of 1024 steps: it stays near 0.10.
     std = PPO.load(str(run / "model.zip"), device="cpu").policy.log_std.exp().detach().numpy()
