@@ -31,8 +31,7 @@ from services.sim_world import Sensors, SimWorld
 from whleaper.model import load_whleaper
 from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
                               LegJoints, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, joint_targets,
-                              observation,
-                              reference_offsets, stand_pose, walk_gains)
+                              observation, reference_offsets, stand_pose, walk_gains)
 from whleaper.walking import lateral_stride_gain as check_stride_gain  # the name is the argument's below
 
 #: Reward weights (per policy step).

@@ -49,8 +49,7 @@ from .ik import PoseCommand
 from .model import RobotModel
 from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, PolicyFileError,
                       RobotMirror, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, heading_of, joint_targets,
-                      observation,
-                      lateral_stride_gain, reference_offsets, stand_pose, walk_gains)
+                      observation, lateral_stride_gain, reference_offsets, stand_pose, walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
