@@ -98,13 +98,16 @@ class CpuKeeper(threading.Thread):
 
 @contextmanager
 def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int = 19,
-                      cpus: frozenset[int] | None = None):
+                      cpus: frozenset[int] | None = None, command_timeout_s: float = 600.0):
     """``nice``: the browser's scheduling niceness. The page renders its 3D view in software here
     (SwiftShader) at the display's frame rate, which on a small machine would take the cores from
     the control loop; niced, it gets what the loop leaves, but it still delays the loop's wake-ups
     (p99 3.8 ms on 2 cores). ``cpus``: run every browser process and thread on these CPUs only
     (``taskset``, and a :class:`CpuKeeper` for the threads that set their own; the driver's
-    ``cpu_keeper``), e.g. :func:`services.processes.other_cpus` of a stack with ``control_cpus``."""
+    ``cpu_keeper``), e.g. :func:`services.processes.other_cpus` of a stack with ``control_cpus``.
+    ``command_timeout_s``: how long a WebDriver command may wait for the browser (selenium's
+    default for Chromium is 120 s: a niced, software-rendering page on a loaded 2-core host once
+    took longer than that to take a click, and the command failed although the browser was alive)."""
     try:
         from selenium import webdriver
         from selenium.webdriver.chrome.service import Service
@@ -132,6 +135,7 @@ def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int
                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"):
         options.add_argument(arg)
     driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    driver.command_executor.client_config.timeout = float(command_timeout_s)
     keeper = None
     try:
         if cpus is not None:

@@ -155,6 +155,9 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
     allowed = sorted(os.sched_getaffinity(0))
     others = frozenset(allowed[1:]) or frozenset(allowed)  # as Stack(control_cpus={first}) would give it
     with headless_chromium(url, cpus=others) as driver:
+        # a starved page may take minutes to answer a command (a CI run's click: over selenium's 120 s)
+        assert driver.command_executor.client_config.timeout == 600.0
+
         def found(xpath):
             try:
                 return driver.find_element(By.XPATH, xpath)
