@@ -300,8 +300,9 @@ def gait_period(meta: dict | None = None) -> float:
     = 0.04 s apart: 0.48, 0.52, 0.56, 0.6, …)."""
     value = (meta or {}).get("gait_period_s", GAIT_PERIOD_S)
     lo, hi = GAIT_PERIOD_RANGE_S
-    steps = value / (2.0 * POLICY_DT_S) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
-    if not (lo <= steps * 2.0 * POLICY_DT_S <= hi and abs(steps - round(steps)) < 1e-6):
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    halves = value / (2.0 * POLICY_DT_S) if number else math.nan  # policy steps in a half period
+    if not (lo <= halves * 2.0 * POLICY_DT_S <= hi and abs(halves - round(halves)) < 1e-6):
         raise PolicyFileError(f"gait_period_s {value!r}: expected a period in [{lo:g}, {hi:g}] s, "
                               f"a multiple of {2.0 * POLICY_DT_S:g} s (a whole number of policy steps each half)")
     return float(value)
