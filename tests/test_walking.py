@@ -1205,6 +1205,17 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
 
 
+def test_the_controller_level_evaluation_refuses_a_run_count_below_one(capsys):
+    """``--seeds 0`` would run nothing and print NaN medians: it exits 2 and says why, before
+    loading the robot; a negative first seed likewise."""
+    from training.evaluate_controller import main
+    for argv, said in ((["--seeds", "0"], "--seeds must be at least 1, got 0"),
+                       (["--first-seed", "-1"], "--first-seed must be at least 0, got -1")):
+        with pytest.raises(SystemExit) as exited:
+            main(argv)
+        assert exited.value.code == 2 and said in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("lateral", [0.1, -0.1], ids=["left", "right"])
 def test_the_committed_sideways_policy_walks_sideways_either_way_holding_its_heading(robot, lateral):
     """The committed sideways policy (policies/walk_10dof_sideways.npz) beside the committed

@@ -4,7 +4,8 @@ in one process without zenoh (:class:`services.inprocess.InProcessLoop`): the ch
 training runs that the acceptance runs through the processes (``scenarios/walk_*.toml``) make
 slower.
 
-    python -m training.evaluate_controller --lateral 0.1 --seeds 4            # policies/
+    python -m training.evaluate_controller --lateral 0.1 --seeds 4            # policies/, seeds 0-3
+    python -m training.evaluate_controller --lateral -0.1 --seeds 3 --first-seed 4   # seeds 4-6
     python -m training.evaluate_controller --policy policies/walk_10dof.npz --policy RUN/walk_10dof_sideways.npz
 
 Each run: balance on the LQR, WALK, ``--stand`` seconds stepping in place, then the command for
@@ -78,14 +79,19 @@ def main(argv=None) -> int:
     p.add_argument("--yaw-rate", type=float, default=0.0, help="[rad/s]")
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--stand", type=float, default=3.0, help="seconds stepping in place before the command")
-    p.add_argument("--seeds", type=int, default=4)
+    p.add_argument("--seeds", type=int, default=4, help="how many seeded runs (seeds --first-seed onwards)")
+    p.add_argument("--first-seed", type=int, default=0)
     args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error(f"--seeds must be at least 1, got {args.seeds}")
+    if args.first_seed < 0:
+        p.error(f"--first-seed must be at least 0, got {args.first_seed}")
     from services.controller import load_walk_policies
     from whleaper.model import load_whleaper
     robot = load_whleaper()
     policies = load_walk_policies(args.policy or None, args.policy_dir)
     runs = []
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         r = evaluate(robot, policies, (args.speed, args.lateral, args.yaw_rate), seed, args.seconds, args.stand)
         runs.append(r)
         print(json.dumps(r), flush=True)
