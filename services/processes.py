@@ -15,6 +15,7 @@ thread a child makes (zenoh's, pybullet's) inherits it: a dashboard, or a browse
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -228,6 +229,16 @@ class Stack:
             self.close()
             raise
         return self
+
+    def play_scenario(self, script: Path, *extra: str, timeout_s: float = 240.0) -> tuple[int, dict | None, str]:
+        """Plays a scenario script (``scenarios/NAME.toml``) through the scripted teleop client, a
+        process of its own, against this stack; returns its exit code, the figures it printed
+        ({check: value}; None when it printed none) and its output."""
+        out = subprocess.run([sys.executable, "-m", "clients.teleop", *self.common(), "--script", str(script), *extra],
+                             capture_output=True, text=True, timeout=timeout_s)
+        lines = [line for line in out.stdout.splitlines() if line.startswith('{"scenario"')]
+        figures = json.loads(lines[-1])["figures"] if lines else None
+        return out.returncode, figures, out.stdout + out.stderr
 
     def dead(self) -> list[str]:
         return [name for name, child in self.children.items() if not child.alive]

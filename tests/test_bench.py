@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parent.parent / "bench" / "tick.py"
 
 
@@ -76,3 +78,31 @@ def test_the_stalls_bench_counts_the_gaps_of_a_thread_alone_on_a_cpu():
     for periodic in got.get("periodic_busy", []):  # a 1 kHz loop for 0.5 s: about 500 ticks
         late = periodic["lateness_us"]
         assert 250 <= periodic["ticks"] <= 501 and 0 <= late["p50"] <= late["p99"] <= late["max"], periodic
+
+
+def test_the_walk_runs_bench_measures_a_sideways_walk_through_the_processes():
+    """bench/walk_runs.py plays the sideways scenario through a real stack (one seed here) and
+    reports, on one JSON line, how far the robot went: the committed sideways policy went
+    0.43-1.02 m to the left in 56 runs of 10 s at 0.1 m/s (README), so a run that did not fall
+    went at least 0.3 m; its summary is that run's figures."""
+    runs = _bench("walk_runs.py", "--scenario", "walk_sideways", "--seeds", "0")
+    assert runs["runs"] == 1 and set(runs["per_run"]) == {"0"}
+    run = runs["per_run"]["0"]
+    if runs["falls"]:
+        assert runs["fell_seeds"] == [0] and run["fell"] == 1.0
+    else:
+        assert run["lateral_m"] >= 0.3 and runs["lateral_m"]["p50"] == round(run["lateral_m"], 3), runs
+        assert runs["abs_forward_m_max"] == round(abs(run["forward_m"]), 3)
+        assert runs["heading_deg_max"] < 90.0 and run["distance_m"] >= 0.0
+
+
+def test_the_walk_runs_bench_reads_seed_ranges_and_refuses_bad_ones():
+    sys.path.insert(0, str(BENCH.parent))
+    from walk_runs import parse_seeds
+    assert parse_seeds("0,4,6,80-83") == [0, 4, 6, 80, 81, 82, 83] and parse_seeds("7") == [7]
+    for bad in ("0-x", "5-2", "-1", ""):
+        with pytest.raises(ValueError, match="seeds"):
+            parse_seeds(bad)
+    run = subprocess.run([sys.executable, str(BENCH.parent / "walk_runs.py"), "--seeds", "3-1"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "'3-1' is not a range of non-negative seeds" in run.stderr and not run.stdout

@@ -4,9 +4,6 @@ still reach the controller on a tick that varies by a few ms), each judged by it
 simulator's ground truth; and the locked-joint variants, which must fail where the paper says a
 robot with fewer hip DOF cannot do the manoeuvre."""
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -25,12 +22,9 @@ def stack():
 def run_scenario(stack, name: str, *extra: str, timeout_s: float = 240.0) -> tuple[int, dict, str]:
     """Plays scenarios/NAME.toml through the scripted teleop client; returns its exit code, the
     figures it printed ({check: value}) and its output."""
-    out = subprocess.run([sys.executable, "-m", "clients.teleop", *stack.common(), "--script",
-                          str(SCENARIOS / f"{name}.toml"), *extra], capture_output=True, text=True, timeout=timeout_s)
-    text = out.stdout + out.stderr
-    lines = [line for line in out.stdout.splitlines() if line.startswith('{"scenario"')]
-    assert lines, f"no figures printed:\n{text[-3000:]}"
-    return out.returncode, json.loads(lines[-1])["figures"], text
+    code, figures, text = stack.play_scenario(SCENARIOS / f"{name}.toml", *extra, timeout_s=timeout_s)
+    assert figures is not None, f"no figures printed:\n{text[-3000:]}"
+    return code, figures, text
 
 
 def figure(figures: dict, metric: str) -> float:
