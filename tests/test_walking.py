@@ -1150,6 +1150,33 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     assert rows[0] == "steps,ep_reward,ep_len_s,wall_s" and int(rows[-1].split(",")[0]) == 2048
 
 
+def test_a_resumed_training_run_takes_the_seed_it_is_given_not_its_checkpoints(tmp_path):
+    """``--resume --seed S``: stable-baselines3's PPO.load reseeds PyTorch and every environment
+    with the seed saved in the checkpoint, so two fine-tunes of one checkpoint with different
+    seeds once trained the same episodes to the same weights. Resumed from one checkpoint for
+    1024 steps: seeds 5 and 6 train different actors, seed 5 twice the same one, and the
+    checkpoint then holds the seed it was given."""
+    import shutil
+
+    from stable_baselines3 import PPO
+    base = [sys.executable, "-m", "training.train_walk", "--steps", "1024", "--envs", "2", "--no-progress-bar"]
+    start = tmp_path / "start"
+    first = subprocess.run(base + ["--run-dir", str(start), "--policy-out", str(tmp_path / "start.npz")],
+                           capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert first.returncode == 0, first.stderr[-3000:]
+    actors = {}
+    for name, seed in (("a", 5), ("b", 6), ("c", 5)):
+        shutil.copytree(start, tmp_path / name)
+        out = tmp_path / f"{name}.npz"
+        run = subprocess.run(base + ["--resume", "--seed", str(seed), "--run-dir", str(tmp_path / name), "--policy-out", str(out)],
+                             capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert run.returncode == 0, run.stderr[-3000:]
+        actors[name] = np.concatenate([w.ravel() for pair in MlpPolicy.load(out).weights for w in pair])
+    assert PPO.load(str(tmp_path / "a" / "model.zip"), device="cpu").seed == 5
+    assert np.array_equal(actors["a"], actors["c"])  # the seed decides the run
+    assert np.max(np.abs(actors["a"] - actors["b"])) > 1e-4  # and a different one trains differently
+
+
 def test_entering_a_curriculum_stage_resets_exploration_and_sets_the_entropy_bonus_and_step_size(tmp_path, monkeypatch, capsys):
     """A stage with ``log_std`` / ``ent_coef`` (the reference gait's first) kicks PPO's action
     spread back up when training enters it: a run from scratch gets the same kick the committed

@@ -155,7 +155,9 @@ def main(argv=None) -> int:
                         "where the network's evaluation is batched and no pipe is crossed)")
     p.add_argument("--lock", action="append", default=[], choices=["hip_roll", "hip_yaw"])
     p.add_argument("--physics-dt", type=float, default=0.005)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int,
+                   help="the environments' and PyTorch's random seed (default 0; on --resume the checkpoint's "
+                        "own, which stable-baselines3 restores over the environments' seeds unless one is given)")
     p.add_argument("--run-dir", type=Path)
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--save-every", type=float, default=2e5)
@@ -281,7 +283,8 @@ def main(argv=None) -> int:
             check_leg_gains(leg_gains)
         except PolicyFileError as exc:
             p.error(str(exc))
-    fns = [make_env(i, args.seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
+    seed = 0 if args.seed is None else args.seed
+    fns = [make_env(i, seed, tuple(args.lock), args.physics_dt, weights, args.lateral_share, args.lateral_yaw,
                     leg_gains or None, args.wheel_heading_hold, args.wheel_speed_hold, lateral_speed, args.lateral_side,
                     args.lateral_stride_gain, args.swing_kernel_m, args.mean_kernel_m_s, args.gait_period)
            for i in range(args.envs)]
@@ -292,7 +295,10 @@ def main(argv=None) -> int:
             print(f"no checkpoint in {run} to resume from", file=sys.stderr)
             return 2
         venv = VecNormalize.load(str(norm_file), venv)
-        model = PPO.load(str(ckpt), env=venv, device="cpu")
+        # PPO.load reseeds PyTorch and every environment (seed + index) with the seed saved in
+        # the checkpoint: a --seed given here has to go in that way, or every resumed run of
+        # one checkpoint replays the same episodes whatever --seed says.
+        model = PPO.load(str(ckpt), env=venv, device="cpu", **({} if args.seed is None else {"seed": args.seed}))
         if args.reset_log_std is not None:
             with torch.no_grad():
                 model.policy.log_std.fill_(args.reset_log_std)
@@ -300,7 +306,7 @@ def main(argv=None) -> int:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=0.99)
         model = PPO("MlpPolicy", venv, learning_rate=args.learning_rate or DEFAULT_LR, n_steps=args.n_steps, batch_size=args.batch,
                     n_epochs=args.epochs, gamma=0.99,
-                    gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, max_grad_norm=1.0, seed=args.seed, device="cpu",
+                    gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, max_grad_norm=1.0, seed=seed, device="cpu",
                     policy_kwargs=dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=args.log_std_init),
                     verbose=0)
         progress.unlink(missing_ok=True)
