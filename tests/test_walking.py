@@ -1140,6 +1140,8 @@ def test_training_command_trains_exports_a_numpy_policy_equal_to_its_actor_and_r
     assert too_fast.returncode == 2 and "command range" in too_fast.stderr
     too_narrow = subprocess.run(cmd + ["--mean-kernel-m-s", "0.01"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert too_narrow.returncode == 2 and "--mean-kernel-m-s: mean_kernel_m_s 0.01" in too_narrow.stderr
+    negative = subprocess.run(cmd + ["--seed", "-1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert negative.returncode == 2 and "--seed -1: a seed is a non-negative integer" in negative.stderr
     uneven = subprocess.run(cmd + ["--gait-period", "0.5"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert uneven.returncode == 2 and "--gait-period: gait_period_s 0.5" in uneven.stderr  # 12.5 steps a half
     # Exploration reset to a standard deviation of e^-2.3 ≈ 0.10 (from the initial e^-1.5 ≈ 0.22),

@@ -217,6 +217,8 @@ def main(argv=None) -> int:
     p.add_argument("--weight", action="append", default=[], metavar="TERM=VALUE",
                    help="a reward weight other than training.walk_env.WEIGHTS' (repeatable)")
     args = p.parse_args(argv)
+    if args.seed is not None and args.seed < 0:
+        p.error(f"--seed {args.seed}: a seed is a non-negative integer")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
     import torch
