@@ -38,17 +38,8 @@ FIGURES = ("fell", "lateral_m", "forward_m", "yaw_max_deg", "yaw_min_deg", "dist
 
 def parse_seeds(text: str) -> list[int]:
     """``"0,4,6,80-94"`` → [0, 4, 6, 80, …, 94]; each seed a non-negative integer."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.strip().partition("-")
-        try:
-            first, last = int(lo), int(hi or lo)
-        except ValueError:
-            raise ValueError(f"seeds {text!r}: expected e.g. 0,4,6,80-94") from None
-        if first < 0 or last < first:
-            raise ValueError(f"seeds {text!r}: {part.strip()!r} is not a range of non-negative seeds")
-        seeds.extend(range(first, last + 1))
-    return seeds
+    from services.processes import parse_ranges
+    return parse_ranges(text, "seeds")
 
 
 def spread(values) -> dict:
@@ -93,10 +84,10 @@ def main(argv=None) -> int:
         p.error(str(e))
     if args.policy_dir is not None and not args.policy_dir.is_dir():
         p.error(f"--policy-dir {args.policy_dir}: not a directory")
-    from services.processes import Stack
+    from services.processes import TEST_IMU_NOISE, Stack
     controller_args = ["--policy-dir", str(args.policy_dir.resolve())] if args.policy_dir else []
     per_run: dict[int, dict] = {}
-    with Stack(timing="lockstep", sim_args=["--gyro-noise", "0.005", "--accel-noise", "0.05"],
+    with Stack(timing="lockstep", sim_args=list(TEST_IMU_NOISE),
                controller_args=controller_args) as stack:
         for k, seed in enumerate(seeds):
             code, figures, text = stack.play_scenario(script, "--seed", str(seed), timeout_s=args.timeout)

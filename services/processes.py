@@ -38,13 +38,30 @@ def _die_with_parent() -> None:
         pass
 
 
+#: The IMU noise the stack tests and the walking bench give the simulator (gyro rad/s, accelerometer m/s²).
+TEST_IMU_NOISE = ("--gyro-noise", "0.005", "--accel-noise", "0.05")
+
+
+def parse_ranges(text: str, what: str = "integers") -> list[int]:
+    """``"0,4,6,80-94"`` → [0, 4, 6, 80, …, 94], in order: non-negative integers and ascending
+    ranges (ValueError for anything else, naming ``what`` they are)."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.strip().partition("-")
+        try:
+            first, last = int(lo), int(hi or lo)  # "-1", "" and "x" raise here
+        except ValueError:
+            raise ValueError(f"{what} {text!r}: expected e.g. 0,4,6,80-94") from None
+        if last < first:
+            raise ValueError(f"{what} {text!r}: {part.strip()!r} is not a range of non-negative {what}")
+        out.extend(range(first, last + 1))
+    return out
+
+
 def parse_cpus(text: str) -> frozenset[int]:
     """``"0"``, ``"0,2"``, ``"0-3"`` → CPU numbers; each must be one this process may run on."""
-    cpus: set[int] = set()
     try:
-        for part in text.split(","):
-            lo, _, hi = part.strip().partition("-")
-            cpus.update(range(int(lo), int(hi or lo) + 1))
+        cpus = set(parse_ranges(text))
     except ValueError:
         raise ValueError(f"CPU list {text!r}: expected e.g. 0, 0,2 or 0-3") from None
     return _usable(cpus, f"CPU list {text!r}")

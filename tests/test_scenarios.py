@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.processes import Stack
+from services.processes import TEST_IMU_NOISE, Stack
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -128,7 +128,7 @@ def test_jump_in_place_clears_the_ground_by_15_cm_lands_and_balances_again(stack
 def test_crossing_a_010_m_barrier_at_half_a_metre_per_second_succeeds_in_9_of_10_seeded_runs():
     """Ten runs with IMU noise (gyro 0.005 rad/s, accelerometer 0.05 m/s² std), each seeded."""
     passed, figures = 0, []
-    with Stack(timing="lockstep", sim_args=["--gyro-noise", "0.005", "--accel-noise", "0.05"]) as noisy:
+    with Stack(timing="lockstep", sim_args=list(TEST_IMU_NOISE)) as noisy:
         for seed in range(10):
             code, fig, out = run_scenario(noisy, "barrier", "--seed", str(seed))
             passed += code == 0

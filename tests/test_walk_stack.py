@@ -11,10 +11,10 @@ checks (its 0.3 m forward and 2 mrad joint-stop bounds are missed in about half 
 
 import pytest
 
-from services.processes import Stack
+from services.processes import TEST_IMU_NOISE, Stack
 from test_scenarios import figure, run_scenario
 
-NOISE = ["--gyro-noise", "0.005", "--accel-noise", "0.05"]
+NOISE = list(TEST_IMU_NOISE)
 # How far a simulated joint may be pressed past its range (measured: 0.0006-0.0024 rad walking).
 # The targets are clamped to the ranges (tests/test_walking.py), but a policy that asks for a
 # joint's end of range has the PD and the landing impacts press it into pybullet's joint stop,
