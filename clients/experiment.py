@@ -95,11 +95,21 @@ def stability_runs(gait: str = "slide", policies: Path = POLICIES) -> dict[str, 
             "6 DOF": load_timeline(SCENARIOS / "obstacle_detour.toml")}
 
 
-def _play(client: StackClient, timeline: Timeline, limits) -> Run:
-    played = play_recorded(client, timeline, client_id=7, limits=limits)
-    if played.run is None:
-        raise RuntimeError(f"'{timeline.name}': nothing recorded (exit {played.code})")
-    return played.run
+def _play(client: StackClient, timeline: Timeline, limits, play=play_recorded, attempts: int = 2) -> Run:
+    """The run of ``timeline``; one whose recording has a gap (this client stalled or lost a
+    stream: the script was not driven as written, and its figures would describe another run) is
+    played again, up to ``attempts`` in all, and said in the log."""
+    for attempt in range(1, attempts + 1):
+        played = play(client, timeline, client_id=7, limits=limits)
+        if played.run is None:
+            raise RuntimeError(f"'{timeline.name}': nothing recorded (exit {played.code})")
+        if not played.gaps:
+            return played.run
+        gaps = ", ".join(f"no {what} for {length:.2f} s from t={start:.2f} s" for what, start, length in played.gaps)
+        log(NAME, f"'{timeline.name}': the recording has gaps ({gaps})"
+            + ("; playing it again" if attempt < attempts else ""))
+    raise RuntimeError(f"'{timeline.name}': every one of {attempts} recordings had gaps ({gaps}): "
+                       "is the stack's host overloaded, or the simulator not publishing sim/truth?")
 
 
 def twist_figures(run: Run, amplitude_deg: float = 4.5, period_s: float = 0.9) -> dict[str, float]:

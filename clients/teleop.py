@@ -37,6 +37,7 @@ from .api import RpcError, StackClient
 
 NAME = "teleop"
 RESEND_S = 0.05  # scripted mode: the longest wall-clock gap between two teleop messages
+STREAM_GAP_S = 0.5  # [s of robot time] a recording missing a 100 Hz stream this long has a gap (Run.gaps)
 
 
 class TeleopSender:
@@ -71,6 +72,8 @@ def _describe(entry: Entry) -> str:
         parts.append(f"mode {entry.mode.name}")
     parts += [f"{k} {v:g}" for k, v in entry.values.items()]
     parts += [f"sim {s['op']}" for s in entry.sim]
+    if entry.lock is not None:  # what is locked, also where a variant replaced the script's lock (with_locks)
+        parts.append(f"lock {'+'.join(entry.lock) or 'none'}")
     if entry.estop is not None:
         parts.append("EMERGENCY STOP" if entry.estop else "estop released")
     return ", ".join(parts)
@@ -108,6 +111,7 @@ class Played:
     t0: float = 0.0
     figures: dict = field(default_factory=dict)  # check description -> (passed, value)
     run: Run | None = None
+    gaps: list = field(default_factory=list)  # the recording's gaps (Run.gaps): (stream, start, length)
 
 
 def play(client: StackClient, timeline: Timeline, client_id: int, wait_s: float = 60.0, quiet: bool = False) -> int:
@@ -182,6 +186,10 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
     if timeline.checks:
         lower, upper = limits if limits is not None else (None, None)
         run = played.run = Run(list(truth_log), list(telemetry_log), t0, lower, upper)
+        played.gaps = run.gaps(STREAM_GAP_S, end_t=timeline.duration_s)
+        for what, start, length in played.gaps:
+            log(NAME, f"the recording has no {what} for {length:.2f} s from t={start:.2f} s: this client "
+                f"stalled or lost the stream, so the checks below judge a run the script did not drive")
         for check in timeline.checks:
             try:
                 ok, value = check.evaluate(run)

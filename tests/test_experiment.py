@@ -5,6 +5,8 @@ import csv
 import subprocess
 import sys
 
+import pytest
+
 
 def _rows(path):
     with open(path) as f:
@@ -46,3 +48,26 @@ def test_the_walking_variant_needs_a_policy_and_says_which_configurations_it_lea
     (tmp_path / "walk_10dof.npz").write_bytes(b"")
     runs = walk_stability_runs(tmp_path)  # 10 DOF only; the 8- and 6-DOF walks are left out
     assert set(runs) == {"10 DOF"} and all(e.lock in (None, ()) for e in runs["10 DOF"].entries)
+
+
+def test_a_run_whose_recording_has_a_gap_is_played_again_and_two_such_runs_fail_saying_so():
+    """A client that stalls or loses the ground truth for 10 s (seen once: every check of the
+    6-DOF detour judged the robot still on its support) gets its run played again, not judged."""
+    from clients.experiment import _play
+    from clients.teleop import Played
+    from whleaper.scenario import Run
+    good, bad = Run([], [], 0.0), Run([], [], 0.0)
+    outcomes = [Played(0, run=bad, gaps=[("truth", 2.3, 10.2)]), Played(0, run=good)]
+    calls = []
+
+    def play(client, timeline, client_id, limits):
+        calls.append(timeline)
+        return outcomes.pop(0)
+
+    class Timeline:
+        name = "obstacle detour"
+
+    assert _play(None, Timeline(), None, play=play) is good and len(calls) == 2
+    outcomes[:] = [Played(0, run=bad, gaps=[("truth", 2.3, 10.2)])] * 2
+    with pytest.raises(RuntimeError, match="every one of 2 recordings had gaps.*no truth for 10.20 s from t=2.30 s"):
+        _play(None, Timeline(), None, play=play)

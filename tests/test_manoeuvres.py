@@ -219,6 +219,21 @@ def test_scenario_metrics_measure_the_recorded_run():
         parse_checks({"check": [{"metric": "fell"}]})
 
 
+def test_a_recording_that_misses_a_stream_for_half_a_second_has_a_gap_where_it_missed_it():
+    # 100 Hz truth with no sample from 2.3 s to 12.5 s of the script; telemetry whole, to 14 s.
+    truth = [_truth(10 + 0.01 * k) for k in range(1401) if not 230 < k < 1250]
+    tel = [_tel(10 + 0.01 * k) for k in range(1401)]
+    gaps = Run(truth, tel, 10.0).gaps(0.5, end_t=14.0)
+    assert [(w, round(start, 2), round(length, 2)) for w, start, length in gaps] == [("truth", 2.3, 10.2)]
+    # A stream that stops for good is a gap to the end; one that never starts, from the start.
+    stopped = Run(truth[:100], tel, 10.0).gaps(0.5, end_t=14.0)
+    assert [(w, round(start, 2), round(length, 2)) for w, start, length in stopped] == [("truth", 0.99, 13.01)]
+    assert [w for w, *_ in Run([], tel, 10.0).gaps(0.5, end_t=14.0)] == ["truth"]
+    # 100 Hz samples, 20 of them lost in a row (0.21 s), are not a gap.
+    full = [_truth(10 + 0.01 * k) for k in range(1401)]
+    assert Run([s for k, s in enumerate(full) if not 50 < k < 71], tel, 10.0).gaps(0.5, end_t=14.0) == []
+
+
 def test_jump_phases_follow_time_leg_length_and_the_touchdown_jolt(robot):
     from whleaper.jump import Jump, JumpPhase, JumpPoses, JumpSettings
     s = JumpSettings()

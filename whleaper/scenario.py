@@ -61,6 +61,22 @@ class Run:
                                     f"({from_t}, {to_t}): is the simulator publishing sim/truth?")
         return float(METRICS[name][0](self, truth, tel))
 
+    def gaps(self, min_s: float, end_t: float | None = None) -> list[tuple[str, float, float]]:
+        """Where the recording misses a stream: (``"truth"`` or ``"telemetry"``, start [s of the
+        script], length [s]) for every stretch longer than ``min_s`` without a sample of that stream,
+        from the script's start to ``end_t`` (default: the last sample of either). Both streams are
+        100 Hz of robot time, so a gap is a client that stalled or lost its subscription, not the
+        robot: the figures of such a run do not describe the script that was asked."""
+        ends = [s["t_s"] for s in (self.truth[-1:] + self.telemetry[-1:])]
+        end = self.t0 + end_t if end_t is not None else max(ends, default=self.t0)
+        out = []
+        for what, samples in (("truth", self.truth), ("telemetry", self.telemetry)):
+            times = np.array([self.t0] + [s["t_s"] for s in samples] + [end])
+            dt = np.diff(times)
+            for i in np.flatnonzero(dt > min_s):
+                out.append((what, float(times[i] - self.t0), float(dt[i])))
+        return out
+
     def table(self) -> dict[str, list]:
         """The truth samples as columns (for a CSV), times relative to the start."""
         cols: dict[str, list] = {"t_s": [s["t_s"] - self.t0 for s in self.truth]}
