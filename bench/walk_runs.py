@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from common import progress
+from whleaper.walker import WALK_WHEELS
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -75,6 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--scenario", default="walk_sideways", choices=("walk_sideways", "walk_sideways_right", "walk_forward"))
     p.add_argument("--seeds", default="0,4,6", help="e.g. 0,4,6,80-94 (default 0,4,6)")
     p.add_argument("--policy-dir", type=Path, help="the controller's policy files (default policies/)")
+    p.add_argument("--walk-wheels", choices=WALK_WHEELS,
+                   help="the controller's --walk-wheels (default its own: steer)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds one run may take")
     args = p.parse_args(argv)
     script = SCENARIOS / f"{args.scenario}.toml"
@@ -86,6 +89,8 @@ def main(argv=None) -> int:
         p.error(f"--policy-dir {args.policy_dir}: not a directory")
     from services.processes import TEST_IMU_NOISE, Stack
     controller_args = ["--policy-dir", str(args.policy_dir.resolve())] if args.policy_dir else []
+    if args.walk_wheels:
+        controller_args += ["--walk-wheels", args.walk_wheels]
     per_run: dict[int, dict] = {}
     with Stack(timing="lockstep", sim_args=list(TEST_IMU_NOISE),
                controller_args=controller_args) as stack:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from whleaper.controller import Controller
+from whleaper.controller import Controller, ControllerSettings
 from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.lqr import GainSchedule
 from whleaper.manoeuvres import make_manoeuvre
@@ -37,6 +37,7 @@ from whleaper.messages import DecodeError, Mode, decode_json, decode_state, deco
 from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
 from whleaper.teleop import parse_mode
+from whleaper.walker import WALK_WHEELS, WalkSettings, walk_settings
 from whleaper.walking import MlpPolicy, PolicyFileError, policy_key
 
 from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
@@ -55,7 +56,9 @@ class ControllerService(Service):
         t0 = time.perf_counter()
         robot = load_whleaper()
         schedule = GainSchedule.for_robot(robot)
-        self.ctl = Controller(robot, schedule=schedule, walk_policies=load_walk_policies(args.walk_policy, args.policy_dir))
+        settings = ControllerSettings(walk=walk_settings(args.walk_wheels))
+        self.ctl = Controller(robot, settings, schedule=schedule,
+                              walk_policies=load_walk_policies(args.walk_policy, args.policy_dir))
         if self.ctl.walk_policies:
             log(self.name, "walking policies: " + ", ".join(f"{k} ({p.meta.get('steps', '?')} training steps)"
                                                            for k, p in sorted(self.ctl.walk_policies.items())))
@@ -294,6 +297,11 @@ def main(argv=None) -> int:
                              f"default: every walk_*.npz of --policy-dir")
     parser.add_argument("--policy-dir", type=Path, default=POLICY_DIR,
                         help=f"where the walking policies are found (default: the repository's {POLICY_DIR.name}/)")
+    parser.add_argument("--walk-wheels", choices=WALK_WHEELS, default="steer",
+                        help="the braked wheels around the walking policy: walking forward they hold the heading, "
+                             "stopped after walking they roll back against its drift ('steer', the default); "
+                             f"'assist' also rolls them forward, at most {WalkSettings().forward_wheel_speed_m_s:g} m/s, "
+                             "where the policy walks slower than asked; 'braked' leaves them braked, as in training")
     args = parser.parse_args(argv)
     service = ControllerService(args)
     try:

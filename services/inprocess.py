@@ -24,9 +24,9 @@ class InProcessLoop:
     ``event_times`` the controller's event messages; ``handovers`` (robot time [s], policy) each
     change in WALK between the walking and the sideways policy."""
 
-    def __init__(self, robot, policies=None, world: SimWorld | None = None):
+    def __init__(self, robot, policies=None, world: SimWorld | None = None, settings=None):
         self.world = world or SimWorld(robot)
-        self.ctl, self.seq = Controller(robot, walk_policies=policies), 0
+        self.ctl, self.seq = Controller(robot, settings, walk_policies=policies), 0
         self.world.reset(hold=True)
         self.max_excess = 0.0
         self.events, self.event_times = [], []

@@ -702,6 +702,94 @@ def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(rob
     assert hold.update(0.1, 0.1, POLICY_DT_S) == pytest.approx([0.0, 0.0])
 
 
+def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forward_at_most_their_speed(robot):
+    """Walking forward with the loops (the walking policy's file asks for them), the base 0.2 rad
+    left of where the wheels' hold started and the odometry at rest. For the first 2 s (``forward_wheel_after_s``:
+    joining at once, 3 of 40 switches fell walking forward, none of 40 with the wait) the wheels
+    stay braked; then, by default (``steer``), holding the heading they join at, they turn apart, the left forward and the right back (a right turn, at the hold's 0.5 rad/s bound
+    once its integral has grown), and do not roll forward together. With ``assist``, once a gait
+    period is in the odometry, they also roll forward together, at ``forward_wheel_speed_m_s``
+    (0.05 m/s) and never faster. Asked to turn on the spot they only turn apart (the right
+    forward, to the left); standing before walking, walking sideways, and with ``braked``, they
+    stay braked where they were."""
+    from whleaper.walker import Walker, WalkSettings, walk_settings
+    q = stand_pose(robot)
+    sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
+    r, cap = robot.wheel_radius_m, WalkSettings().forward_wheel_speed_m_s
+    assert cap == pytest.approx(0.05) and walk_settings() == WalkSettings()
+    join = round(WalkSettings().forward_wheel_after_s / POLICY_DT_S)
+    assert join == 100
+
+    def walk(command, settings=None, steps=300):
+        policy = random_policy(scale=0.0)
+        policy.meta["tracking_loops"] = True
+        walker = Walker(robot, policy, settings=settings)
+        walker.start_policy(0.0, q)
+        braked, rolled, speeds = walker.wheel_hold.copy(), [], []
+        for k in range(steps):
+            yaw = 0.2 if k > join else 0.0  # yawed once the wheels have joined (their reference: the heading then)
+            walker.tick(0.02 * k, yaw_quat(yaw), np.zeros(3), q, np.zeros(10), np.array(command))
+            rolled.append((walker.wheel_hold - braked) * sign)  # each wheel's roll forward [rad]
+            speeds.append(0.0 if walker.forward_speed is None else walker.forward_speed.speed)
+        return walker, np.array(rolled), np.array(speeds)
+
+    for mode in ("steer", "assist"):
+        walker, rolled, speeds = walk([0.3, 0.0, 0.0], walk_settings(mode), steps=600)  # 12 s
+        apart = rolled[:, 0] - rolled[:, 1]
+        assert apart[join - 1] == pytest.approx(0.0), mode  # the wheels join the loops after 2 s of walking
+        assert apart[-1] > 1.0 and np.all(np.diff(apart) >= -1e-12), mode  # left forward of right: turning right
+        assert walker.forward_heading.rate == pytest.approx(-0.5), mode
+        together = 0.5 * (rolled[:, 0] + rolled[:, 1]) * r  # [m] rolled forward
+        if mode == "steer":
+            assert together == pytest.approx(np.zeros_like(together), abs=1e-12)
+            continue
+        assert together[join - 1] == pytest.approx(0.0) and together[join + 5] > 0.0  # joining with the heading
+        assert 0.0 < speeds.max() <= cap + 1e-12 and speeds[-1] == pytest.approx(cap)
+        assert (together[-1] - together[-51]) / (50 * POLICY_DT_S) == pytest.approx(cap, rel=1e-6)
+    _, rolled, _ = walk([0.0, 0.0, 0.3], walk_settings("assist"))  # asked to turn left, the base does not
+    assert rolled[-1, 0] - rolled[-1, 1] < -0.1 and rolled[-1, 0] + rolled[-1, 1] == pytest.approx(0.0, abs=1e-9)
+    _, rolled, _ = walk([0.3, 0.0, 0.0], steps=99)  # the first 2 s of walking: the policy and its loops alone
+    assert rolled == pytest.approx(np.zeros_like(rolled))
+    for command, mode in (([0.0, 0.0, 0.0], "assist"), ([0.0, 0.1, 0.0], "assist"), ([0.3, 0.0, 0.0], "braked")):
+        _, rolled, _ = walk(command, walk_settings(mode), steps=300)
+        assert rolled == pytest.approx(np.zeros_like(rolled)), (command, mode)
+    with pytest.raises(ValueError):
+        walk_settings("rolling")
+
+
+def test_stopped_after_walking_the_wheels_roll_back_against_a_drift_forward_at_most_their_speed(robot):
+    """A robot whose odometry says it rolls forward, stopped after walking forward: after a gait
+    period the braked wheels roll back together (both the same way, against the drift), at most
+    ``forward_wheel_speed_m_s``, beside the policy being asked back; with ``braked`` they stay."""
+    from whleaper.walker import LegOdometry, WalkSettings, walk_settings, Walker
+    q = stand_pose(robot)
+    sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
+    dq = np.zeros(10)
+    dq[[robot.legs[s].wheel_idx for s in ("left", "right")]] = 1.0
+    assert LegOdometry(robot).update((1, 0, 0, 0), np.zeros(3), q, dq)[0] > 0.05  # rolling forward
+    cap = WalkSettings().forward_wheel_speed_m_s
+    for mode in ("steer", "braked"):
+        policy = random_policy(scale=0.0)
+        policy.meta["tracking_loops"] = True
+        walker = Walker(robot, policy, settings=walk_settings(mode))
+        walker.start_policy(0.0, q)
+        t = 0.0
+        walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.2, 0.0, 0.0]))  # walks
+        braked = walker.wheel_hold.copy()
+        speeds = []
+        for _ in range(300):  # stopped
+            t = round(t + POLICY_DT_S, 6)
+            walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
+            speeds.append(0.0 if walker.forward_speed is None else walker.forward_speed.speed)
+        rolled = (walker.wheel_hold - braked) * sign
+        assert walker.policy_command[0] < -0.1  # the policy is asked back either way
+        if mode == "braked":
+            assert rolled == pytest.approx([0.0, 0.0]) and walker.forward_speed is None
+            continue
+        assert rolled[0] == pytest.approx(rolled[1]) and rolled[0] < -1.0  # back, together
+        assert min(speeds) >= -cap - 1e-12 and speeds[-1] == pytest.approx(-cap)
+
+
 def test_a_sideways_policy_trained_with_the_wheels_holding_its_speed_gets_that_hold(robot):
     """A sideways policy with ``wheel_speed_hold`` in its metadata, the encoders saying both wheels
     roll forward at 1 rad/s (the leg odometry: 0.09 m/s forward): once the odometry has a gait
@@ -1232,6 +1320,22 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     run = evaluate(robot, load_walk_policies(None, ROOT / "policies"), (0.3, 0.0, 0.0), seed=0, seconds=4.0, stand_s=0.5)
     assert not run["fell"] and run["policy"] == "walk"
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
+
+
+def test_with_its_wheels_steering_the_walking_policy_keeps_its_heading_and_walks_farther_forward(robot):
+    """In one process (training/evaluate_controller.py), 20 s at 0.3 m/s after 1 s stepping in
+    place, seed 5 (ground friction 1.2): with the wheels braked, as the policy was trained, it
+    turned 107° and went 1.9 m along its first heading; with them holding its heading (``steer``,
+    the default) 16° and 5.6 m (seeds 0-7: median turn 16° against 42°, median 5.1 m against
+    4.4 m). Bounds: under 35° and at least 4.5 m steering, over 60° braked; no fall either way."""
+    from services.controller import load_walk_policies
+    from training.evaluate_controller import evaluate
+    policies = load_walk_policies(None, ROOT / "policies")
+    runs = {mode: evaluate(robot, policies, (0.3, 0.0, 0.0), seed=5, seconds=20.0, stand_s=1.0, walk_wheels=mode)
+            for mode in ("steer", "braked")}
+    assert not runs["steer"]["fell"] and not runs["braked"]["fell"], runs
+    assert abs(runs["steer"]["turned_deg"]) < 35.0 and runs["steer"]["forward_m"] >= 4.5, runs
+    assert abs(runs["braked"]["turned_deg"]) > 60.0, runs
 
 
 def test_the_controller_level_evaluation_refuses_a_run_count_below_one(capsys):

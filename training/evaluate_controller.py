@@ -27,17 +27,23 @@ from pathlib import Path
 
 import numpy as np
 
+from whleaper.walker import WALK_WHEELS
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def evaluate(robot, policies: dict, command, seed: int, seconds: float = 10.0, stand_s: float = 3.0) -> dict:
+def evaluate(robot, policies: dict, command, seed: int, seconds: float = 10.0, stand_s: float = 3.0,
+             walk_wheels: str = "steer") -> dict:
+    """One run (see the module's docstring); ``walk_wheels``: the controller's ``--walk-wheels``."""
     from services.inprocess import InProcessLoop
+    from whleaper.controller import ControllerSettings
+    from whleaper.walker import walk_settings
     from services.sim_world import ImuNoise, SimWorld
     from whleaper.messages import Mode
     world = SimWorld(robot, imu_noise=ImuNoise(0.005, 0.05), seed=seed,
                      ground_friction=1.0 if seed == 0 else 0.7 + 0.1 * seed)
     try:
-        loop = InProcessLoop(robot, policies, world)
+        loop = InProcessLoop(robot, policies, world, ControllerSettings(walk=walk_settings(walk_wheels)))
         loop.balance()
         ok, reason = loop.ctl.request_mode(Mode.WALK)
         if not ok:
@@ -80,6 +86,8 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--stand", type=float, default=3.0, help="seconds stepping in place before the command")
     p.add_argument("--seeds", type=int, default=4, help="how many seeded runs (seeds --first-seed onwards)")
+    p.add_argument("--walk-wheels", choices=WALK_WHEELS, default="steer",
+                   help="the controller's --walk-wheels (steer, its default; assist; braked)")
     p.add_argument("--first-seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -92,7 +100,8 @@ def main(argv=None) -> int:
     policies = load_walk_policies(args.policy or None, args.policy_dir)
     runs = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        r = evaluate(robot, policies, (args.speed, args.lateral, args.yaw_rate), seed, args.seconds, args.stand)
+        r = evaluate(robot, policies, (args.speed, args.lateral, args.yaw_rate), seed, args.seconds, args.stand,
+                     args.walk_wheels)
         runs.append(r)
         print(json.dumps(r), flush=True)
     print(json.dumps({"policies": sorted(policies), "runs": len(runs), "falls": sum(r["fell"] for r in runs),

@@ -48,7 +48,7 @@ from .manoeuvres import Manoeuvre, ManoeuvreRunner
 from .messages import (STATE_SUPPORTED, TELEMETRY, TELEMETRY_ESTOP, TELEMETRY_FALLEN, TELEMETRY_TELEOP_TIMEOUT,
                        Mode, State, Teleop)
 from .model import RobotModel
-from .walker import Walker, WalkPhase, stance_pose
+from .walker import Walker, WalkPhase, WalkSettings, stance_pose
 from .walking import MlpPolicy, policy_key, robot_config
 from .teleop import TeleopFilter, TeleopLimits
 
@@ -74,6 +74,7 @@ class ControllerSettings:
     walk_return_s: float = 1.0  # [s] after WALK, SLIDE's pose from the legs' measured one to the teleop's
     limits: TeleopLimits = field(default_factory=TeleopLimits)
     jump: JumpSettings = field(default_factory=JumpSettings)
+    walk: WalkSettings = field(default_factory=WalkSettings)
 
 
 @dataclass(slots=True)
@@ -222,7 +223,7 @@ class Controller:
                 return False, (f"WALK needs a walking policy for the {config} robot (loaded: "
                                f"{', '.join(sorted(self.walk_policies)) or 'none'}); "
                                "train one with 'python -m training.train_walk' and give it with --walk-policy")
-            self.walker = Walker(self.robot, policy, stance=self._walk_stance,
+            self.walker = Walker(self.robot, policy, stance=self._walk_stance, settings=self.settings.walk,
                                  sideways=self.walk_policies.get(policy_key(config, "sideways")))
             self.walker.begin(self.t_s, self._pose, self._command["speed_m_s"], self._command["yaw_rate_rad_s"])
             self._enter(Mode.WALK, f"requested by {source}: to the stance, then the {config} policy")

@@ -32,6 +32,14 @@ with the wheels holding its forward speed too (``wheel_speed_hold``) gets that, 
 rolled together by a PI on :class:`LegOdometry`'s forward speed. A sideways policy whose file
 names a ``mirrored_side`` walks to that side on the robot's mirror image
 (:class:`whleaper.walking.RobotMirror`): its observation mirrored, its action mirrored back.
+
+The braked wheels also help the walking policy (its loops acting; :func:`walk_settings`, the
+controller's ``--walk-wheels``): by default (``steer``) walking forward they hold the heading (a
+:class:`whleaper.walking.WheelHeadingHold` of their own, with a softer integral), and stopped after
+walking they roll back against its drift (a :class:`whleaper.walking.WheelSpeedHold`, at most
+``forward_wheel_speed_m_s``); with ``assist`` they also roll forward, at most that fast, where the
+policy walks slower than asked. The policy sees its wheels' angles from the brake angles, so
+it sees them braked where it was trained to.
 """
 
 from __future__ import annotations
@@ -86,7 +94,31 @@ class WalkSettings:
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
     sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
     sideways_ramp_s: float = 1.0  # [s] the sideways policy's lateral command ramps up over this after it takes over
+    forward_wheel_heading: bool = True  # the wheels hold the heading too while the walking policy's loops act
+    forward_wheel_heading_ki: float = 0.2  # [1/s²] that hold's integral (its kp: WheelHeadingHold's, 1 /s)
+    forward_wheel_heading_max_rad_s: float = 0.5  # the most yaw rate it asks of the wheels
+    forward_wheel_after_s: float = 2.0  # [s] of the loops acting before the wheels join them
+    forward_wheel_speed_m_s: float = 0.05  # the most the wheels' speed hold rolls them [m/s]:
+    forward_wheel_roll: bool = False  # walking forward, where the policy walks slower than asked (assist)
+    stop_wheel_hold: bool = True  # and stopped after walking, against the drift
 
+
+WALK_WHEELS = ("steer", "assist", "braked")
+
+
+def walk_settings(wheels: str = "steer") -> WalkSettings:
+    """The WALK settings for the braked wheels' part around the walking policy: ``"steer"`` (the
+    default), walking forward they hold the heading, and stopped after walking they roll back
+    against the policy's drift, at most ``forward_wheel_speed_m_s``; ``"assist"``, walking forward
+    they also roll forward, at most that fast, where the policy walks slower than asked (faster,
+    but it fell more: see the README); ``"braked"``, they stay braked, as the policy was trained."""
+    if wheels == "steer":
+        return WalkSettings()
+    if wheels == "assist":
+        return WalkSettings(forward_wheel_roll=True)
+    if wheels == "braked":
+        return WalkSettings(forward_wheel_heading=False, forward_wheel_speed_m_s=0.0, stop_wheel_hold=False)
+    raise ValueError(f"walk wheels {wheels!r}: expected one of {', '.join(WALK_WHEELS)}")
 
 class _PI:
     """``base + kp e + ki ∫e`` clipped to [lo, hi]; the integral holds while the output saturates
@@ -199,9 +231,15 @@ class Walker:
         self._wheel_held = {role: p is not None and bool(p.meta.get("wheel_heading_hold", False))
                             for role, p in self.policies.items()}
         self.wheel_heading = WheelHeadingHold(robot) if any(self._wheel_held.values()) else None
+        st = self.settings
+        self.forward_heading = (WheelHeadingHold(robot, ki=st.forward_wheel_heading_ki,
+                                                 max_rate_rad_s=st.forward_wheel_heading_max_rad_s)
+                                if st.forward_wheel_heading else None)
         self._speed_held = {role: p is not None and bool(p.meta.get("wheel_speed_hold", False))
                             for role, p in self.policies.items()}
         self.wheel_speed = WheelSpeedHold(robot) if any(self._speed_held.values()) else None
+        self.forward_speed = (WheelSpeedHold(robot, max_m_s=self.settings.forward_wheel_speed_m_s)
+                              if self.settings.forward_wheel_speed_m_s > 0.0 else None)
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
@@ -231,6 +269,9 @@ class Walker:
         self._heading = _PI(st.heading_kp, st.heading_ki, *COMMAND_RANGE[2])
         self._hold = _PI(st.hold_kp, st.hold_ki, -st.hold_max_m_s, st.hold_max_m_s)
         self._walked = False  # a forward speed or a turn was asked in WALK since the last standstill command
+        self._forward_held = False  # the wheels hold the walking policy's heading (forward_wheel_heading)
+        self._stop_held = False  # stopped after walking, the wheels roll back against the drift (stop_wheel_hold)
+        self._loops_since: float | None = None  # policy_t when the loops began to act
 
     def begin(self, t_s: float, pose: PoseCommand, speed_m_s: float, yaw_rate_rad_s: float) -> None:
         """Starts settling from the SLIDE command in force (``pose``, speeds)."""
@@ -284,6 +325,7 @@ class Walker:
                 cmd = np.zeros(3) if self.phase == WalkPhase.STOP else np.clip(command, COMMAND_RANGE[:, 0],
                                                                                 COMMAND_RANGE[:, 1])
                 self._choose(cmd)
+                asked_speed, asked_yaw_rate = float(cmd[0]), float(cmd[2])
                 if self.active == "walk":
                     cmd = self._track(cmd, quat_wxyz, gyro, q, dq)
                 else:
@@ -298,6 +340,13 @@ class Walker:
                     action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
                 if self._wheel_held[self.active]:  # as in training: after the observation, before the targets
                     self.wheel_hold = self.wheel_hold + self.wheel_heading.update(quat_wxyz, float(cmd[2]), POLICY_DT_S)
+                elif self._forward_held and self.active == "walk":  # the loops act: the wheels hold the heading too
+                    self.wheel_hold = self.wheel_hold + self.forward_heading.update(quat_wxyz, asked_yaw_rate, POLICY_DT_S)
+                if self.active == "walk" and self.forward_speed is not None and self.odometry.full and (
+                        self._stop_held or self._forward_held and s.forward_wheel_roll
+                        and abs(asked_speed) >= s.speed_loop_min_m_s):
+                    self.wheel_hold = self.wheel_hold + self.forward_speed.update(float(self.odometry.velocity[0]),
+                                                                                  asked_speed, POLICY_DT_S)
                 if self._speed_held[self.active] and self.odometry.full:
                     self.wheel_hold = self.wheel_hold + self.wheel_speed.update(float(self.odometry.velocity[0]),
                                                                                 float(cmd[0]), POLICY_DT_S)
@@ -337,6 +386,7 @@ class Walker:
             self.handover_t = self.policy_t
             # the loops start afresh (the sideways policy's heading hold from the heading then)
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
+            self._forward_held, self._loops_since = False, None
             if self.wheel_heading is not None:
                 self.wheel_heading.reset()
             if self.wheel_speed is not None:
@@ -384,16 +434,28 @@ class Walker:
             self._walked = False
         elif moving:
             self._walked = True
+        self._stop_held = False
         if self._walked and not moving:
             if self.odometry.full:  # stopped after walking: back against the forward drift
                 out[0] = self._hold(float(cmd[0]), -float(v[0]), dt)
+                self._stop_held = s.stop_wheel_hold  # the wheels too
         else:
             self._hold.integral = 0.0
         if self.phase != WalkPhase.WALK or not moving or sideways:
             # standing, stopping or sideways: the policy as trained; the loops start afresh
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
+            self._loops_since = None
+            if self._forward_held:  # the wheels' holds start afresh too
+                self.forward_heading.reset()
+                if self.forward_speed is not None:
+                    self.forward_speed.reset()
+                self._forward_held = False
             self.policy_command = out
             return out
+        if self._loops_since is None:
+            self._loops_since = self.policy_t
+        # the wheels join once the policy has been walking a while (at once, 3 falls in 40 switches)
+        self._forward_held = s.forward_wheel_heading and self.policy_t - self._loops_since >= s.forward_wheel_after_s - 1e-9
         if self.odometry.full and abs(c) >= s.speed_loop_min_m_s:
             lo, hi = COMMAND_RANGE[0]
             bound = s.speed_loop_max_m_s
