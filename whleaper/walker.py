@@ -120,6 +120,7 @@ def walk_settings(wheels: str = "steer") -> WalkSettings:
         return WalkSettings(forward_wheel_heading=False, forward_wheel_speed_m_s=0.0, stop_wheel_hold=False)
     raise ValueError(f"walk wheels {wheels!r}: expected one of {', '.join(WALK_WHEELS)}")
 
+
 class _PI:
     """``base + kp e + ki ∫e`` clipped to [lo, hi]; the integral holds while the output saturates
     the way the error pushes it (no wind-up)."""
@@ -238,8 +239,8 @@ class Walker:
         self._speed_held = {role: p is not None and bool(p.meta.get("wheel_speed_hold", False))
                             for role, p in self.policies.items()}
         self.wheel_speed = WheelSpeedHold(robot) if any(self._speed_held.values()) else None
-        self.forward_speed = (WheelSpeedHold(robot, max_m_s=self.settings.forward_wheel_speed_m_s)
-                              if self.settings.forward_wheel_speed_m_s > 0.0 else None)
+        self.forward_speed = (WheelSpeedHold(robot, max_m_s=st.forward_wheel_speed_m_s)
+                              if st.forward_wheel_speed_m_s > 0.0 else None)
         self.lower, self.upper = robot.lower_rad, robot.upper_rad
         self.stance = stance or stance_pose(robot)
         self.lift_m = float(policy.meta.get("swing_lift_m", 0.0))  # the reference gait it was trained with
