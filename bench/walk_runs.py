@@ -2,6 +2,7 @@
 
     python bench/walk_runs.py --scenario walk_sideways --seeds 0,4,6,80-94
     python bench/walk_runs.py --scenario walk_sideways_right --seeds 2,4,6 --policy-dir DIR
+    python bench/walk_runs.py --scenario walk_switch --seeds 0-39 --walk-wheels steer
 
 One stack (router, simulator, controller: lockstep, IMU noise as the stack tests' — gyro
 0.005 rad/s, accelerometer 0.05 m/s²) plays ``scenarios/NAME.toml`` once per seed through the
@@ -73,11 +74,11 @@ def summary(scenario: str, per_run: dict[int, dict]) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenario", default="walk_sideways", choices=("walk_sideways", "walk_sideways_right", "walk_forward"))
+    p.add_argument("--scenario", default="walk_sideways", choices=("walk_sideways", "walk_sideways_right", "walk_forward", "walk_switch"))
     p.add_argument("--seeds", default="0,4,6", help="e.g. 0,4,6,80-94 (default 0,4,6)")
     p.add_argument("--policy-dir", type=Path, help="the controller's policy files (default policies/)")
     p.add_argument("--walk-wheels", choices=WALK_WHEELS,
-                   help="the controller's --walk-wheels (default its own: steer)")
+                   help="the controller's --walk-wheels (default its own: assist)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds one run may take")
     args = p.parse_args(argv)
     script = SCENARIOS / f"{args.scenario}.toml"
@@ -103,7 +104,8 @@ def main(argv=None) -> int:
             per_run[seed] = run
             moved = ", ".join(f"{f.removesuffix('_m')} {run[f]:+.2f} m" for f in ("lateral_m", "forward_m") if run[f] is not None)
             progress(f"[{k + 1}/{len(seeds)}] seed {seed}: " + ("FELL, " if run["fell"] else "") + moved
-                     + f", stopped within {run['distance_m']:.2f} m" + ("" if run["passed"] else " (a scenario check missed)"))
+                     + (f", stopped within {run['distance_m']:.2f} m" if run["distance_m"] is not None else "")
+                     + ("" if run["passed"] else " (a scenario check missed)"))
     print(json.dumps(summary(args.scenario, per_run)))
     return 0
 

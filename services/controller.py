@@ -37,7 +37,7 @@ from whleaper.messages import DecodeError, Mode, decode_json, decode_state, deco
 from whleaper.model import load_whleaper
 from whleaper.rpc import KinematicsService
 from whleaper.teleop import parse_mode
-from whleaper.walker import WALK_WHEELS, WalkSettings, walk_settings
+from whleaper.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT, WalkSettings, walk_settings
 from whleaper.walking import MlpPolicy, PolicyFileError, policy_key
 
 from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
@@ -297,11 +297,12 @@ def main(argv=None) -> int:
                              f"default: every walk_*.npz of --policy-dir")
     parser.add_argument("--policy-dir", type=Path, default=POLICY_DIR,
                         help=f"where the walking policies are found (default: the repository's {POLICY_DIR.name}/)")
-    parser.add_argument("--walk-wheels", choices=WALK_WHEELS, default="steer",
-                        help="the braked wheels around the walking policy: walking forward they hold the heading, "
-                             "stopped after walking they roll back against its drift ('steer', the default); "
-                             f"'assist' also rolls them forward, at most {WalkSettings().forward_wheel_speed_m_s:g} m/s, "
-                             "where the policy walks slower than asked; 'braked' leaves them braked, as in training")
+    parser.add_argument("--walk-wheels", choices=WALK_WHEELS, default=WALK_WHEELS_DEFAULT,
+                        help="the braked wheels around the walking policy: walking forward they hold its heading "
+                             f"and roll forward, at most {WalkSettings().forward_wheel_speed_m_s:g} m/s, where it walks "
+                             "slower than asked, stopped after walking they roll back against its drift ('assist', "
+                             "the default); 'steer' does not roll them forward; 'braked' leaves them braked, as in "
+                             "training")
     args = parser.parse_args(argv)
     service = ControllerService(args)
     try:

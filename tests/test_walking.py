@@ -704,14 +704,17 @@ def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(rob
 
 def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forward_at_most_their_speed(robot):
     """Walking forward with the loops (the walking policy's file asks for them), the base 0.2 rad
-    left of where the wheels' hold started and the odometry at rest. For the first 2 s (``forward_wheel_after_s``:
-    joining at once, 3 of 40 switches fell walking forward, none of 40 with the wait) the wheels
-    stay braked; then, by default (``steer``), holding the heading they join at, they turn apart, the left forward and the right back (a right turn, at the hold's 0.5 rad/s bound
-    once its integral has grown), and do not roll forward together. With ``assist``, once a gait
-    period is in the odometry, they also roll forward together, at ``forward_wheel_speed_m_s``
-    (0.05 m/s) and never faster. Asked to turn on the spot they only turn apart (the right
-    forward, to the left); standing before walking, walking sideways, and with ``braked``, they
-    stay braked where they were."""
+    left of the heading the loops began at from 1 s before the wheels join, and the odometry at
+    rest. For the first 2 s (``forward_wheel_after_s``: joining at once, 3 of 40 switches fell
+    walking forward, none of 40 with the wait) the wheels stay braked; then, holding the policy's
+    heading reference (not the heading they join at: the two holds fought, see the README), they
+    turn apart, the left forward and the right back (a right turn, at the hold's 0.5 rad/s bound
+    once its integral has grown). With ``assist`` (the default), once a gait period is in the
+    odometry, they also roll forward together, at ``forward_wheel_speed_m_s`` (0.05 m/s) and never
+    faster, their authority ramping in over ``forward_wheel_ramp_s`` (1.5 s) from the join; with
+    ``steer`` they do not. Asked to turn on the spot they only turn apart (the right forward, to
+    the left); standing before walking, walking sideways, and with ``braked``, they stay braked
+    where they were."""
     from whleaper.walker import Walker, WalkSettings, walk_settings
     q = stand_pose(robot)
     sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
@@ -727,7 +730,7 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
         walker.start_policy(0.0, q)
         braked, rolled, speeds = walker.wheel_hold.copy(), [], []
         for k in range(steps):
-            yaw = 0.2 if k > join else 0.0  # yawed once the wheels have joined (their reference: the heading then)
+            yaw = 0.2 if k > join - 50 else 0.0  # yawed 1 s before the wheels join
             walker.tick(0.02 * k, yaw_quat(yaw), np.zeros(3), q, np.zeros(10), np.array(command))
             rolled.append((walker.wheel_hold - braked) * sign)  # each wheel's roll forward [rad]
             speeds.append(0.0 if walker.forward_speed is None else walker.forward_speed.speed)
@@ -744,6 +747,10 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
             assert together == pytest.approx(np.zeros_like(together), abs=1e-12)
             continue
         assert together[join - 1] == pytest.approx(0.0) and together[join + 5] > 0.0  # joining with the heading
+        ramp = round(WalkSettings().forward_wheel_ramp_s / POLICY_DT_S)  # their authority ramps in over 1.5 s
+        assert ramp == 75
+        early = (together[join + 25] - together[join + 24]) / POLICY_DT_S  # a third of the way in
+        assert 0.0 < early < 0.5 * cap, early
         assert 0.0 < speeds.max() <= cap + 1e-12 and speeds[-1] == pytest.approx(cap)
         assert (together[-1] - together[-51]) / (50 * POLICY_DT_S) == pytest.approx(cap, rel=1e-6)
     _, rolled, _ = walk([0.0, 0.0, 0.3], walk_settings("assist"))  # asked to turn left, the base does not
@@ -1322,19 +1329,20 @@ def test_the_controller_level_evaluation_walks_the_committed_policy_forward(robo
     assert 0.35 <= run["forward_m"] <= 1.5 and abs(run["lateral_m"]) < 0.3, run
 
 
-def test_with_its_wheels_steering_the_walking_policy_keeps_its_heading_and_walks_farther_forward(robot):
+def test_with_its_wheels_assisting_the_walking_policy_keeps_its_heading_and_walks_farther_forward(robot):
     """In one process (training/evaluate_controller.py), 20 s at 0.3 m/s after 1 s stepping in
     place, seed 5 (ground friction 1.2): with the wheels braked, as the policy was trained, it
-    turned 107° and went 1.9 m along its first heading; with them holding its heading (``steer``,
-    the default) 16° and 5.6 m (seeds 0-7: median turn 16° against 42°, median 5.1 m against
-    4.4 m). Bounds: under 35° and at least 4.5 m steering, over 60° braked; no fall either way."""
+    turned 107° and went 1.9 m along its first heading; with them holding its heading and rolling
+    forward where it is slow (``assist``, the default) 9° and 5.5 m (seeds 0-7: 5.40-5.83 m, turns
+    within 19°; ``steer``, not rolling forward, 4.22-5.42 m). Bounds: under 35° and at least 5 m
+    assisting, over 60° braked; no fall either way."""
     from services.controller import load_walk_policies
     from training.evaluate_controller import evaluate
     policies = load_walk_policies(None, ROOT / "policies")
     runs = {mode: evaluate(robot, policies, (0.3, 0.0, 0.0), seed=5, seconds=20.0, stand_s=1.0, walk_wheels=mode)
-            for mode in ("steer", "braked")}
-    assert not runs["steer"]["fell"] and not runs["braked"]["fell"], runs
-    assert abs(runs["steer"]["turned_deg"]) < 35.0 and runs["steer"]["forward_m"] >= 4.5, runs
+            for mode in ("assist", "braked")}
+    assert not runs["assist"]["fell"] and not runs["braked"]["fell"], runs
+    assert abs(runs["assist"]["turned_deg"]) < 35.0 and runs["assist"]["forward_m"] >= 5.0, runs
     assert abs(runs["braked"]["turned_deg"]) > 60.0, runs
 
 

@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from whleaper.walker import WALK_WHEELS
+from whleaper.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def evaluate(robot, policies: dict, command, seed: int, seconds: float = 10.0, stand_s: float = 3.0,
-             walk_wheels: str = "steer") -> dict:
+             walk_wheels: str = WALK_WHEELS_DEFAULT) -> dict:
     """One run (see the module's docstring); ``walk_wheels``: the controller's ``--walk-wheels``."""
     from services.inprocess import InProcessLoop
     from whleaper.controller import ControllerSettings
@@ -86,8 +86,8 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--stand", type=float, default=3.0, help="seconds stepping in place before the command")
     p.add_argument("--seeds", type=int, default=4, help="how many seeded runs (seeds --first-seed onwards)")
-    p.add_argument("--walk-wheels", choices=WALK_WHEELS, default="steer",
-                   help="the controller's --walk-wheels (steer, its default; assist; braked)")
+    p.add_argument("--walk-wheels", choices=WALK_WHEELS, default=WALK_WHEELS_DEFAULT,
+                   help="the controller's --walk-wheels (assist, its default; steer; braked)")
     p.add_argument("--first-seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.seeds < 1:

@@ -34,12 +34,14 @@ names a ``mirrored_side`` walks to that side on the robot's mirror image
 (:class:`whleaper.walking.RobotMirror`): its observation mirrored, its action mirrored back.
 
 The braked wheels also help the walking policy (its loops acting; :func:`walk_settings`, the
-controller's ``--walk-wheels``): by default (``steer``) walking forward they hold the heading (a
-:class:`whleaper.walking.WheelHeadingHold` of their own, with a softer integral), and stopped after
-walking they roll back against its drift (a :class:`whleaper.walking.WheelSpeedHold`, at most
-``forward_wheel_speed_m_s``); with ``assist`` they also roll forward, at most that fast, where the
-policy walks slower than asked. The policy sees its wheels' angles from the brake angles, so
-it sees them braked where it was trained to.
+controller's ``--walk-wheels``): by default (``assist``), once it has walked forward
+``forward_wheel_after_s``, they join, their authority ramping in over ``forward_wheel_ramp_s``:
+they hold the heading hold's reference (a :class:`whleaper.walking.WheelHeadingHold` of their
+own, with a softer integral) and roll forward, at most ``forward_wheel_speed_m_s``, where the
+policy walks slower than asked (a :class:`whleaper.walking.WheelSpeedHold`); stopped after
+walking they roll back against its drift, at most that fast. ``steer`` does not roll them
+forward. The policy sees its wheels' angles from the brake angles, so it sees them braked where
+it was trained to.
 """
 
 from __future__ import annotations
@@ -98,24 +100,26 @@ class WalkSettings:
     forward_wheel_heading_ki: float = 0.2  # [1/s²] that hold's integral (its kp: WheelHeadingHold's, 1 /s)
     forward_wheel_heading_max_rad_s: float = 0.5  # the most yaw rate it asks of the wheels
     forward_wheel_after_s: float = 2.0  # [s] of the loops acting before the wheels join them
+    forward_wheel_ramp_s: float = 1.5  # [s] over which their authority then ramps in from nothing
     forward_wheel_speed_m_s: float = 0.05  # the most the wheels' speed hold rolls them [m/s]:
-    forward_wheel_roll: bool = False  # walking forward, where the policy walks slower than asked (assist)
+    forward_wheel_roll: bool = True  # walking forward, where the policy walks slower than asked (assist)
     stop_wheel_hold: bool = True  # and stopped after walking, against the drift
 
 
-WALK_WHEELS = ("steer", "assist", "braked")
+WALK_WHEELS = ("assist", "steer", "braked")
+WALK_WHEELS_DEFAULT = "assist"
 
 
-def walk_settings(wheels: str = "steer") -> WalkSettings:
-    """The WALK settings for the braked wheels' part around the walking policy: ``"steer"`` (the
-    default), walking forward they hold the heading, and stopped after walking they roll back
-    against the policy's drift, at most ``forward_wheel_speed_m_s``; ``"assist"``, walking forward
-    they also roll forward, at most that fast, where the policy walks slower than asked (faster,
-    but it fell more: see the README); ``"braked"``, they stay braked, as the policy was trained."""
-    if wheels == "steer":
-        return WalkSettings()
+def walk_settings(wheels: str = WALK_WHEELS_DEFAULT) -> WalkSettings:
+    """The WALK settings for the braked wheels' part around the walking policy: ``"assist"`` (the
+    default), walking forward they hold the policy's heading reference and roll forward, at most
+    ``forward_wheel_speed_m_s``, where the policy walks slower than asked, and stopped after
+    walking they roll back against its drift, at most that fast; ``"steer"``, they do not roll
+    forward (slower: see the README); ``"braked"``, they stay braked, as the policy was trained."""
     if wheels == "assist":
-        return WalkSettings(forward_wheel_roll=True)
+        return WalkSettings()
+    if wheels == "steer":
+        return WalkSettings(forward_wheel_roll=False)
     if wheels == "braked":
         return WalkSettings(forward_wheel_heading=False, forward_wheel_speed_m_s=0.0, stop_wheel_hold=False)
     raise ValueError(f"walk wheels {wheels!r}: expected one of {', '.join(WALK_WHEELS)}")
@@ -326,7 +330,7 @@ class Walker:
                 cmd = np.zeros(3) if self.phase == WalkPhase.STOP else np.clip(command, COMMAND_RANGE[:, 0],
                                                                                 COMMAND_RANGE[:, 1])
                 self._choose(cmd)
-                asked_speed, asked_yaw_rate = float(cmd[0]), float(cmd[2])
+                asked_speed = float(cmd[0])
                 if self.active == "walk":
                     cmd = self._track(cmd, quat_wxyz, gyro, q, dq)
                 else:
@@ -341,13 +345,16 @@ class Walker:
                     action = np.clip(self.policies[self.active](obs), -1.0, 1.0)
                 if self._wheel_held[self.active]:  # as in training: after the observation, before the targets
                     self.wheel_hold = self.wheel_hold + self.wheel_heading.update(quat_wxyz, float(cmd[2]), POLICY_DT_S)
-                elif self._forward_held and self.active == "walk":  # the loops act: the wheels hold the heading too
-                    self.wheel_hold = self.wheel_hold + self.forward_heading.update(quat_wxyz, asked_yaw_rate, POLICY_DT_S)
+                elif self._forward_held and self.active == "walk":  # the loops act: the wheels hold the heading too,
+                    self.forward_heading.reference = self.heading_ref  # the policy's reference
+                    self.wheel_hold = self.wheel_hold + self._forward_authority() * self.forward_heading.update(
+                        quat_wxyz, 0.0, POLICY_DT_S)
                 if self.active == "walk" and self.forward_speed is not None and self.odometry.full and (
                         self._stop_held or self._forward_held and s.forward_wheel_roll
                         and abs(asked_speed) >= s.speed_loop_min_m_s):
-                    self.wheel_hold = self.wheel_hold + self.forward_speed.update(float(self.odometry.velocity[0]),
-                                                                                  asked_speed, POLICY_DT_S)
+                    authority = 1.0 if self._stop_held else self._forward_authority()
+                    self.wheel_hold = self.wheel_hold + authority * self.forward_speed.update(
+                        float(self.odometry.velocity[0]), asked_speed, POLICY_DT_S)
                 if self._speed_held[self.active] and self.odometry.full:
                     self.wheel_hold = self.wheel_hold + self.wheel_speed.update(float(self.odometry.velocity[0]),
                                                                                 float(cmd[0]), POLICY_DT_S)
@@ -365,6 +372,13 @@ class Walker:
             q_des = self.q_des.copy()
         kp, kd = self._gains[self.active]
         return q_des, kp, kd
+
+    def _forward_authority(self) -> float:
+        """The share of their holds' increments the wheels get walking forward: from 0 when they
+        join the loops (``forward_wheel_after_s``) to 1 over ``forward_wheel_ramp_s``."""
+        ramp = self.settings.forward_wheel_ramp_s
+        into = self.policy_t - self._loops_since - self.settings.forward_wheel_after_s
+        return 1.0 if ramp <= 0.0 else min(1.0, max(0.0, into / ramp))
 
     def _choose(self, cmd: np.ndarray) -> None:
         """The policy for the command ``cmd`` (clipped; zero when stopping): the sideways one, where
