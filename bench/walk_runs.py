@@ -15,7 +15,9 @@ committed ones are judged. A line on stderr per run; one JSON line on stdout at 
 - ``lateral_m`` and ``forward_m`` {p50, min, max} over the runs that did not fall (to the left
   and forward positive, in the heading the command started from; a sideways scenario to the
   right reads negative; ``walk_forward`` prints no ``lateral_m``), ``abs_forward_m_max``,
-  ``distance_m`` (the wheels' travel over the scenario's last window: stopped is near 0),
+  ``ground_speed_m_s`` (``walk_forward``: the mean speed over the ground from 5 s into the command to
+  its end), ``distance_m`` (the wheels' travel over the scenario's last window:
+  stopped is near 0),
   ``joint_limit_excess_rad_max``, ``heading_deg_max`` (the largest yaw either way);
 - ``per_run``: each run's figures, keyed by seed.
 
@@ -35,7 +37,8 @@ from whleaper.walker import WALK_WHEELS
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
-FIGURES = ("fell", "lateral_m", "forward_m", "yaw_max_deg", "yaw_min_deg", "distance_m", "joint_limit_excess_rad")
+FIGURES = ("fell", "lateral_m", "forward_m", "ground_speed_m_s", "yaw_max_deg", "yaw_min_deg", "distance_m",
+           "joint_limit_excess_rad")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -66,6 +69,7 @@ def summary(scenario: str, per_run: dict[int, dict]) -> dict:
             "scenario_passed": sum(r["passed"] for r in per_run.values()),
             "lateral_m": spread(values("lateral_m")), "forward_m": spread(values("forward_m")),
             "abs_forward_m_max": round(max(map(abs, values("forward_m")), default=float("nan")), 3),
+            "ground_speed_m_s": spread(values("ground_speed_m_s")),
             "distance_m": spread(values("distance_m")),
             "joint_limit_excess_rad_max": round(max(values("joint_limit_excess_rad", per_run.values()), default=float("nan")), 5),
             "heading_deg_max": round(max(headings, default=float("nan")), 1),
@@ -103,6 +107,8 @@ def main(argv=None) -> int:
             run = {"passed": code == 0, **{f: short.get(f) for f in FIGURES}}
             per_run[seed] = run
             moved = ", ".join(f"{f.removesuffix('_m')} {run[f]:+.2f} m" for f in ("lateral_m", "forward_m") if run[f] is not None)
+            if run["ground_speed_m_s"] is not None:
+                moved += f" ({run['ground_speed_m_s']:.3f} m/s once up to speed)"
             progress(f"[{k + 1}/{len(seeds)}] seed {seed}: " + ("FELL, " if run["fell"] else "") + moved
                      + (f", stopped within {run['distance_m']:.2f} m" if run["distance_m"] is not None else "")
                      + ("" if run["passed"] else " (a scenario check missed)"))

@@ -205,6 +205,8 @@ def test_scenario_metrics_measure_the_recorded_run():
     assert run.metric("track_gain_m") == pytest.approx(0.05)
     assert run.metric("wheel_travel_m") == pytest.approx(50 * math.hypot(0.005, 0.0005) + 50 * 0.005)
     assert run.metric("path_error_m") == pytest.approx(0.0, abs=1e-9)  # went where 0.5 m/s for 1 s leads
+    # 0.5 m/s along x, whichever way the base points (it turns 0.1° a step)
+    assert run.metric("ground_speed_m_s", 0.5, 1.0) == pytest.approx(0.5)
     assert run.metric("fell") == 0.0
     # A fall flag still set from an earlier run is no fall; one that rises is.
     assert Run(truth, [_tel(10.0, fallen=True), _tel(10.5)], 10.0).metric("fell") == 0.0

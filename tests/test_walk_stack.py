@@ -41,13 +41,14 @@ def test_slide_walk_slide_switching_succeeds_in_9_of_10_seeded_runs(noisy):
 
 
 def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(noisy):
-    """0.3 m/s for 20 s, then zero: 25 s in WALK without a fall, at least 5 m forward along its
+    """0.3 m/s for 20 s, then zero: 25 s in WALK without a fall; at least 4.8 m forward along its
     first heading (the scenario asks 4; with the wheels holding its heading and rolling forward
-    where it is slow, the default: 5.38–5.90 m in 20 seeds; with them braked, as trained,
-    0.98–5.31 m, median 4.4 m, in 10 seeds: a turn shortens it), and within the scenario's 0.15 m
-    of standing still over the last 1.5 s (it steps in place, held against its drift after the
-    stop by the policy and the wheels: 0.02–0.18 m in 20 seeds, within 0.15 m in 17; seed 7 was
-    one of the three, 0.17 m; by the policy alone 0.04–0.13 m in 10).
+    where it is slow, the default: 4.92–5.90 m in 47 runs of seeds 0–19; with them braked, as
+    trained, 0.98–5.31 m, median 4.4 m, in 10 seeds: a turn shortens it); at least 0.25 m/s over
+    the ground from 5 s into the command to its end (0.276–0.320 m/s, median 0.307, in 17 runs);
+    and within the scenario's 0.15 m of standing still over the last 1.5 s (it steps in place,
+    held against its drift after the stop by the policy and the wheels: 0.02–0.18 m, within
+    0.15 m in 44 of 47 runs; seed 7 once measured 0.17 m; by the policy alone 0.04–0.13 m in 10).
 
     A policy that falls in one run of ten fails a single run one time in ten (a fresh-clone CI
     run had seed 7 fall after 4.9 s), so a second seed runs when the first misses: the test fails
@@ -56,7 +57,7 @@ def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(
     for seed in ("3", "7"):
         code, fig, out = run_scenario(noisy, "walk_forward", "--seed", seed, timeout_s=300.0)
         ok = (figure(fig, "fell") == 0.0 and figure(fig, "walk_s") >= 24.0
-              and figure(fig, "forward_m") >= 5.0
+              and figure(fig, "forward_m") >= 4.8 and figure(fig, "ground_speed_m_s") >= 0.25
               and figure(fig, "distance_m") <= 0.15 and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)
         runs.append((seed, fig))
         if ok:
