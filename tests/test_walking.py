@@ -765,9 +765,10 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
 
 
 def test_stopped_after_walking_the_wheels_roll_back_against_a_drift_forward_at_most_their_speed(robot):
-    """A robot whose odometry says it rolls forward, stopped after walking forward: after a gait
-    period the braked wheels roll back together (both the same way, against the drift), at most
-    ``forward_wheel_speed_m_s``, beside the policy being asked back; with ``braked`` they stay."""
+    """A robot whose odometry says it rolls forward, stopped after walking forward: for
+    ``hold_after_s`` (1 s) the braked wheels stay, then they roll back together (both the same
+    way, against the drift), at most ``forward_wheel_speed_m_s``, beside the policy being asked
+    back; with ``braked`` they stay."""
     from whleaper.walker import LegOdometry, WalkSettings, walk_settings, Walker
     q = stand_pose(robot)
     sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
@@ -783,11 +784,14 @@ def test_stopped_after_walking_the_wheels_roll_back_against_a_drift_forward_at_m
         t = 0.0
         walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.2, 0.0, 0.0]))  # walks
         braked = walker.wheel_hold.copy()
-        speeds = []
+        speeds, moved = [], []
         for _ in range(300):  # stopped
             t = round(t + POLICY_DT_S, 6)
             walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.zeros(3))
             speeds.append(0.0 if walker.forward_speed is None else walker.forward_speed.speed)
+            moved.append(float(np.abs(walker.wheel_hold - braked).max()))
+        wait = round(WalkSettings().hold_after_s / POLICY_DT_S)
+        assert max(moved[:wait - 1]) == 0.0  # they wait while the base stops over its feet
         rolled = (walker.wheel_hold - braked) * sign
         assert walker.policy_command[0] < -0.1  # the policy is asked back either way
         if mode == "braked":
@@ -905,10 +909,12 @@ def test_the_training_environment_runs_its_gait_clock_at_its_period():
 def test_stopped_after_walking_the_policy_is_asked_back_against_its_drift_but_not_before_walking(robot):
     """A robot whose odometry says it rolls forward (both wheels turning), asked to stand:
     before any walk it is asked exactly that (stepping in place, no loop); after a forward
-    command and then a stop it is, after a gait period, asked to walk backwards: the hold PI's
-    proportional part (1.0 × the speed) growing with the integral to at most 0.15 m/s; never
-    sideways; a sideways command is the teleop's and ends the hold (the policy alone went on
-    0.06-0.28 m over 1.5 s, 1.5 s after a stop; with the hold 0.04-0.13 m)."""
+    command and then a stop it is asked to stand for ``hold_after_s`` (1 s: asked back at once
+    while still going forward, it fell forward at the stop in 2 of 50 runs through the
+    processes), then to walk backwards: the hold PI's proportional part (1.0 × the speed)
+    growing with the integral to at most 0.15 m/s; never sideways; a sideways command is the
+    teleop's and ends the hold (the policy alone went on 0.06-0.28 m over 1.5 s, 1.5 s after a
+    stop; with the hold 0.04-0.13 m)."""
     from whleaper.walker import LegOdometry, WalkSettings
     walker, q = looped_walker(robot)
     dq = np.zeros(10)
@@ -930,7 +936,9 @@ def test_stopped_after_walking_the_policy_is_asked_back_against_its_drift_but_no
         t = round(t + POLICY_DT_S, 6)
     asked = np.array(asked)
     s = WalkSettings()
-    assert asked[0, 0] == pytest.approx(-(s.hold_kp + s.hold_ki * POLICY_DT_S) * v, rel=0.05)  # the window is full
+    wait = round(s.hold_after_s / POLICY_DT_S)
+    assert wait == 50 and np.all(asked[:wait] == 0.0)  # standing still asked while it stops over its feet
+    assert asked[wait, 0] == pytest.approx(-(s.hold_kp + s.hold_ki * POLICY_DT_S) * v, rel=0.05)
     assert asked[-1, 0] == pytest.approx(-s.hold_max_m_s, abs=1e-3) and asked[:, 0].min() >= -s.hold_max_m_s - 1e-12
     assert np.all(asked[:, 1:] == 0.0)
     walker.tick(t, (1, 0, 0, 0), np.zeros(3), q, dq, np.array([0.0, 0.1, 0.0]))

@@ -91,7 +91,8 @@ class WalkSettings:
     speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
     hold_kp: float = 1.0  # stopped after walking: forward speed [m/s] → speed command [m/s]
     hold_ki: float = 0.5  # [1/s] its integral (the displacement since the hold began)
-    hold_max_m_s: float = 0.15  # the most it asks, either way
+    hold_max_m_s: float = 0.15  # the most it asks, either way,
+    hold_after_s: float = 1.0  # [s] from the stop (at once, asked back while still going forward, it fell forward)
     turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
     sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
@@ -103,7 +104,7 @@ class WalkSettings:
     forward_wheel_ramp_s: float = 1.5  # [s] over which their authority then ramps in from nothing
     forward_wheel_speed_m_s: float = 0.05  # the most the wheels' speed hold rolls them [m/s]:
     forward_wheel_roll: bool = True  # walking forward, where the policy walks slower than asked (assist)
-    stop_wheel_hold: bool = True  # and stopped after walking, against the drift
+    stop_wheel_hold: bool = True  # and stopped after walking, against the drift (with the hold, after hold_after_s)
 
 
 WALK_WHEELS = ("assist", "steer", "braked")
@@ -276,6 +277,7 @@ class Walker:
         self._walked = False  # a forward speed or a turn was asked in WALK since the last standstill command
         self._forward_held = False  # the wheels hold the walking policy's heading (forward_wheel_heading)
         self._stop_held = False  # stopped after walking, the wheels roll back against the drift (stop_wheel_hold)
+        self._stop_since: float | None = None  # policy_t when stopped after walking
         self._loops_since: float | None = None  # policy_t when the loops began to act
 
     def begin(self, t_s: float, pose: PoseCommand, speed_m_s: float, yaw_rate_rad_s: float) -> None:
@@ -451,11 +453,15 @@ class Walker:
             self._walked = True
         self._stop_held = False
         if self._walked and not moving:
-            if self.odometry.full:  # stopped after walking: back against the forward drift
+            if self._stop_since is None:
+                self._stop_since = self.policy_t
+            # stopped after walking, once the policy has had time to stop: back against the forward drift
+            if self.odometry.full and self.policy_t - self._stop_since >= s.hold_after_s - 1e-9:
                 out[0] = self._hold(float(cmd[0]), -float(v[0]), dt)
                 self._stop_held = s.stop_wheel_hold  # the wheels too
         else:
             self._hold.integral = 0.0
+            self._stop_since = None
         if self.phase != WalkPhase.WALK or not moving or sideways:
             # standing, stopping or sideways: the policy as trained; the loops start afresh
             self.heading_ref, self._heading.integral, self._speed.integral = None, 0.0, 0.0
