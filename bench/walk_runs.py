@@ -78,7 +78,8 @@ def summary(scenario: str, per_run: dict[int, dict]) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenario", default="walk_sideways", choices=("walk_sideways", "walk_sideways_right", "walk_forward", "walk_switch"))
+    p.add_argument("--scenario", default="walk_sideways",
+                   choices=("walk_sideways", "walk_sideways_right", "walk_forward", "walk_switch"))
     p.add_argument("--seeds", default="0,4,6", help="e.g. 0,4,6,80-94 (default 0,4,6)")
     p.add_argument("--policy-dir", type=Path, help="the controller's policy files (default policies/)")
     p.add_argument("--walk-wheels", choices=WALK_WHEELS,

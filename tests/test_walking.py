@@ -597,7 +597,7 @@ def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robo
     integral takes the rate to its 0.5 rad/s bound, never past it. A base 0.8 rad off, with no turn
     asked, is turned back at the 0.5 rad error's rate and the reference stays where it was; a
     commanded turn ahead of the base by more waits for it; a base that follows a commanded yaw
-    rate is asked nothing more."""
+    rate is asked nothing more. Given a reference of its caller's, it holds that one instead."""
     from whleaper.walking import WheelHeadingHold
     hold = WheelHeadingHold(robot)
     assert (hold.track_m, hold.wheel_radius_m) == (pytest.approx(0.24), pytest.approx(0.09))
@@ -623,6 +623,9 @@ def test_the_wheel_heading_hold_turns_the_brakes_apart_toward_its_reference(robo
     for k in range(100):  # the base turns left at the 0.1 rad/s asked
         hold.update(yaw_quat(0.1 * POLICY_DT_S * k), 0.1, POLICY_DT_S)
     assert abs(hold.rate) < 1e-9
+    hold.reset()
+    hold.update(yaw_quat(0.0), 1.0, POLICY_DT_S, reference=-0.2)  # the caller's: 0.2 rad right of the base
+    assert hold.reference == pytest.approx(-0.2) and hold.rate == pytest.approx(-1.0 * 0.2 - 0.5 * 0.2 * POLICY_DT_S)
 
 
 def test_the_wheel_heading_hold_keeps_a_policy_that_turns_on_its_own_near_its_heading():

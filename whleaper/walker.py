@@ -348,9 +348,8 @@ class Walker:
                 if self._wheel_held[self.active]:  # as in training: after the observation, before the targets
                     self.wheel_hold = self.wheel_hold + self.wheel_heading.update(quat_wxyz, float(cmd[2]), POLICY_DT_S)
                 elif self._forward_held and self.active == "walk":  # the loops act: the wheels hold the heading too,
-                    self.forward_heading.reference = self.heading_ref  # the policy's reference
                     self.wheel_hold = self.wheel_hold + self._forward_authority() * self.forward_heading.update(
-                        quat_wxyz, 0.0, POLICY_DT_S)
+                        quat_wxyz, 0.0, POLICY_DT_S, reference=self.heading_ref)  # the policy's reference
                 if self.active == "walk" and self.forward_speed is not None and self.odometry.full and (
                         self._stop_held or self._forward_held and s.forward_wheel_roll
                         and abs(asked_speed) >= s.speed_loop_min_m_s):

@@ -355,7 +355,8 @@ class WheelHeadingHold:
     trained to, wherever the hold has moved the brake.
 
     The reference is the heading when the hold starts, turned at the commanded yaw rate; a base
-    lagging it by more than ``max_error_rad`` makes it wait."""
+    lagging it by more than ``max_error_rad`` makes it wait. A caller with its own heading
+    reference (the walker's heading hold) passes it to :meth:`update` instead."""
 
     def __init__(self, robot: RobotModel, kp: float = 1.0, ki: float = 0.5, max_rate_rad_s: float = 0.5,
                  max_error_rad: float = 0.5):
@@ -375,10 +376,13 @@ class WheelHeadingHold:
         self.pi.reset()
         self.rate = 0.0  # the last yaw rate asked of the wheels [rad/s]
 
-    def update(self, quat_wxyz, yaw_rate_rad_s: float, dt: float) -> np.ndarray:
-        """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``."""
+    def update(self, quat_wxyz, yaw_rate_rad_s: float, dt: float, reference: float | None = None) -> np.ndarray:
+        """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``; with a
+        ``reference`` heading [rad], that one is held (and ``yaw_rate_rad_s`` is not used)."""
         heading = heading_of(quat_wxyz)
-        if self.reference is None:
+        if reference is not None:
+            self.reference, yaw_rate_rad_s = float(reference), 0.0
+        elif self.reference is None:
             self.reference = heading
         else:
             self.reference += yaw_rate_rad_s * dt  # turned at the commanded rate from where it started
