@@ -691,7 +691,9 @@ def test_a_sideways_policy_trained_with_the_wheels_holding_its_heading_gets_that
 def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(robot):
     """Creeping forward at 0.1 m/s with no forward speed asked: both brakes roll back together at
     kp × 0.1 = 0.05 m/s (and the integral's), 1/r rad per metre (r = 0.09 m); the integral takes it
-    to its 0.15 m/s bound, never past it; at the commanded speed it asks nothing."""
+    to its 0.15 m/s bound, never past it; at the commanded speed it asks nothing. Told not to
+    roll back (walking forward), it asks nothing of a creep faster than asked, and its integral
+    does not wind up against it: slower than asked afterwards, it rolls forward at once."""
     from whleaper.walking import WheelSpeedHold
     hold = WheelSpeedHold(robot)
     step = hold.update(0.1, 0.0, POLICY_DT_S)
@@ -703,6 +705,11 @@ def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(rob
     assert hold.speed == pytest.approx(-0.15)
     hold.reset()
     assert hold.update(0.1, 0.1, POLICY_DT_S) == pytest.approx([0.0, 0.0])
+    for _ in range(1000):  # 0.1 m/s faster than asked for 20 s, not rolling back
+        assert hold.update(0.4, 0.3, POLICY_DT_S, back=False) == pytest.approx([0.0, 0.0])
+    assert hold.pi.integral <= 0.0
+    hold.update(0.2, 0.3, POLICY_DT_S, back=False)  # then 0.1 m/s slower: forward at kp × 0.1 and more
+    assert hold.speed >= 0.5 * 0.1
 
 
 def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forward_at_most_their_speed(robot):
@@ -715,7 +722,9 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
     once its integral has grown). With ``assist`` (the default), once a gait period is in the
     odometry, they also roll forward together, at ``forward_wheel_speed_m_s`` (0.05 m/s) and never
     faster, their authority ramping in over ``forward_wheel_ramp_s`` (1.5 s) from the join; with
-    ``steer`` they do not. Asked to turn on the spot they only turn apart (the right forward, to
+    ``steer`` they do not. Asked to walk back (the base at rest: faster than asked), they never
+    roll back: rolling the feet back under a base falling forward tips it over faster (see
+    ``forward_wheel_back``). Asked to turn on the spot they only turn apart (the right forward, to
     the left); standing before walking, walking sideways, and with ``braked``, they stay braked
     where they were."""
     from whleaper.walker import Walker, WalkSettings, walk_settings
@@ -756,6 +765,8 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
         assert 0.0 < early < 0.5 * cap, early
         assert 0.0 < speeds.max() <= cap + 1e-12 and speeds[-1] == pytest.approx(cap)
         assert (together[-1] - together[-51]) / (50 * POLICY_DT_S) == pytest.approx(cap, rel=1e-6)
+    _, rolled, speeds = walk([-0.15, 0.0, 0.0], walk_settings("assist"), steps=400)
+    assert np.all(speeds >= 0.0) and np.all(rolled[:, 0] + rolled[:, 1] >= -1e-12)
     _, rolled, _ = walk([0.0, 0.0, 0.3], walk_settings("assist"))  # asked to turn left, the base does not
     assert rolled[-1, 0] - rolled[-1, 1] < -0.1 and rolled[-1, 0] + rolled[-1, 1] == pytest.approx(0.0, abs=1e-9)
     _, rolled, _ = walk([0.3, 0.0, 0.0], steps=99)  # the first 2 s of walking: the policy and its loops alone

@@ -336,10 +336,16 @@ class _ClampedPI:
     def reset(self) -> None:
         self.integral = 0.0
 
-    def __call__(self, error: float, dt: float) -> float:
-        bound = self.limit / self.ki if self.ki > 0.0 else 0.0
-        self.integral = min(bound, max(-bound, self.integral + error * dt))
-        return min(self.limit, max(-self.limit, self.kp * error + self.ki * self.integral))
+    def __call__(self, error: float, dt: float, lo: float | None = None, hi: float | None = None) -> float:
+        """The output for ``error``; ``lo``/``hi`` narrow its bounds for this call (the integral's
+        with them)."""
+        lo = -self.limit if lo is None else max(-self.limit, lo)
+        hi = self.limit if hi is None else min(self.limit, hi)
+        if self.ki > 0.0:
+            self.integral = min(hi / self.ki, max(lo / self.ki, self.integral + error * dt))
+        else:
+            self.integral = 0.0
+        return min(hi, max(lo, self.kp * error + self.ki * self.integral))
 
 
 class WheelHeadingHold:
@@ -414,9 +420,10 @@ class WheelSpeedHold:
         self.pi.reset()
         self.speed = 0.0  # the last speed the wheels were rolled at [m/s]
 
-    def update(self, forward_m_s: float, commanded_m_s: float, dt: float) -> np.ndarray:
-        """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``."""
-        self.speed = -self.pi(float(forward_m_s) - float(commanded_m_s), dt)
+    def update(self, forward_m_s: float, commanded_m_s: float, dt: float, back: bool = True) -> np.ndarray:
+        """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``; with
+        ``back`` false they only roll forward (at least 0 m/s)."""
+        self.speed = -self.pi(float(forward_m_s) - float(commanded_m_s), dt, hi=None if back else 0.0)
         return self.speed / self.wheel_radius_m * dt * self.forward_sign
 
 
