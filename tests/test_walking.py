@@ -692,8 +692,8 @@ def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(rob
     """Creeping forward at 0.1 m/s with no forward speed asked: both brakes roll back together at
     kp × 0.1 = 0.05 m/s (and the integral's), 1/r rad per metre (r = 0.09 m); the integral takes it
     to its 0.15 m/s bound, never past it; at the commanded speed it asks nothing. Told not to
-    roll back (walking forward), it asks nothing of a creep faster than asked, and its integral
-    does not wind up against it: slower than asked afterwards, it rolls forward at once."""
+    roll against the command, it asks nothing of a base faster than asked (either way), and its
+    integral does not wind up: slower than asked afterwards, it rolls with the command at once."""
     from whleaper.walking import WheelSpeedHold
     hold = WheelSpeedHold(robot)
     step = hold.update(0.1, 0.0, POLICY_DT_S)
@@ -705,11 +705,17 @@ def test_the_wheel_speed_hold_rolls_both_brakes_back_against_a_creep_forward(rob
     assert hold.speed == pytest.approx(-0.15)
     hold.reset()
     assert hold.update(0.1, 0.1, POLICY_DT_S) == pytest.approx([0.0, 0.0])
-    for _ in range(1000):  # 0.1 m/s faster than asked for 20 s, not rolling back
-        assert hold.update(0.4, 0.3, POLICY_DT_S, back=False) == pytest.approx([0.0, 0.0])
+    for _ in range(1000):  # 0.1 m/s faster than asked for 20 s, not rolling against the command
+        assert hold.update(0.4, 0.3, POLICY_DT_S, against=False) == pytest.approx([0.0, 0.0])
     assert hold.pi.integral <= 0.0
-    hold.update(0.2, 0.3, POLICY_DT_S, back=False)  # then 0.1 m/s slower: forward at kp × 0.1 and more
+    hold.update(0.2, 0.3, POLICY_DT_S, against=False)  # then 0.1 m/s slower: forward at kp × 0.1 and more
     assert hold.speed >= 0.5 * 0.1
+    hold.reset()
+    for _ in range(100):  # walking back faster than asked: never forward, against it
+        hold.update(-0.3, -0.1, POLICY_DT_S, against=False)
+        assert hold.speed == pytest.approx(0.0)
+    hold.update(-0.05, -0.1, POLICY_DT_S, against=False)  # slower than asked: back with it
+    assert hold.speed <= -0.5 * 0.05
 
 
 def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forward_at_most_their_speed(robot):
@@ -722,9 +728,10 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
     once its integral has grown). With ``assist`` (the default), once a gait period is in the
     odometry, they also roll forward together, at ``forward_wheel_speed_m_s`` (0.05 m/s) and never
     faster, their authority ramping in over ``forward_wheel_ramp_s`` (1.5 s) from the join; with
-    ``steer`` they do not. Asked to walk back (the base at rest: faster than asked), they never
-    roll back: rolling the feet back under a base falling forward tips it over faster (see
-    ``forward_wheel_back``). Asked to turn on the spot they only turn apart (the right forward, to
+    ``steer`` they do not. With the wheels' spin read as the base going 0.5 m/s, faster than
+    asked, they never roll back: rolling the feet back under a base falling forward tips it over
+    faster (``forward_wheel_against``). Asked to turn on the spot they only turn apart (the right
+    forward, to
     the left); standing before walking, walking sideways, and with ``braked``, they stay braked
     where they were."""
     from whleaper.walker import Walker, WalkSettings, walk_settings
@@ -735,7 +742,7 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
     join = round(WalkSettings().forward_wheel_after_s / POLICY_DT_S)
     assert join == 100
 
-    def walk(command, settings=None, steps=300):
+    def walk(command, settings=None, steps=300, dq=np.zeros(10)):
         policy = random_policy(scale=0.0)
         policy.meta["tracking_loops"] = True
         walker = Walker(robot, policy, settings=settings)
@@ -743,7 +750,7 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
         braked, rolled, speeds = walker.wheel_hold.copy(), [], []
         for k in range(steps):
             yaw = 0.2 if k > join - 50 else 0.0  # yawed 1 s before the wheels join
-            walker.tick(0.02 * k, yaw_quat(yaw), np.zeros(3), q, np.zeros(10), np.array(command))
+            walker.tick(0.02 * k, yaw_quat(yaw), np.zeros(3), q, dq, np.array(command))
             rolled.append((walker.wheel_hold - braked) * sign)  # each wheel's roll forward [rad]
             speeds.append(0.0 if walker.forward_speed is None else walker.forward_speed.speed)
         return walker, np.array(rolled), np.array(speeds)
@@ -765,7 +772,12 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
         assert 0.0 < early < 0.5 * cap, early
         assert 0.0 < speeds.max() <= cap + 1e-12 and speeds[-1] == pytest.approx(cap)
         assert (together[-1] - together[-51]) / (50 * POLICY_DT_S) == pytest.approx(cap, rel=1e-6)
-    _, rolled, speeds = walk([-0.15, 0.0, 0.0], walk_settings("assist"), steps=400)
+    from whleaper.joints import JOINT_NAMES, WHEEL_JOINT_NAMES
+    spin = np.zeros(10)  # both wheels rolling forward at 0.5 m/s: the odometry reads the base going 0.5 m/s
+    for side, name in zip(("left", "right"), WHEEL_JOINT_NAMES):
+        spin[JOINT_NAMES.index(name)] = 0.5 / r * robot.legs[side].wheel_forward_sign
+    walker, rolled, speeds = walk([0.3, 0.0, 0.0], walk_settings("assist"), steps=400, dq=spin)
+    assert walker.odometry.velocity[0] == pytest.approx(0.5, abs=0.02)
     assert np.all(speeds >= 0.0) and np.all(rolled[:, 0] + rolled[:, 1] >= -1e-12)
     _, rolled, _ = walk([0.0, 0.0, 0.3], walk_settings("assist"))  # asked to turn left, the base does not
     assert rolled[-1, 0] - rolled[-1, 1] < -0.1 and rolled[-1, 0] + rolled[-1, 1] == pytest.approx(0.0, abs=1e-9)

@@ -39,8 +39,8 @@ controller's ``--walk-wheels``): by default (``assist``), once it has walked for
 they hold the heading hold's reference (a :class:`whleaper.walking.WheelHeadingHold` of their
 own, with a softer integral) and roll forward, at most ``forward_wheel_speed_m_s``, where the
 policy walks slower than asked (a :class:`whleaper.walking.WheelSpeedHold`), never back where it
-walks faster (``forward_wheel_back``); stopped after walking they roll back against its drift, at
-most that fast. ``steer`` does not roll them
+walks faster (``forward_wheel_against``); stopped after walking they roll back against its drift,
+at most that fast. ``steer`` does not roll them
 forward. The policy sees its wheels' angles from the brake angles, so it sees them braked where
 it was trained to.
 """
@@ -105,8 +105,8 @@ class WalkSettings:
     forward_wheel_ramp_s: float = 1.5  # [s] over which their authority then ramps in from nothing
     forward_wheel_speed_m_s: float = 0.05  # the most the wheels' speed hold rolls them [m/s]:
     forward_wheel_roll: bool = True  # walking forward, where the policy walks slower than asked (assist)
-    forward_wheel_back: bool = False  # and back where it walks faster (rolling the feet back under a
-    # base falling forward tips it over faster: in-process, seed 102, pitch 5° to 47° in 0.4 s)
+    forward_wheel_against: bool = False  # and against the command where it walks faster (rolling the feet
+    # back under a base falling forward tips it over faster: in-process, seed 102, pitch 5° to 47° in 0.4 s)
     stop_wheel_hold: bool = True  # and stopped after walking, against the drift (with the hold, after hold_after_s)
 
 
@@ -359,7 +359,7 @@ class Walker:
                     authority = 1.0 if self._stop_held else self._forward_authority()
                     self.wheel_hold = self.wheel_hold + authority * self.forward_speed.update(
                         float(self.odometry.velocity[0]), asked_speed, POLICY_DT_S,
-                        back=self._stop_held or s.forward_wheel_back)
+                        against=self._stop_held or s.forward_wheel_against)
                 if self._speed_held[self.active] and self.odometry.full:
                     self.wheel_hold = self.wheel_hold + self.wheel_speed.update(float(self.odometry.velocity[0]),
                                                                                 float(cmd[0]), POLICY_DT_S)

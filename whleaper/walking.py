@@ -146,7 +146,7 @@ def reference_offsets(joints: LegJoints, phase_t_s: float, lift_m: float, comman
       over the standing foot) and back over its swing, by a cosine: hip pitch (forward) and hip roll
       (sideways) turn the whole leg about the hip. ``lateral_gain`` scales the sideways stride
       (a policy's ``lateral_stride_gain``; the policies walk sideways slower than the stride
-      says, and this widens it for training: see the README on what that did).
+      says, and this widens it for training: see docs/walking-log.md on what that did).
     - ``period_s``: the gait's period ``T`` (a policy's :func:`gait_period`); the stride is
       ``v T/2`` long, so a faster clock at the same speed takes shorter steps."""
     out = np.zeros(len(joints.legs))
@@ -420,10 +420,13 @@ class WheelSpeedHold:
         self.pi.reset()
         self.speed = 0.0  # the last speed the wheels were rolled at [m/s]
 
-    def update(self, forward_m_s: float, commanded_m_s: float, dt: float, back: bool = True) -> np.ndarray:
+    def update(self, forward_m_s: float, commanded_m_s: float, dt: float, against: bool = True) -> np.ndarray:
         """The (left, right) wheels' brake-angle increments [rad] for this step of ``dt``; with
-        ``back`` false they only roll forward (at least 0 m/s)."""
-        self.speed = -self.pi(float(forward_m_s) - float(commanded_m_s), dt, hi=None if back else 0.0)
+        ``against`` false they only roll the way the command goes (a command forward: at least
+        0 m/s, backward: at most 0), never against a base faster than asked."""
+        ahead = float(commanded_m_s) >= 0.0
+        bounds = {} if against else ({"hi": 0.0} if ahead else {"lo": 0.0})  # of -speed
+        self.speed = -self.pi(float(forward_m_s) - float(commanded_m_s), dt, **bounds)
         return self.speed / self.wheel_radius_m * dt * self.forward_sign
 
 
