@@ -731,9 +731,8 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
     ``steer`` they do not. With the wheels' spin read as the base going 0.5 m/s, faster than
     asked, they never roll back: rolling the feet back under a base falling forward tips it over
     faster (``forward_wheel_against``). Asked to turn on the spot they only turn apart (the right
-    forward, to
-    the left); standing before walking, walking sideways, and with ``braked``, they stay braked
-    where they were."""
+    forward, to the left); standing before walking, walking sideways, and with ``braked``, they
+    stay braked where they were."""
     from whleaper.walker import Walker, WalkSettings, walk_settings
     q = stand_pose(robot)
     sign = np.array([robot.legs[side].wheel_forward_sign for side in ("left", "right")])
@@ -742,7 +741,8 @@ def test_walking_forward_the_wheels_hold_the_heading_and_with_assist_roll_forwar
     join = round(WalkSettings().forward_wheel_after_s / POLICY_DT_S)
     assert join == 100
 
-    def walk(command, settings=None, steps=300, dq=np.zeros(10)):
+    def walk(command, settings=None, steps=300, dq=None):
+        dq = np.zeros(10) if dq is None else dq
         policy = random_policy(scale=0.0)
         policy.meta["tracking_loops"] = True
         walker = Walker(robot, policy, settings=settings)
