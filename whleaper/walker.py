@@ -92,7 +92,7 @@ class WalkSettings:
     speed_loop_max_m_s: float = 0.15  # and adds at most this to the command, never reversing it
     hold_kp: float = 1.0  # stopped after walking: forward speed [m/s] → speed command [m/s]
     hold_ki: float = 0.5  # [1/s] its integral (the displacement since the hold began)
-    hold_max_m_s: float = 0.15  # the most it asks, either way,
+    hold_max_m_s: float = 0.15  # the most it asks, either way
     hold_after_s: float = 1.0  # [s] from the stop (at once, asked back while still going forward, it fell forward)
     turn_loop_min_rad_s: float = 0.05  # the heading hold acts walking forward or turning this fast
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
