@@ -16,7 +16,8 @@ committed ones are judged. A line on stderr per run; one JSON line on stdout at 
   and forward positive, in the heading the command started from; a sideways scenario to the
   right reads negative; ``walk_forward`` prints no ``lateral_m``), ``abs_forward_m_max``,
   ``ground_speed_m_s`` (``walk_forward``: the mean speed over the ground from 5 s into the command to
-  its end), ``distance_m`` (the wheels' travel over the scenario's last window:
+  its end), ``lateral_speed_m_s`` (sideways: the mean speed to the left from 2 s into the command,
+  past its 1 s ramp, to its end; to the right negative), ``distance_m`` (the wheels' travel over the scenario's last window:
   stopped is near 0),
   ``joint_limit_excess_rad_max``, ``heading_deg_max`` (the largest yaw either way);
 - ``per_run``: each run's figures, keyed by seed.
@@ -37,8 +38,8 @@ from whleaper.walker import WALK_WHEELS
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
-FIGURES = ("fell", "lateral_m", "forward_m", "ground_speed_m_s", "yaw_max_deg", "yaw_min_deg", "distance_m",
-           "joint_limit_excess_rad")
+FIGURES = ("fell", "lateral_m", "forward_m", "ground_speed_m_s", "lateral_speed_m_s", "yaw_max_deg", "yaw_min_deg",
+           "distance_m", "joint_limit_excess_rad")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -70,6 +71,7 @@ def summary(scenario: str, per_run: dict[int, dict]) -> dict:
             "lateral_m": spread(values("lateral_m")), "forward_m": spread(values("forward_m")),
             "abs_forward_m_max": round(max(map(abs, values("forward_m")), default=float("nan")), 3),
             "ground_speed_m_s": spread(values("ground_speed_m_s")),
+            "lateral_speed_m_s": spread(values("lateral_speed_m_s")),
             "distance_m": spread(values("distance_m")),
             "joint_limit_excess_rad_max": round(max(values("joint_limit_excess_rad", per_run.values()), default=float("nan")), 5),
             "heading_deg_max": round(max(headings, default=float("nan")), 1),
@@ -108,8 +110,9 @@ def main(argv=None) -> int:
             run = {"passed": code == 0, **{f: short.get(f) for f in FIGURES}}
             per_run[seed] = run
             moved = ", ".join(f"{f.removesuffix('_m')} {run[f]:+.2f} m" for f in ("lateral_m", "forward_m") if run[f] is not None)
-            if run["ground_speed_m_s"] is not None:
-                moved += f" ({run['ground_speed_m_s']:.3f} m/s once up to speed)"
+            for f in ("ground_speed_m_s", "lateral_speed_m_s"):
+                if run[f] is not None:
+                    moved += f" ({run[f]:+.3f} m/s once up to speed)"
             progress(f"[{k + 1}/{len(seeds)}] seed {seed}: " + ("FELL, " if run["fell"] else "") + moved
                      + (f", stopped within {run['distance_m']:.2f} m" if run["distance_m"] is not None else "")
                      + ("" if run["passed"] else " (a scenario check missed)"))

@@ -207,6 +207,9 @@ def test_scenario_metrics_measure_the_recorded_run():
     assert run.metric("path_error_m") == pytest.approx(0.0, abs=1e-9)  # went where 0.5 m/s for 1 s leads
     # 0.5 m/s along x, whichever way the base points (it turns 0.1° a step)
     assert run.metric("ground_speed_m_s", 0.5, 1.0) == pytest.approx(0.5)
+    # sideways of the window's first heading: the base turns 0.1° a step, so at 0.5 s it heads 5°
+    # left of x, and the 0.5 m/s along x goes sin 5° of it to the right of that heading (negative)
+    assert run.metric("lateral_speed_m_s", 0.5, 1.0) == pytest.approx(-0.5 * math.sin(math.radians(5.0)))
     assert run.metric("fell") == 0.0
     # A fall flag still set from an earlier run is no fall; one that rises is.
     assert Run(truth, [_tel(10.0, fallen=True), _tel(10.5)], 10.0).metric("fell") == 0.0

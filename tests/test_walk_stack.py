@@ -98,8 +98,12 @@ def test_the_8_and_6_dof_policies_walk_forward_on_robots_with_their_hips_locked(
 def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_heading(noisy, scenario, side, seeds):
     """0.1 m/s to the left (to the right) for 10 s, handed to the sideways policy (to the right on
     the robot's mirror image, as its file asks), then told to stand: no fall, at least 0.5 m the
-    asked way, the heading within 45° of where it started and less than 0.6 m forward or back,
-    and stopped: within 0.2 m of standing still over the last 1.5 s.
+    asked way, and at least 0.07 m/s once up to speed (from 2 s into the command, past its 1 s
+    ramp, to its end), the heading within 45° of where it started and less than 0.6 m forward or
+    back, and stopped: within 0.2 m of standing still over the last 1.5 s.
+    Measured (2026-12-21, fourth session, two stacks side by side; left seeds 0, 4, 6, 80-103,
+    right 2, 4, 6, 80-105): once up to speed a median 0.094 m/s to the left (0.056-0.122) and
+    0.094 m/s to the right (0.071-0.118); a fall in 3 of 29 to the left and 2 of 29 to the right.
     Measured (2026-12-18, the committed file): without a recording client (left seeds 0, 4, 6,
     80-94, right 2, 4, 6, 80-94) no fall in 36 of 36, 0.52-0.92 m to the left (median 0.77 m),
     0.70-1.02 m to the right (median 0.88 m), stopped within 0.02-0.19 m; with a recording client
@@ -115,6 +119,7 @@ def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_he
     for seed in seeds:
         code, fig, out = run_scenario(noisy, scenario, "--seed", seed, timeout_s=300.0)
         ok = (figure(fig, "fell") == 0.0 and side * figure(fig, "lateral_m") >= 0.5
+              and side * figure(fig, "lateral_speed_m_s") >= 0.07
               and -45.0 <= figure(fig, "yaw_min_deg") and figure(fig, "yaw_max_deg") <= 45.0
               and abs(figure(fig, "forward_m")) < 0.6 and figure(fig, "distance_m") <= 0.2
               and figure(fig, "joint_limit_excess_rad") <= JOINT_STOP_RAD)

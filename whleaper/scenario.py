@@ -218,6 +218,9 @@ METRICS = {
                          "wheel midpoint's straight displacement over the window per second [m/s]: its mean speed "
                          "over the ground, whichever way (not along the heading at one instant, which a stepping "
                          "gait rocks)"),
+    "lateral_speed_m_s": (lambda r, t, _: _displacement(t, 1) / max(t[-1]["t_s"] - t[0]["t_s"], 1e-9),
+                          "wheel midpoint's displacement to the left of the first heading per second [m/s]: "
+                          "its mean sideways speed over the window (to the right negative)"),
     "walk_s": (lambda r, t, tel: _time_in(tel, Mode.WALK), "robot time the controller spent in WALK [s]"),
     "final_mode": (lambda r, t, tel: float(tel[-1]["mode"]) if tel else 0.0,
                    "the controller's mode at the window's end (1 DAMP, 2 STAND, 3 SLIDE, 4 WALK, 5 JUMP)"),
