@@ -416,7 +416,7 @@ def test_the_sideways_policy_is_asked_its_lateral_speed_gradually_after_it_takes
     (1 s) from the touch-down it takes over at: asked 0.1 m/s at once (its gait meeting the
     command's first steps from the walking policy's), it lurched to the right at 0.4 m/s and fell
     1.4-2.2 s into the command in 6 of 40 runs through the processes; ramped, 1 of 40 did there
-    (2026-12-18)."""
+    (2026-12-18). It ramps to ``sideways_gain`` (1.2) times the teleop's 0.1 m/s: 0.12."""
     from whleaper.walker import Walker
     walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways"))
     q = stand_pose(robot)
@@ -430,9 +430,41 @@ def test_the_sideways_policy_is_asked_its_lateral_speed_gradually_after_it_takes
     took = min(k for k, (who, _) in asked.items() if who == "sideways")
     assert took == pytest.approx(GAIT_PERIOD_S, abs=1e-6)  # the touch-down after the command
     assert asked[took][1] == pytest.approx(0.0, abs=1e-12)
-    assert asked[round(took + 0.5, 3)][1] == pytest.approx(0.05, abs=1e-9)
-    assert asked[round(took + 1.0, 3)][1] == pytest.approx(0.1, abs=1e-9)
-    assert max(v for _, v in asked.values()) == pytest.approx(0.1, abs=1e-12)  # never more than asked
+    assert asked[round(took + 0.5, 3)][1] == pytest.approx(0.06, abs=1e-9)
+    assert asked[round(took + 1.0, 3)][1] == pytest.approx(0.12, abs=1e-9)
+    assert max(v for _, v in asked.values()) == pytest.approx(0.12, abs=1e-12)  # never more than that
+
+
+@pytest.mark.parametrize("teleop, trained, expected", [
+    (0.1, [0.1, 0.15], 0.12),  # the gain: it walks slower than asked (0.094 m/s once up to speed at 0.1)
+    (-0.1, [0.1, 0.15], -0.12),  # either way
+    (0.1, [0.1, 0.11], 0.11),  # never faster than it was trained
+    (0.14, [0.1, 0.15], 0.15),
+    (0.15, [0.1, 0.12], 0.15),  # and never slower than the teleop's
+    (0.1, 0.1, 0.1)])
+def test_the_sideways_policy_is_asked_more_than_the_teleop_but_no_faster_than_it_was_trained(robot, teleop, trained,
+                                                                                              expected):
+    """Once its ramp is in, the sideways policy is asked ``sideways_gain`` (1.2) times the
+    teleop's lateral speed (asked 0.1 m/s, it walked 0.094 once up to speed through the processes,
+    a median of 29 runs each way; asked 0.12, 0.099 and 0.105), capped at the fastest of its file's
+    ``lateral_speed_m_s``, but never less than the teleop asks."""
+    from whleaper.walker import Walker
+    walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways",
+                                                                           lateral_speed_m_s=trained))
+    q = stand_pose(robot)
+    walker.start_policy(0.0, q)
+    t = 0.0
+    while t < 2.5:
+        walker.tick(round(t, 6), (1, 0, 0, 0), np.zeros(3), q, np.zeros(10), np.array([0.0, teleop, 0.0]))
+        t += POLICY_DT_S
+    assert walker.active == "sideways" and walker.policy_command[1] == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize("bad", ["fast", [], [0.1, 0.5], [-0.1], True])
+def test_a_sideways_policy_file_with_a_bad_trained_speed_is_refused(robot, bad):
+    from whleaper.walker import Walker
+    with pytest.raises(PolicyFileError, match="lateral_speed_m_s"):
+        Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways", lateral_speed_m_s=bad))
 
 
 def test_the_heading_hold_steers_a_sideways_policy_trained_to_turn_and_leaves_one_that_was_not_alone(robot):

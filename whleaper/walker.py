@@ -59,8 +59,9 @@ from .estimation import _skew_mul, quat_wxyz_to_matrix
 from .ik import PoseCommand
 from .model import RobotModel
 from .walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, POLICY_DT_S, LegJoints, MlpPolicy, PolicyFileError,
-                      RobotMirror, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, heading_of, joint_targets,
-                      observation, lateral_stride_gain, reference_offsets, stand_pose, walk_gains)
+                      RobotMirror, WheelHeadingHold, WheelSpeedHold, fastest_lateral_m_s, gait_period, gravity_in_base,
+                      heading_of, joint_targets, observation, lateral_stride_gain, reference_offsets, stand_pose,
+                      walk_gains)
 
 
 class WalkPhase(enum.IntEnum):
@@ -98,6 +99,8 @@ class WalkSettings:
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
     sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
     sideways_ramp_s: float = 1.0  # [s] the sideways policy's lateral command ramps up over this after it takes over
+    sideways_gain: float = 1.2  # the lateral speed asked of it: the teleop's times this (asked 0.1 m/s it walked
+    # 0.094 once up to speed; asked 0.12, 0.099-0.105), at most the fastest it was trained on, never less than the teleop's
     forward_wheel_heading: bool = True  # the wheels hold the heading too while the walking policy's loops act
     forward_wheel_heading_ki: float = 0.2  # [1/s²] that hold's integral (its kp: WheelHeadingHold's, 1 /s)
     forward_wheel_heading_max_rad_s: float = 0.5  # the most yaw rate it asks of the wheels
@@ -257,6 +260,8 @@ class Walker:
         self._lateral_gain = {role: lateral_stride_gain(p.meta) for role, p in self.policies.items() if p is not None}
         # and its gait period [s] (PolicyFileError for one that is not a whole number of steps a half)
         self._period = {role: gait_period(p.meta) for role, p in self.policies.items() if p is not None}
+        # the fastest the sideways policy was trained to walk, the most it is asked [m/s]
+        self._sideways_fastest = fastest_lateral_m_s(sideways.meta) if sideways is not None else 0.0
         # The speed and heading loops of _track, for a policy checked with them through the
         # processes (its file's metadata says so; the 8- and 6-DOF policies fell with them).
         self.loops = bool(policy.meta.get("tracking_loops", False))
@@ -490,7 +495,8 @@ class Walker:
         return out
 
     def _sideways_command(self, cmd: np.ndarray, quat_wxyz, gyro, q, dq) -> np.ndarray:
-        """The command asked of the sideways policy: the teleop's, its lateral speed ramped in over
+        """The command asked of the sideways policy: the teleop's, its lateral speed ``sideways_gain``
+        times the teleop's (at most the fastest of its ``lateral_speed_m_s`` in training) and ramped in over
         ``sideways_ramp_s`` from the handover (asked the full speed at once it lurched and fell
         in 6 of 40 runs to the right, 1 of 40 ramped), with the heading held where
         the policy was trained to follow a yaw rate while walking sideways (``lateral_yaw_rad_s``
@@ -500,6 +506,9 @@ class Walker:
         if self.loops or self._speed_held["sideways"]:
             self.odometry.update(quat_wxyz, gyro, q, dq)  # its window current for the hand-back and the speed hold
         out = np.array(cmd, float)
+        # asked more than the teleop's (it walks slower than asked), at most as fast as it was trained
+        asked = min(abs(out[1]) * self.settings.sideways_gain, max(abs(out[1]), self._sideways_fastest))
+        out[1] = math.copysign(asked, out[1])
         ramp = self.settings.sideways_ramp_s
         if ramp > 0.0:
             out[1] *= min(1.0, (self.policy_t - self.handover_t) / ramp)

@@ -288,6 +288,19 @@ def lateral_stride_gain(meta: dict | None = None) -> float:
     return float(value)
 
 
+def fastest_lateral_m_s(meta: dict | None = None) -> float:
+    """The fastest sideways speed a policy was trained to walk [m/s]: the largest of its
+    metadata's ``lateral_speed_m_s`` (a speed or a [slowest, fastest] range), else the command
+    range's; PolicyFileError unless each is a number in (0, the command range's]."""
+    top = float(COMMAND_RANGE[1][1])
+    value = (meta or {}).get("lateral_speed_m_s", top)
+    speeds = value if isinstance(value, (list, tuple)) else [value]
+    if not speeds or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v <= top
+                             for v in speeds):
+        raise PolicyFileError(f"lateral_speed_m_s {value!r}: expected speeds in (0, {top:g}] m/s")
+    return float(max(speeds))
+
+
 #: The gait periods a policy may be trained on [s]: whole numbers of policy steps in a half
 #: period (a touch-down on a policy step: the walker's handovers and stop wait for one).
 GAIT_PERIOD_RANGE_S = (0.4, 1.0)
