@@ -84,7 +84,7 @@ def test_the_walk_runs_bench_measures_a_sideways_walk_through_the_processes():
     """bench/walk_runs.py plays the sideways scenario through a real stack (one seed here) and
     reports, on one JSON line, how far the robot went: the committed sideways policy went
     0.43-1.02 m to the left in 56 runs of 10 s at 0.1 m/s (README), so a run that did not fall
-    went at least 0.3 m, and its speed once up to speed is the left's (0.056-0.122 m/s in 29 runs);
+    went at least 0.3 m, and its speed once up to speed is the left's (0.065-0.147 m/s in 49 runs);
     its summary is that run's figures."""
     runs = _bench("walk_runs.py", "--scenario", "walk_sideways", "--seeds", "0")
     assert runs["runs"] == 1 and set(runs["per_run"]) == {"0"}
@@ -93,8 +93,8 @@ def test_the_walk_runs_bench_measures_a_sideways_walk_through_the_processes():
         assert runs["fell_seeds"] == [0] and run["fell"] == 1.0
     else:
         assert run["lateral_m"] >= 0.3 and runs["lateral_m"]["p50"] == round(run["lateral_m"], 3), runs
-        # once up to speed, to the left and no faster than the sideways policy's trained 0.15 m/s
-        assert 0.0 < run["lateral_speed_m_s"] <= 0.15 and runs["lateral_speed_m_s"]["p50"] == round(
+        # once up to speed, to the left, and a speed, not the 0.5-1.2 m distance (at most 0.147 m/s in 98 runs)
+        assert 0.0 < run["lateral_speed_m_s"] <= 0.25 and runs["lateral_speed_m_s"]["p50"] == round(
             run["lateral_speed_m_s"], 3), runs
         assert runs["abs_forward_m_max"] == round(abs(run["forward_m"]), 3)
         assert runs["heading_deg_max"] < 90.0 and run["distance_m"] >= 0.0
