@@ -17,8 +17,8 @@ committed ones are judged. A line on stderr per run; one JSON line on stdout at 
   right reads negative; ``walk_forward`` prints no ``lateral_m``), ``abs_forward_m_max``,
   ``ground_speed_m_s`` (``walk_forward``: the mean speed over the ground from 5 s into the command to
   its end), ``lateral_speed_m_s`` (sideways: the mean speed to the left from 2 s into the command,
-  past its 1 s ramp, to its end; to the right negative), ``distance_m`` (the wheels' travel over the scenario's last window:
-  stopped is near 0),
+  past its 1 s ramp, to its end; to the right negative), ``distance_m`` (the wheels' travel over
+  the scenario's last window: stopped is near 0),
   ``joint_limit_excess_rad_max``, ``heading_deg_max`` (the largest yaw either way);
 - ``per_run``: each run's figures, keyed by seed.
 

@@ -106,16 +106,17 @@ def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_he
     speed a median 0.101 m/s to the left (0.065-0.147) and 0.094 m/s to the right (0.057-0.121),
     no fall in 95 of 98, these bounds in 86 of 98; asked the teleop's 0.1 m/s, 0.094 m/s each way
     and 5 falls in 58.
-    Before, asked the teleop's speed (2026-12-18, the committed file): without a recording client (left seeds 0, 4, 6,
-    80-94, right 2, 4, 6, 80-94) no fall in 36 of 36, 0.52-0.92 m to the left (median 0.77 m),
+    Before, asked the teleop's speed (2026-12-18, the committed file): without a recording client
+    (left seeds 0, 4, 6, 80-94, right 2, 4, 6, 80-94) no fall in 36 of 36, 0.52-0.92 m to the left (median 0.77 m),
     0.70-1.02 m to the right (median 0.88 m), stopped within 0.02-0.19 m; with a recording client
     beside the stack (seeds 40-59 each way) a fall in 1 of 20 each way, median 0.75 and 0.80 m.
     The command makes 0.95 m (ramped in over 1 s); the walking policy alone turned 89-227° in an
     arc.
 
     The sideways policy misses these bounds in about one run in eight (12 of the 98 above: three
-    falls, four forward drifts past 0.6 m, four runs under 0.07 m/s and one stop), and the same seed varies from run to run (a fresh-clone
-    CI run once had seeds 2 and 4 both fall to the right, with an earlier file). So up to three
+    falls, four forward drifts past 0.6 m, four runs under 0.07 m/s and one stop), and the same
+    seed varies from run to run (a fresh-clone CI run once had seeds 2 and 4 both fall to the
+    right, with an earlier file). So up to three
     seeds run, each when the one before missed: the test fails when all three do."""
     runs = []
     for seed in seeds:

@@ -99,8 +99,8 @@ class WalkSettings:
     sideways_min_m_s: float = 0.03  # a command is sideways (for a sideways policy) from this lateral speed,
     sideways_max_other: float = 0.03  # with forward speed [m/s] and yaw rate [rad/s] under this
     sideways_ramp_s: float = 1.0  # [s] the sideways policy's lateral command ramps up over this after it takes over
-    sideways_gain: float = 1.2  # the lateral speed asked of it: the teleop's times this (asked 0.1 m/s it walked
-    # 0.094 once up to speed; asked 0.12, 0.099-0.105), at most the fastest it was trained on, never less than the teleop's
+    sideways_gain: float = 1.2  # the lateral speed asked of it: the teleop's times this (it walks slower than
+    # asked; see the README), at most the fastest it was trained on, never less than the teleop's
     forward_wheel_heading: bool = True  # the wheels hold the heading too while the walking policy's loops act
     forward_wheel_heading_ki: float = 0.2  # [1/s²] that hold's integral (its kp: WheelHeadingHold's, 1 /s)
     forward_wheel_heading_max_rad_s: float = 0.5  # the most yaw rate it asks of the wheels
