@@ -33,6 +33,7 @@ from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZ
                               LegJoints, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, joint_targets,
                               observation, reference_offsets, stand_pose, walk_gains)
 from whleaper.walking import lateral_stride_gain as check_stride_gain  # the name is the argument's below
+from whleaper.walking import check_lateral_speed
 
 #: Reward weights (per policy step).
 WEIGHTS = {
@@ -74,20 +75,6 @@ MEAN_KERNEL_M_S = 0.1
 LATERAL_SPEED_M_S = (0.05, 0.15)
 #: the ways the sideways commands go (``lateral_side``): their signs
 LATERAL_SIDES = {"both": (-1.0, 1.0), "left": (1.0,), "right": (-1.0,)}
-
-
-def check_lateral_speed(low_high) -> tuple[float, float]:
-    """``(low, high)`` [m/s] as floats, or ValueError unless 0 < low <= high <= the policy's
-    command range (beyond it the controller would clip the command)."""
-    try:
-        lo, hi = (float(v) for v in low_high)
-    except (TypeError, ValueError):
-        lo = hi = math.nan
-    top = float(COMMAND_RANGE[1, 1])
-    if not 0.0 < lo <= hi <= top:
-        raise ValueError(f"lateral_speed_m_s {tuple(low_high)}: expected 0 < low <= high <= {top:g} m/s "
-                         "(the policy's command range)")
-    return lo, hi
 
 
 def _check_width(name: str, value, low: float, high: float, unit: str, low_open: bool = False) -> float:

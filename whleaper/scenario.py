@@ -137,6 +137,11 @@ def _displacement(truth, axis: int) -> float:
     return float(fwd if axis == 0 else -d[0] * math.sin(yaw) + d[1] * math.cos(yaw))
 
 
+def _span_s(truth) -> float:
+    """The window's length [s] (at least 1 ns: a speed over it is finite)."""
+    return max(truth[-1]["t_s"] - truth[0]["t_s"], 1e-9)
+
+
 def _time_in(tel, mode: Mode) -> float:
     return float(sum(b["t_s"] - a["t_s"] for a, b in zip(tel, tel[1:]) if a["mode"] == mode))
 
@@ -214,11 +219,11 @@ METRICS = {
     "forward_m": (lambda r, t, _: _displacement(t, 0), "wheel midpoint's displacement along the first heading [m]"),
     "lateral_m": (lambda r, t, _: _displacement(t, 1), "wheel midpoint's displacement to the left of the first heading [m]"),
     "ground_speed_m_s": (lambda r, t, _: float(np.linalg.norm(_midpoints(t)[-1] - _midpoints(t)[0]))
-                         / max(t[-1]["t_s"] - t[0]["t_s"], 1e-9),
+                         / _span_s(t),
                          "wheel midpoint's straight displacement over the window per second [m/s]: its mean speed "
                          "over the ground, whichever way (not along the heading at one instant, which a stepping "
                          "gait rocks)"),
-    "lateral_speed_m_s": (lambda r, t, _: _displacement(t, 1) / max(t[-1]["t_s"] - t[0]["t_s"], 1e-9),
+    "lateral_speed_m_s": (lambda r, t, _: _displacement(t, 1) / _span_s(t),
                           "wheel midpoint's displacement to the left of the first heading per second [m/s]: "
                           "its mean sideways speed over the window (to the right negative)"),
     "walk_s": (lambda r, t, tel: _time_in(tel, Mode.WALK), "robot time the controller spent in WALK [s]"),

@@ -288,17 +288,33 @@ def lateral_stride_gain(meta: dict | None = None) -> float:
     return float(value)
 
 
+def check_lateral_speed(low_high) -> tuple[float, float]:
+    """``(low, high)`` [m/s] as floats, or ValueError unless 0 < low <= high <= the policy's
+    command range (beyond it the controller would clip the command): the sideways speeds a
+    policy is trained on (``lateral_speed_m_s``)."""
+    try:
+        lo, hi = (float(v) for v in low_high)
+    except (TypeError, ValueError):
+        lo = hi = math.nan
+    top = float(COMMAND_RANGE[1, 1])
+    if not 0.0 < lo <= hi <= top:
+        raise ValueError(f"lateral_speed_m_s {low_high!r}: expected 0 < low <= high <= {top:g} m/s "
+                         "(the policy's command range)")
+    return lo, hi
+
+
 def fastest_lateral_m_s(meta: dict | None = None) -> float:
-    """The fastest sideways speed a policy was trained to walk [m/s]: the largest of its
-    metadata's ``lateral_speed_m_s`` (a speed or a [slowest, fastest] range), else the command
-    range's; PolicyFileError unless each is a number in (0, the command range's]."""
-    top = float(COMMAND_RANGE[1][1])
-    value = (meta or {}).get("lateral_speed_m_s", top)
-    speeds = value if isinstance(value, (list, tuple)) else [value]
-    if not speeds or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v <= top
-                             for v in speeds):
-        raise PolicyFileError(f"lateral_speed_m_s {value!r}: expected speeds in (0, {top:g}] m/s")
-    return float(max(speeds))
+    """The fastest sideways speed a policy was trained to walk [m/s]: the high end of its
+    metadata's ``lateral_speed_m_s`` (:func:`check_lateral_speed`; a single speed as both ends),
+    else the command range's; PolicyFileError for one that is not."""
+    value = (meta or {}).get("lateral_speed_m_s")
+    if value is None:
+        return float(COMMAND_RANGE[1, 1])
+    single = isinstance(value, (int, float)) and not isinstance(value, bool)
+    try:
+        return check_lateral_speed((value, value) if single else value)[1]
+    except ValueError as exc:
+        raise PolicyFileError(str(exc)) from None
 
 
 #: The gait periods a policy may be trained on [s]: whole numbers of policy steps in a half
