@@ -1,14 +1,17 @@
-"""The motor bus against emulated motors on an in-process bus and on python-can's virtual bus (real
-MIT frames both ways):
+"""The motor bus against emulated motors on an in-process bus, on python-can's virtual bus and on
+the UDP wire the bridge's emulator process uses (real MIT frames both ways):
 motor mode, 1 kHz commands that all reach their motors, replies that carry the emulators' values,
 a silent motor and an over-temperature fault noticed, a missing interface a typed error."""
 
+import socket
 import time
 import uuid
 
+import can
 import pytest
 
 from whleaper import mit_can
+from services.emulators.canbus import UdpCanBus
 from services.emulators.motors import MotorEmulator
 from services.hardware import DeviceNotFoundError
 from services.hardware.motors import CanMotorBus, MotorTimeoutError
@@ -18,15 +21,53 @@ JOINTS = {"left_hip_pitch": (3, MODELS["hip_18nm"]), "left_knee": (4, MODELS["kn
           "left_wheel": (5, MODELS["wheel_18nm"])}
 
 
-@pytest.fixture(params=["loopback", "virtual"])
+def _udp_pair() -> tuple[UdpCanBus, UdpCanBus]:
+    a = UdpCanBus("test-a", 0, 0)
+    b = UdpCanBus("test-b", 0, a.port)
+    a._peer = ("127.0.0.1", b.port)
+    return a, b
+
+
+@pytest.fixture(params=["loopback", "virtual", "udp"])
 def rig(request):
-    """The same driver on the in-process loopback bus and on python-can's virtual bus."""
+    """The same driver on the in-process loopback bus, on python-can's virtual bus, and on the UDP
+    wire (the emulator answering each burst of frames in one datagram)."""
     channel = f"test-{uuid.uuid4().hex[:8]}"
-    emu = MotorEmulator(channel, {i: m for i, m in JOINTS.values()}, interface=request.param).start()
-    bus = CanMotorBus(JOINTS, channel, interface=request.param)
+    models = {i: m for i, m in JOINTS.values()}
+    if request.param == "udp":
+        driver_end, motor_end = _udp_pair()
+        emu = MotorEmulator(channel, models, bus=motor_end).start()
+        bus = CanMotorBus(JOINTS, channel, bus=driver_end)
+    else:
+        emu = MotorEmulator(channel, models, interface=request.param).start()
+        bus = CanMotorBus(JOINTS, channel, interface=request.param)
     yield emu, bus
     bus.close()
     emu.close()
+
+
+def test_the_udp_wire_hands_out_a_bursts_frames_in_order_and_drops_what_is_not_frames():
+    """One datagram of 100 frames (split in datagrams of at most 64) arrives as 100 frames in the
+    order sent, ids and data intact; a datagram that is not whole frames is dropped, the frames
+    after it still arrive."""
+    a, b = _udp_pair()
+    try:
+        sent = [can.Message(arbitration_id=k, data=bytes([k % 256] * (k % 9)), is_extended_id=False) for k in range(100)]
+        a.send_burst(sent)
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(b"\x01" * 20, ("127.0.0.1", b.port))  # 20 bytes: no frame
+        a.send(sent[7])
+        got = []
+        deadline = time.monotonic() + 2.0
+        while len(got) < 101 and time.monotonic() < deadline:
+            msg = b.recv(0.05)
+            if msg is not None:
+                got.append(msg)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == \
+            [(m.arbitration_id, bytes(m.data)) for m in sent + [sent[7]]]
+        assert b.recv(0.05) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
 
 
 def _run(bus, commands, seconds, rate_hz=1000.0):

@@ -64,10 +64,15 @@ class LoopbackBus(can.BusABC):
 
 
 class UdpCanBus(can.BusABC):
-    """A CAN wire between two processes on this machine: each frame a SocketCAN ``can_frame``
-    (``<IB3x8s``: id, length, data) in one UDP datagram from ``local_port`` to ``peer_port`` on
-    the loopback interface. The emulated motors run as a process of their own over it, so they do
-    not compete with the bridge for its interpreter lock."""
+    """A CAN wire between two processes on this machine: SocketCAN ``can_frame`` records
+    (``<IB3x8s``: id, length, data) in UDP datagrams from ``local_port`` to ``peer_port`` on the
+    loopback interface. The emulated motors run as a process of their own over it, so they do not
+    compete with the bridge for its interpreter lock.
+
+    :meth:`send` puts one frame in a datagram, as a driver on SocketCAN makes one system call a
+    frame. :meth:`send_burst` puts several in one datagram: the emulated motors answer a tick's
+    frames with it, one system call instead of ten, since on the robot the motors' replies cost the
+    computer nothing to send. A receiver hands the frames of a datagram out one by one, in order."""
 
     _FRAME = struct.Struct("<IB3x8s")
 
@@ -80,16 +85,34 @@ class UdpCanBus(can.BusABC):
         self._sock.setblocking(False)
         self._peer = ("127.0.0.1", peer_port)
         self.port = self._sock.getsockname()[1]
+        self._pending: collections.deque = collections.deque()  # the rest of a burst's frames
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._sendto(self._pack(msg))
+
+    def send_burst(self, msgs) -> None:
+        """Several frames in one datagram (:attr:`BURST_MAX` at most in each)."""
+        frames = [self._pack(msg) for msg in msgs]
+        for start in range(0, len(frames), self.BURST_MAX):
+            self._sendto(b"".join(frames[start:start + self.BURST_MAX]))
+
+    BURST_MAX = 64  # 1 KiB a datagram
+
+    def _pack(self, msg: can.Message) -> bytes:
+        return self._FRAME.pack(msg.arbitration_id, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
+
+    def _sendto(self, data: bytes) -> None:
         try:
-            self._sock.sendto(self._FRAME.pack(msg.arbitration_id, msg.dlc, bytes(msg.data).ljust(8, b"\0")), self._peer)
-        except OSError as exc:  # the peer is not there (yet): the frame is lost, as on a wire
+            self._sock.sendto(data, self._peer)
+        except OSError as exc:  # the peer is not there (yet): the frames are lost, as on a wire
             raise can.CanOperationError(str(exc)) from None
 
     def _recv_internal(self, timeout: float | None):
+        if self._pending:
+            return self._pending.popleft(), False
+        size = self._FRAME.size
         try:
-            data = self._sock.recv(64)
+            data = self._sock.recv(size * self.BURST_MAX)
         except BlockingIOError:
             if timeout == 0.0:
                 return None, False
@@ -97,13 +120,14 @@ class UdpCanBus(can.BusABC):
             if not ready:
                 return None, False
             try:
-                data = self._sock.recv(64)
+                data = self._sock.recv(size * self.BURST_MAX)
             except BlockingIOError:
                 return None, False
-        if len(data) != self._FRAME.size:
-            return None, False
-        can_id, dlc, payload = self._FRAME.unpack(data)
-        return can.Message(arbitration_id=can_id, data=payload[:min(dlc, 8)], is_extended_id=False), False
+        if not data or len(data) % size:
+            return None, False  # not frames: dropped, as a transceiver drops a malformed frame
+        for can_id, dlc, payload in self._FRAME.iter_unpack(data):
+            self._pending.append(can.Message(arbitration_id=can_id, data=payload[:min(dlc, 8)], is_extended_id=False))
+        return self._pending.popleft(), False
 
     def shutdown(self) -> None:
         self._sock.close()

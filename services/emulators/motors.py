@@ -77,6 +77,7 @@ class MotorEmulator(EmulatorThread):
         self._row = {m.motor_id: k for k, m in enumerate(self._order)}
         self.table = mit_can.RangeTable([m.model for m in self._order])
         self.frames = 0
+        self._burst = hasattr(self.bus, "send_burst")
         self.bad_frames = 0
         self._stop = threading.Event()
 
@@ -136,9 +137,16 @@ class MotorEmulator(EmulatorThread):
                                             [m.dq for m in answering], [m.tau for m in answering],
                                             [m.temperature_c for m in answering], [m.faults for m in answering],
                                             [self._row[m.motor_id] for m in answering])
-        for data in replies:
+        messages = [can.Message(arbitration_id=MASTER_ID, data=data, is_extended_id=False) for data in replies]
+        if self._burst:
             try:
-                self.bus.send(can.Message(arbitration_id=MASTER_ID, data=data, is_extended_id=False))
+                self.bus.send_burst(messages)  # one datagram to the other process (UdpCanBus)
+            except can.CanError:
+                pass
+            return
+        for msg in messages:
+            try:
+                self.bus.send(msg)
             except can.CanError:
                 pass
 
