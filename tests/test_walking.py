@@ -447,8 +447,8 @@ def test_the_sideways_policy_is_asked_more_than_the_teleop_but_no_faster_than_it
     """Once its ramp is in, the sideways policy is asked ``sideways_gain`` (1.2) times the
     teleop's lateral speed (asked 0.1 m/s, it walked 0.094 once up to speed through the processes,
     a median of 29 runs each way; asked 0.12 on the same seeds, 0.099 to the left and 0.105 to
-    the right), capped at the fastest of its file's
-    ``lateral_speed_m_s``, but never less than the teleop asks."""
+    the right), capped at the fastest of its file's ``lateral_speed_m_s``, but never less than
+    the teleop asks."""
     from whleaper.walker import Walker
     walker = Walker(robot, constant_policy(0.0), sideways=constant_policy(0.3, role="sideways",
                                                                            lateral_speed_m_s=trained))
