@@ -47,14 +47,15 @@ def rig(request):
 
 
 def test_the_udp_wire_hands_out_a_bursts_frames_in_order_and_drops_what_is_not_frames():
-    """One datagram of 100 frames (split in datagrams of at most 64) arrives as 100 frames in the
-    order sent, ids and data intact; a datagram that is not whole frames is dropped, the frames
-    after it still arrive."""
+    """A burst of 100 frames (sent as datagrams of at most 64) arrives as 100 frames in the order
+    sent, ids and data intact; a datagram that is not whole frames is dropped, the frames after it
+    still arrive."""
     a, b = _udp_pair()
     try:
         sent = [can.Message(arbitration_id=k, data=bytes([k % 256] * (k % 9)), is_extended_id=False) for k in range(100)]
         a.send_burst(sent)
-        socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(b"\x01" * 20, ("127.0.0.1", b.port))  # 20 bytes: no frame
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as junk:
+            junk.sendto(b"\x01" * 20, ("127.0.0.1", b.port))  # 20 bytes: not a 16-byte frame
         a.send(sent[7])
         got = []
         deadline = time.monotonic() + 2.0
