@@ -7,8 +7,8 @@ Prints one JSON line:
 - ``latency_us``: state published → answering command received, at the bridge;
 - ``work_us``: the bridge's own work per tick (devices read, state out, motor commands sent);
 - ``can_frames_sent`` / ``emulator_frames``: every motor frame the bridge sent since it started,
-  and how many of them the motor emulator had received 0.3 s later (``frames_lost`` the
-  difference, target 0);
+  and how many the motor emulator received, counted at one moment with the frames in flight
+  landed (the bridge holds its loop meanwhile; ``frames_lost`` the difference, target 0);
 - ``state_reflects_emulator``: the state's knee angles against the emulated motors' (|error| max).
 """
 
@@ -51,22 +51,20 @@ def main() -> int:
             progress(f"  {time.monotonic() - t0:5.1f} s")
         stats = bridge("stats")
         end = bridge("emulate", stats=True)
-        time.sleep(0.3)  # frames in flight land
-        landed = bridge("emulate", stats=True)
         states = []
         sub = client.session.declare_subscriber(client.keys.state, lambda s: states.append(decode_state(s.payload.to_bytes())))
         time.sleep(0.2)
         sub.undeclare()
         status = bridge("status")
     sent = end["can_frames_sent"]  # every frame since the start, the enable frames included
-    received = landed["emulator_frames"]
+    received = end["emulator_frames"]
     knee_err = max(abs(states[-1].q_rad[3] - status["motors"]["left_knee"]["position_rad"]),
                    abs(states[-1].q_rad[8] + status["motors"]["right_knee"]["position_rad"])) if states else None
     result = {"transport": args.transport, "seconds": args.seconds, "control_cpus": sorted(control) if control else None, "ticks": stats["ticks"], "answered": stats["answered"],
               "on_time_ratio": round(stats["on_time_ratio"], 5),
               "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
               "work_us": {k: round(v, 1) for k, v in stats["work_us"].items()},
-              "can_frames_sent": sent, "emulator_frames": received, "frames_lost": max(0, sent - received),
+              "can_frames_sent": sent, "emulator_frames": received, "frames_lost": sent - received,
               "state_reflects_emulator": {"knee_error_rad": knee_err}, "faults": status["faults"],
               "watchdog_trips": status["watchdog_trips"], "targets": {"on_time_ratio": ">= 0.99", "frames_lost": "0"}}
     print(json.dumps(result))

@@ -52,6 +52,7 @@ from .transport import STATS_WINDOW, CommandIntake, LatencyStats, Service, add_c
 
 FAULT_SILENT = 0x80
 FAULT_HOT = 0x40
+STATS_LANDING_S = 1.0  # the emulate op's longest wait for the motor frames in flight to be counted
 
 
 class Bridge(Service):
@@ -288,8 +289,14 @@ class Bridge(Service):
                     raise InvalidInputError(f"emulate: unknown joint {joint!r}")
                 self._motor_emulator(command(by_joint[joint], value))
         if request.get("stats"):  # what the motor emulator received
-            frames, commands = map(int, self._motor_emulator("stats").split()[1:])
-            return {"emulator_frames": frames, "emulator_commands": commands}
+            # This loop is held while a request is served, so nothing more is sent: the frames in
+            # flight land, and the count is exact against the status's ``can_frames_sent``.
+            deadline = time.monotonic() + STATS_LANDING_S
+            while True:
+                frames, commands = map(int, self._motor_emulator("stats").split()[1:])
+                if frames >= self.bus.sent or time.monotonic() > deadline:
+                    return {"emulator_frames": frames, "emulator_commands": commands}
+                time.sleep(0.002)
         return {}
 
     def _motor_emulator(self, line: str) -> str | None:

@@ -187,16 +187,15 @@ def test_killing_the_controller_damps_every_motor_within_20_ticks(rig):
 
 
 def test_every_motor_frame_the_bridge_sends_reaches_the_emulated_motors(rig):
-    """Counted from the start: every frame sent before a moment has arrived a little later."""
+    """Counted from the start, at one moment (the frames in flight landed): the emulated motors
+    received exactly the frames the bridge sent, a frame to each motor every tick."""
     stack, client = rig
     first = bridge(client, "emulate", stats=True)
     time.sleep(1.0)
     then = bridge(client, "emulate", stats=True)
     sent = then["can_frames_sent"]
-    time.sleep(0.3)
-    received = bridge(client, "emulate", stats=True)["emulator_frames"]
     # A frame to each of the 10 motors every tick (the requests are served between ticks, so the
     # counts are whole ticks), over the hundreds of ticks of a second at any load of this machine.
     ticks = then["seq"] - first["seq"]
     assert ticks > 100 and sent - first["can_frames_sent"] >= 10 * ticks, (ticks, sent - first["can_frames_sent"])
-    assert received >= sent  # none lost
+    assert first["emulator_frames"] == first["can_frames_sent"] and then["emulator_frames"] == sent  # none lost
