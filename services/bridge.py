@@ -52,7 +52,7 @@ from .transport import STATS_WINDOW, CommandIntake, LatencyStats, Service, add_c
 
 FAULT_SILENT = 0x80
 FAULT_HOT = 0x40
-STATS_LANDING_S = 1.0  # the emulate op's longest wait for the motor frames in flight to be counted
+STATS_LANDING_S = 0.3  # the emulate op's longest wait for the motor frames in flight to be counted (below the controller's 0.5 s "robot side lost")
 
 
 class Bridge(Service):
