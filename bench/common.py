@@ -19,6 +19,18 @@ def percentiles(values) -> dict:
             "max": round(float(v.max()), 1)}
 
 
+def control_cpus(arg: str | None):
+    """The ``--control-cpus`` of a real-time bench: ``None`` (the default) is the first CPU this
+    process may use, where it may use two or more; ``"none"`` leaves them unpinned; else a list
+    as ``whleaper up --control-cpus`` takes it."""
+    import os
+    from services.processes import parse_cpus
+    if arg is None:
+        allowed = sorted(os.sched_getaffinity(0))
+        return frozenset(allowed[:1]) if len(allowed) > 1 else None
+    return None if arg == "none" else parse_cpus(arg)
+
+
 def progress(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 

@@ -22,11 +22,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import time
 
-from common import balancing_stack, progress
+from common import balancing_stack, control_cpus, progress
 
 
 def _phase(client, seconds: float) -> dict:
@@ -53,12 +52,8 @@ def main() -> int:
                         help="CPUs of the control processes (default: the first one, with two or more CPUs)")
     args = parser.parse_args()
     from clients.browser import headless_chromium
-    from services.processes import free_port, other_cpus, parse_cpus
-    allowed = sorted(os.sched_getaffinity(0))
-    if args.control_cpus is None:
-        control = frozenset(allowed[:1]) if len(allowed) > 1 else None
-    else:
-        control = None if args.control_cpus == "none" else parse_cpus(args.control_cpus)
+    from services.processes import free_port, other_cpus
+    control = control_cpus(args.control_cpus)
     pinned = f"control processes on CPUs {sorted(control)}, the rest on {sorted(other_cpus(control))}" if control else "no pinning"
     progress(f"balancing loop alone for {args.seconds:g} s ({pinned}) ...")
     with balancing_stack("realtime", 1.0, with_stack=True, control_cpus=control) as (stack, client):

@@ -11,7 +11,7 @@ import argparse
 import json
 import time
 
-from common import balancing_stack, progress
+from common import balancing_stack, control_cpus, progress
 
 from whleaper.messages import Teleop
 
@@ -19,9 +19,12 @@ from whleaper.messages import Teleop
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="wall-clock seconds to measure")
+    parser.add_argument("--control-cpus", metavar="LIST|none", default="none",
+                        help="pin router, simulator and controller to these CPUs (as whleaper up --control-cpus; default: none, unpinned)")
     args = parser.parse_args()
-    progress(f"starting the stack (lockstep) for {args.seconds:g} s ...")
-    with balancing_stack("lockstep", 0.5) as client:
+    control = control_cpus(args.control_cpus)
+    progress(f"starting the stack (lockstep) for {args.seconds:g} s{f' on CPUs {sorted(control)}' if control else ''} ...")
+    with balancing_stack("lockstep", 0.5, control_cpus=control) as client:
         t_robot0, t0 = client.sim("status")["t_s"], time.monotonic()
         while time.monotonic() - t0 < args.seconds:
             client.send_teleop(Teleop(client_id=4242, speed_m_s=0.5, take_control=True))
@@ -30,7 +33,7 @@ def main() -> int:
         stats = client.sim("stats")
         mode = client.mode()["mode"]
     factor = (t_robot1 - t_robot0) / (t1 - t0)
-    print(json.dumps({"wall_s": round(t1 - t0, 2), "robot_s": round(t_robot1 - t_robot0, 2),
+    print(json.dumps({"control_cpus": sorted(control) if control else None, "wall_s": round(t1 - t0, 2), "robot_s": round(t_robot1 - t_robot0, 2),
                       "realtime_factor": round(factor, 3), "tick_us": round(1e6 / factor / 1000.0, 1),
                       "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
                       "controller_mode_at_end": mode, "target": {"realtime_factor": ">= 2"}}))

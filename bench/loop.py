@@ -1,6 +1,9 @@
 """Closed loop in real time at 1 kHz: simulator and controller as separate processes over zenoh,
 the robot balancing, for ``--seconds`` (default 60); then the same loop in one process without
-zenoh, so the cost of the network shows as a ratio.
+zenoh, so the cost of the network shows as a ratio. Router, simulator and controller run pinned to
+the first CPU where there are two or more, as ``whleaper up --control-cpus 0`` runs them
+(``--control-cpus none``: unpinned; on this project's 2-core machine, pinned was on time more
+often in 6 alternating pairs of 6, 0.997-0.9999 against 0.991-0.998).
 
 Prints one JSON line:
 - ``on_time_ratio``: share of ticks whose command arrived within the period (target >= 0.999);
@@ -19,7 +22,7 @@ import time
 
 import numpy as np
 
-from common import balancing_stack, percentiles, progress
+from common import balancing_stack, control_cpus, percentiles, progress
 
 
 def inprocess(ticks: int) -> list[float]:
@@ -60,11 +63,11 @@ def inprocess(ticks: int) -> list[float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--control-cpus", metavar="LIST",
-                        help="pin router, simulator and controller to these CPUs (as whleaper up --control-cpus; default: unpinned)")
+    parser.add_argument("--control-cpus", metavar="LIST|none",
+                        help="pin router, simulator and controller to these CPUs (as whleaper up --control-cpus; "
+                             "default: the first one, with two or more CPUs; none: unpinned)")
     args = parser.parse_args()
-    from services.processes import parse_cpus
-    control = parse_cpus(args.control_cpus) if args.control_cpus else None
+    control = control_cpus(args.control_cpus)
     progress(f"starting the stack (real time) for {args.seconds:g} s of balancing"
              f"{f' on CPUs {sorted(control)}' if control else ''} ...")
     with balancing_stack("realtime", 1.0, control_cpus=control) as client:
