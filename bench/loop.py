@@ -2,8 +2,8 @@
 the robot balancing, for ``--seconds`` (default 60); then the same loop in one process without
 zenoh, so the cost of the network shows as a ratio. Router, simulator and controller run pinned to
 the first CPU where there are two or more, as ``whleaper up --control-cpus 0`` runs them
-(``--control-cpus none``: unpinned; on this project's 2-core machine, pinned was on time more
-often in 6 alternating pairs of 6, 0.997-0.9999 against 0.991-0.998).
+(``--control-cpus none``: unpinned; on this project's 2-core machine, in each of 6 alternating
+pairs pinned was on time more often: 0.997-0.9999 against 0.991-0.998).
 
 Prints one JSON line:
 - ``on_time_ratio``: share of ticks whose command arrived within the period (target >= 0.999);

@@ -75,6 +75,7 @@ class UdpCanBus(can.BusABC):
     computer nothing to send. A receiver hands the frames of a datagram out one by one, in order."""
 
     _FRAME = struct.Struct("<IB3x8s")
+    BURST_MAX = 64  # frames in a datagram at most (1 KiB)
 
     def __init__(self, channel: str, local_port: int, peer_port: int, **kwargs):
         super().__init__(channel=channel, **kwargs)
@@ -95,8 +96,6 @@ class UdpCanBus(can.BusABC):
         frames = [self._pack(msg) for msg in msgs]
         for start in range(0, len(frames), self.BURST_MAX):
             self._sendto(b"".join(frames[start:start + self.BURST_MAX]))
-
-    BURST_MAX = 64  # 1 KiB a datagram
 
     def _pack(self, msg: can.Message) -> bytes:
         return self._FRAME.pack(msg.arbitration_id, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
