@@ -30,10 +30,10 @@ def main() -> int:
                         help="pin router, bridge and controller to these CPUs and the emulators to the others "
                              "(as whleaper up --control-cpus; default: unpinned)")
     args = parser.parse_args()
-    from clients.api import StackClient
-    from services.processes import Stack, parse_cpus
+    from whleaper.net.client import StackClient
+    from whleaper.net.processes import Stack, parse_cpus
     control = parse_cpus(args.control_cpus) if args.control_cpus else None
-    from whleaper.messages import decode_state
+    from whleaper.wire.messages import decode_state
     progress(f"starting controller + bridge on emulated devices ({args.transport}) for {args.seconds:g} s ...")
     # The emulated motors answer from a process that this 2-core machine sometimes leaves waiting
     # for tens of milliseconds: their reply timeout here is 50 ms (the robot's is 10 ms).
@@ -60,7 +60,8 @@ def main() -> int:
     received = end["emulator_frames"]
     knee_err = max(abs(states[-1].q_rad[3] - status["motors"]["left_knee"]["position_rad"]),
                    abs(states[-1].q_rad[8] + status["motors"]["right_knee"]["position_rad"])) if states else None
-    result = {"transport": args.transport, "seconds": args.seconds, "control_cpus": sorted(control) if control else None, "ticks": stats["ticks"], "answered": stats["answered"],
+    result = {"transport": args.transport, "seconds": args.seconds, "control_cpus": sorted(control) if control else None,
+              "ticks": stats["ticks"], "answered": stats["answered"],
               "on_time_ratio": round(stats["on_time_ratio"], 5),
               "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
               "work_us": {k: round(v, 1) for k, v in stats["work_us"].items()},

@@ -24,7 +24,8 @@ def control_cpus(arg: str | None):
     process may use, where it may use two or more; ``"none"`` leaves them unpinned; else a list
     as ``whleaper up --control-cpus`` takes it."""
     import os
-    from services.processes import parse_cpus
+
+    from whleaper.net.processes import parse_cpus
     if arg is None:
         allowed = sorted(os.sched_getaffinity(0))
         return frozenset(allowed[:1]) if len(allowed) > 1 else None
@@ -39,10 +40,10 @@ def progress(message: str) -> None:
 def balancing_stack(timing: str, settle_s: float, with_stack: bool = False, control_cpus=None):
     """A stack (simulator and controller processes) with the robot balancing for ``settle_s`` of
     robot time, and the simulator's latency statistics cleared: yields a telemetry client (and
-    first the :class:`~services.processes.Stack`, ``with_stack``). ``control_cpus``: see
-    :class:`~services.processes.Stack`."""
-    from clients.api import StackClient
-    from services.processes import Stack
+    first the :class:`~whleaper.net.processes.Stack`, ``with_stack``). ``control_cpus``: see
+    :class:`~whleaper.net.processes.Stack`."""
+    from whleaper.net.client import StackClient
+    from whleaper.net.processes import Stack
     with Stack(timing=timing, control_cpus=control_cpus) as stack:
         with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
             client.start_balancing()

@@ -13,7 +13,8 @@ unpinned (on 2 cores the browser then took the loop's p99 from 0.7 to 3.8 ms).
 
 Prints one JSON line: per phase the simulator's state→command latency (p50, p99, max) and on-time
 ratio, states sent and answered and the states the controller found superseded, and each CPU's
-busy share (user, system, interrupts, steal, from /proc/stat); the with/without ratios of the p50 and p99; and what the dashboard kept up with: the
+busy share (user, system, interrupts, steal, from /proc/stat); the with/without ratios of the p50 and p99;
+and what the dashboard kept up with: the
 telemetry it received against the span of telemetry sequence numbers it saw in that time (target:
 all of it, at 100 Hz) and its page refreshes.
 """
@@ -39,7 +40,8 @@ def _phase(client, seconds: float) -> dict:
     cpu1 = _cpu_times()
     stats = client.sim("stats")
     superseded = client.mode()["dropped_states"] - superseded
-    return {"cpu_busy": _cpu_busy(cpu0, cpu1), "on_time_ratio": round(stats["on_time_ratio"], 5), "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
+    return {"cpu_busy": _cpu_busy(cpu0, cpu1), "on_time_ratio": round(stats["on_time_ratio"], 5),
+            "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
             "states": stats["ticks"], "answered": stats["answered"], "superseded_at_controller": superseded}
 
 
@@ -52,7 +54,7 @@ def main() -> int:
                         help="CPUs of the control processes (default: the first one, with two or more CPUs)")
     args = parser.parse_args()
     from clients.browser import headless_chromium
-    from services.processes import free_port, other_cpus
+    from whleaper.net.processes import free_port, other_cpus
     control = control_cpus(args.control_cpus)
     pinned = f"control processes on CPUs {sorted(control)}, the rest on {sorted(other_cpus(control))}" if control else "no pinning"
     progress(f"balancing loop alone for {args.seconds:g} s ({pinned}) ...")
@@ -64,7 +66,8 @@ def main() -> int:
         progress(f"with the dashboard process, no browser, for {args.seconds:g} s ...")
         served = _phase(client, args.seconds)
         with headless_chromium(f"http://127.0.0.1:{port}", args.window[0], args.window[1], cpus=other_cpus(control)) as driver:
-            time.sleep(5.0)  # the page loaded and rendering
+            _wait_for_browser(dash, 90.0)  # the page connected (slow on a loaded machine), then rendering
+            time.sleep(2.0)
             progress(f"with the dashboard and a browser on it for {args.seconds:g} s ...")
             before = _dash_counters(dash)
             opened = _phase(client, args.seconds)
@@ -119,6 +122,18 @@ def _cpu_busy(before: dict, after: dict) -> dict:
                      "user": round((d["user"] + d["nice"]) / total, 3), "system": round(d["system"] / total, 3),
                      "irq": round((d["irq"] + d["softirq"]) / total, 3), "steal": round(d["steal"] / total, 3)}
     return out
+
+
+def _wait_for_browser(dash, timeout_s: float) -> None:
+    """Returns once the dashboard reports a browser on its page; RuntimeError after ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            if _dash_counters(dash)["browsers"] >= 1:
+                return
+        except RuntimeError:  # no report yet
+            pass
+    raise RuntimeError(f"no browser reached the dashboard's page within {timeout_s:g} s")
 
 
 def _dash_counters(dash) -> dict:

@@ -13,7 +13,7 @@ import time
 
 from common import balancing_stack, control_cpus, progress
 
-from whleaper.messages import Teleop
+from whleaper.wire.messages import Teleop
 
 
 def main() -> int:
@@ -33,7 +33,8 @@ def main() -> int:
         stats = client.sim("stats")
         mode = client.mode()["mode"]
     factor = (t_robot1 - t_robot0) / (t1 - t0)
-    print(json.dumps({"control_cpus": sorted(control) if control else None, "wall_s": round(t1 - t0, 2), "robot_s": round(t_robot1 - t_robot0, 2),
+    print(json.dumps({"control_cpus": sorted(control) if control else None, "wall_s": round(t1 - t0, 2),
+                      "robot_s": round(t_robot1 - t_robot0, 2),
                       "realtime_factor": round(factor, 3), "tick_us": round(1e6 / factor / 1000.0, 1),
                       "latency_us": {k: round(v, 1) for k, v in stats["latency_us"].items()},
                       "controller_mode_at_end": mode, "target": {"realtime_factor": ">= 2"}}))

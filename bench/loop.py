@@ -21,17 +21,16 @@ import json
 import time
 
 import numpy as np
-
 from common import balancing_stack, control_cpus, percentiles, progress
 
 
 def inprocess(ticks: int) -> list[float]:
     """Simulator and controller in one process: the same work minus zenoh."""
-    from services.sim_world import SimWorld
-    from whleaper.controller import Controller
-    from whleaper.messages import Mode, decode_command, decode_state, encode_command, encode_state
-    from whleaper.model import load_whleaper
-    from whleaper.motors import clamp_command
+    from whleaper.model.robot import load_whleaper
+    from whleaper.modes.controller import Controller
+    from whleaper.modes.motors import clamp_command
+    from whleaper.sim.world import SimWorld
+    from whleaper.wire.messages import Mode, decode_command, decode_state, encode_command, encode_state
 
     robot = load_whleaper()
     world, ctl = SimWorld(robot), Controller(robot)

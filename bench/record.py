@@ -65,9 +65,9 @@ def main() -> int:
 
 
 def _run(args, path: Path) -> int:
-    from clients.api import StackClient
-    from services.processes import Stack
-    from whleaper.recording import BINARY_TOPICS, read_metadata, summarize
+    from whleaper.net.client import StackClient
+    from whleaper.net.processes import Stack
+    from whleaper.wire.recording import BINARY_TOPICS, read_metadata, summarize
 
     with Stack(timing="realtime") as stack:
         with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:

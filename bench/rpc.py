@@ -15,9 +15,9 @@ import time
 
 from common import percentiles, progress
 
-from clients.api import StackClient
-from services.processes import Stack
-from whleaper.messages import encode_json
+from whleaper.net.client import StackClient
+from whleaper.net.processes import Stack
+from whleaper.wire.messages import encode_json
 
 QUERIES = {
     "pendulum": {"q": {"left_knee": 1.2, "right_knee": 1.2}},
@@ -55,7 +55,7 @@ def main() -> int:
             n, done = 2000, [0]
             t0 = time.perf_counter()
             pending = []
-            for i in range(n):
+            for _ in range(n):
                 pending.append(querier.get(payload=payload))
                 if len(pending) >= 16:
                     for _ in pending.pop(0):

@@ -4,7 +4,7 @@ Runs BalanceCore.tick over a synthetic 10 s trajectory at 1 kHz (a squat between
 0.56 m, the body rocking +-3 deg, the pose command changing every tick so the IK works each tick)
 and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, "stages_p50_us": ...}.
 ``held_pose_tick_us`` is the same tick while the pose command is held (the converged IK is skipped).
-The tick is the compiled one (``whleaper.native``) where it builds, as in the controller; the same
+The tick is the compiled one (``whleaper.control.native``) where it builds, as in the controller; the same
 ticks are then timed on the Python tick (``python_tick_us``), whose stages a last pass times each on
 its own over the same inputs (where the time goes).
 
@@ -25,11 +25,10 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from whleaper.core import BalanceCore
-from whleaper.ik import PoseCommand
-from whleaper.model import load_whleaper
-from whleaper.synthetic import synthetic_inputs
-
+from whleaper.control.core import BalanceCore
+from whleaper.control.ik import PoseCommand
+from whleaper.control.synthetic import synthetic_inputs
+from whleaper.model.robot import load_whleaper
 
 _A = np.arange(4.0)
 
@@ -46,8 +45,8 @@ def reference_work(model, data, q) -> float:
 
 def stage_times(robot, core, inputs) -> dict[str, float]:
     """Median time of each stage of the tick, each timed on its own over the same inputs."""
-    from whleaper.ik import leg_targets_for_pose
-    from whleaper.wip import yaw_input_gain
+    from whleaper.control.ik import leg_targets_for_pose
+    from whleaper.control.wip import yaw_input_gain
     clock = time.perf_counter_ns
     core.reset()
     stages = {k: [] for k in ("estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward")}

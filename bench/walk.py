@@ -9,10 +9,10 @@ Prints one JSON line:
 - ``walk_tick_us``: the controller's whole WALK tick (observation, policy, joint targets) on the
   ticks that evaluate the policy (every 20th) {p50, p99, max};
 - ``mirrored_tick_us``: the same for the sideways policy (``--sideways-policy``, default
-  ``policies/walk_10dof_sideways.npz``) walking to the right on the robot's mirror image (the
+  ``whleaper/policies/walk_10dof_sideways.npz``) walking to the right on the robot's mirror image (the
   observation mirrored, the policy, the action mirrored back), when its file asks for it.
 
-The policy is ``--policy`` (default ``policies/walk_10dof.npz``; a random network of the same
+The policy is ``--policy`` (default ``whleaper/policies/walk_10dof.npz``; a random network of the same
 shape when there is none, which costs the same).
 """
 
@@ -24,8 +24,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from common import percentiles, progress
+
+from whleaper.resources import POLICIES_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,17 +48,18 @@ def env_speed(physics_dt: float, steps: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", type=Path, default=ROOT / "policies" / "walk_10dof.npz")
-    parser.add_argument("--sideways-policy", type=Path, default=ROOT / "policies" / "walk_10dof_sideways.npz")
+    parser.add_argument("--policy", type=Path, default=POLICIES_DIR / "walk_10dof.npz")
+    parser.add_argument("--sideways-policy", type=Path, default=POLICIES_DIR / "walk_10dof_sideways.npz")
     parser.add_argument("--physics-dt", type=float, nargs="+", default=[0.001, 0.002, 0.005])
     parser.add_argument("--env-steps", type=int, default=2000)
     parser.add_argument("--evaluations", type=int, default=20000)
     args = parser.parse_args()
-    from whleaper.model import load_whleaper
-    from whleaper.walker import Walker
-    from whleaper.walking import ACTION_SIZE, OBS_SIZE, MlpPolicy, stand_pose
+    from whleaper.model.robot import load_whleaper
+    from whleaper.walking.policy import ACTION_SIZE, OBS_SIZE, MlpPolicy, stand_pose
+    from whleaper.walking.walker import Walker
     if args.policy.is_file():
-        policy, source = MlpPolicy.load(args.policy), str(args.policy.relative_to(ROOT) if args.policy.is_relative_to(ROOT) else args.policy)
+        policy = MlpPolicy.load(args.policy)
+        source = str(args.policy.relative_to(ROOT) if args.policy.is_relative_to(ROOT) else args.policy)
     else:
         rng = np.random.default_rng(0)
         policy = MlpPolicy([(rng.standard_normal((128, OBS_SIZE)), np.zeros(128)), (rng.standard_normal((128, 128)), np.zeros(128)),
@@ -90,7 +92,8 @@ def main() -> int:
     ticks = walk_ticks(Walker(robot, policy), (0.3, 0.0, 0.0))
     mirrored = None
     sideways = MlpPolicy.load(args.sideways_policy) if args.sideways_policy.is_file() else None
-    if sideways is not None and sideways.meta.get("mirrored_side") == "right" and sideways.meta.get("swing_lift_m") == policy.meta.get("swing_lift_m"):
+    if sideways is not None and sideways.meta.get("mirrored_side") == "right" \
+            and sideways.meta.get("swing_lift_m") == policy.meta.get("swing_lift_m"):
         progress("WALK tick of the sideways policy on the mirror image ...")
         mirrored = percentiles(walk_ticks(Walker(robot, policy, sideways=sideways), (0.0, -0.1, 0.0),
                                           lambda w: w.active == "sideways" and w.mirrored))

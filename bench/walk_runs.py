@@ -1,4 +1,4 @@
-"""Walking through the processes, over seeds: the figures the README's walking table quotes.
+"""Walking through the processes, over seeds: the figures docs/walking.md quotes.
 
     python bench/walk_runs.py --scenario walk_sideways --seeds 0,4,6,80-94
     python bench/walk_runs.py --scenario walk_sideways_right --seeds 2,4,6 --policy-dir DIR
@@ -32,19 +32,20 @@ import json
 from pathlib import Path
 
 import numpy as np
-
 from common import progress
-from whleaper.walker import WALK_WHEELS
+
+from whleaper.resources import SCENARIOS_DIR
+from whleaper.walking.walker import WALK_WHEELS
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ROOT / "scenarios"
+SCENARIOS = SCENARIOS_DIR
 FIGURES = ("fell", "lateral_m", "forward_m", "ground_speed_m_s", "lateral_speed_m_s", "yaw_max_deg", "yaw_min_deg",
            "distance_m", "joint_limit_excess_rad")
 
 
 def parse_seeds(text: str) -> list[int]:
     """``"0,4,6,80-94"`` → [0, 4, 6, 80, …, 94]; each seed a non-negative integer."""
-    from services.processes import parse_ranges
+    from whleaper.net.processes import parse_ranges
     return parse_ranges(text, "seeds")
 
 
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenario", default="walk_sideways",
                    choices=("walk_sideways", "walk_sideways_right", "walk_forward", "walk_switch"))
     p.add_argument("--seeds", default="0,4,6", help="e.g. 0,4,6,80-94 (default 0,4,6)")
-    p.add_argument("--policy-dir", type=Path, help="the controller's policy files (default policies/)")
+    p.add_argument("--policy-dir", type=Path, help="the controller's policy files (default whleaper/policies/)")
     p.add_argument("--walk-wheels", choices=WALK_WHEELS,
                    help="the controller's --walk-wheels (default its own: assist)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds one run may take")
@@ -95,7 +96,7 @@ def main(argv=None) -> int:
         p.error(str(e))
     if args.policy_dir is not None and not args.policy_dir.is_dir():
         p.error(f"--policy-dir {args.policy_dir}: not a directory")
-    from services.processes import TEST_IMU_NOISE, Stack
+    from whleaper.net.processes import TEST_IMU_NOISE, Stack
     controller_args = ["--policy-dir", str(args.policy_dir.resolve())] if args.policy_dir else []
     if args.walk_wheels:
         controller_args += ["--walk-wheels", args.walk_wheels]

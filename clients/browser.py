@@ -104,7 +104,7 @@ def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int
     the control loop; niced, it gets what the loop leaves, but it still delays the loop's wake-ups
     (p99 3.8 ms on 2 cores). ``cpus``: run every browser process and thread on these CPUs only
     (``taskset``, and a :class:`CpuKeeper` for the threads that set their own; the driver's
-    ``cpu_keeper``), e.g. :func:`services.processes.other_cpus` of a stack with ``control_cpus``.
+    ``cpu_keeper``), e.g. :func:`whleaper.net.processes.other_cpus` of a stack with ``control_cpus``.
     ``command_timeout_s``: how long a WebDriver command may wait for the browser (selenium's
     default for Chromium is 120 s: a niced, software-rendering page on a loaded 2-core host once
     took longer than that to take a click, and the command failed although the browser was alive)."""
@@ -125,7 +125,7 @@ def headless_chromium(url: str, width: int = 1400, height: int = 1000, nice: int
         taskset = shutil.which("taskset")
         if taskset is None:
             raise BrowserNotFoundError("taskset not found (util-linux): needed to keep the browser off the control CPUs")
-        from services.processes import format_cpus
+        from whleaper.net.processes import format_cpus
         pin = f'"{taskset}" -c {format_cpus(cpus)} '
     wrapper.write_text(f'#!/bin/sh\nexec {pin}{drop}nice -n {int(nice)} "{browser}" "$@"\n')
     wrapper.chmod(0o755)

@@ -30,20 +30,19 @@ import sys
 import threading
 import time
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 
-from whleaper.joints import JOINT_NAMES
-from whleaper.messages import Mode, decode_telemetry
-from whleaper.model import load_whleaper
-from whleaper.params import DEFAULT_URDF_FILE
-from whleaper.motors import CommandLimits
-from whleaper.teleop import TeleopLimits
-
-from clients.api import StackClient
 from clients.teleop import TeleopSender
-from services.transport import add_common_arguments, interrupt_on_sigint, log
+from whleaper.model.joints import JOINT_NAMES
+from whleaper.model.params import DEFAULT_URDF_FILE
+from whleaper.model.robot import load_whleaper
+from whleaper.modes.motors import CommandLimits
+from whleaper.modes.teleop import TeleopLimits
+from whleaper.net.client import StackClient
+from whleaper.net.transport import add_common_arguments, interrupt_on_sigint, log
+from whleaper.rotations import rpy_matrix, rpy_to_wxyz
+from whleaper.wire.messages import Mode, decode_telemetry
 
 NAME = "dashboard"
 PLOTTED = (  # (title, [(series label, telemetry field, index or None, scale)])
@@ -108,20 +107,6 @@ class PoseEstimate:
         elif self._t is not None and t < self._t:  # reset
             self.x = self.y = 0.0
         self._t = t
-
-
-def rpy_to_wxyz(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
-                              math.cos(yaw / 2), math.sin(yaw / 2))
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy)
-
-
-def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
 
 
 class Dashboard:

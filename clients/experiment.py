@@ -18,7 +18,7 @@ Each run is a scenario played by the scripted teleop client code against a locks
 runs are repeatable); each writes its ground-truth CSV, each experiment a figures CSV and a PNG.
 - **stability, walking** (``--gait walk``): the same RMS figures while walking forward at 0.3 m/s
   (``scenarios/walk_forward.toml``, the window from 5 s to 25 s) for each configuration that has a
-  walking policy in ``policies/`` (``walk_10dof.npz``, ``walk_8dof.npz``, ``walk_6dof.npz``: one
+  walking policy in ``whleaper/policies/`` (``walk_10dof.npz``, ``walk_8dof.npz``, ``walk_6dof.npz``: one
   policy per configuration, the locks are not an input of the policy); a configuration without
   one is left out and said so, and none at all is an error.
 """
@@ -34,24 +34,23 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.teleop import play_recorded, with_locks, write_csv
+from whleaper.analysis.scenario import Run
+from whleaper.analysis.timeline import Timeline, load_timeline
 from whleaper.errors import InvalidInputError
-from whleaper.manoeuvres import twist_profile
-from whleaper.model import load_whleaper
-from whleaper.scenario import Run
-from whleaper.timeline import Timeline, load_timeline
-
-from services.processes import Stack
-from services.transport import log
-
-from .api import StackClient
-from .teleop import play_recorded, with_locks, write_csv
+from whleaper.model.robot import load_whleaper
+from whleaper.modes.manoeuvres import twist_profile
+from whleaper.net.client import StackClient
+from whleaper.net.processes import Stack
+from whleaper.net.transport import log
+from whleaper.resources import POLICIES_DIR, SCENARIOS_DIR
 
 NAME = "experiment"
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+SCENARIOS = SCENARIOS_DIR
 TWIST_START_S = 3.0  # when twist.toml starts its twist
 STABILITY_WINDOW_S = (2.3, 12.5)  # the obstacle course: spreading/steering begins → stop
 WALK_WINDOW_S = (5.0, 25.0)  # walk_forward.toml: 0.3 m/s forward
-POLICIES = Path(__file__).resolve().parents[1] / "policies"
+POLICIES = POLICIES_DIR
 WALK_CONFIGS = {"10 DOF": ("10dof", ()), "8 DOF": ("8dof", ("hip_yaw",)), "6 DOF": ("6dof", ("hip_roll", "hip_yaw"))}
 
 
@@ -155,7 +154,7 @@ def _write_figures(path: Path, figures: dict[str, dict[str, float]]) -> None:
 
 
 def _plot_twist(path: Path, runs: dict[str, Run], figures) -> None:
-    from whleaper.plots import Panel, Series, plot_panels
+    from whleaper.analysis.plots import Panel, Series, plot_panels
     xlabel = "time from the twist command [s]"
     yaw_panel = Panel("Twist: base yaw", "base yaw [°]", [], xlabel)
     rate_panel = Panel("Twist: yaw rate", "base yaw rate [°/s]", [], xlabel)
@@ -174,7 +173,7 @@ def _plot_twist(path: Path, runs: dict[str, Run], figures) -> None:
 
 
 def _plot_stability(path: Path, runs: dict[str, Run], figures, walking: bool = False) -> None:
-    from whleaper.plots import Panel, Series, draw_panel, pyplot, save_figure
+    from whleaper.analysis.plots import Panel, Series, draw_panel, pyplot, save_figure
     fig, (ax, bx) = pyplot().subplots(1, 2, figsize=(12, 4.2))
     names = ("roll_rms_deg", "pitch_rms_deg", "roll_rate_rms_deg_s", "pitch_rate_rms_deg_s")
     labels = ("roll [°]", "pitch [°]", "roll rate [°/s]", "pitch rate [°/s]")
@@ -215,7 +214,8 @@ def run_experiments(out: Path, only: str | None = None, gait: str = "slide", tim
     robot = load_whleaper()
     limits = (robot.lower_rad, robot.upper_rad)
     results = {}
-    with Stack(timing=timing, controller_args=["--policy-dir", str(policies)]) as stack, StackClient(stack.robot_id, [stack.connect], telemetry=True,
+    with Stack(timing=timing, controller_args=["--policy-dir", str(policies)]) as stack, \
+            StackClient(stack.robot_id, [stack.connect], telemetry=True,
                                                      truth=True) as client:
         for name, (timelines, figures_of, plot) in plans.items():
             runs, figures = {}, {}

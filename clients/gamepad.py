@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from whleaper.errors import InvalidInputError
-from whleaper.messages import Mode
-from whleaper.teleop import TeleopLimits
+from whleaper.modes.teleop import TeleopLimits
+from whleaper.wire.messages import Mode
 
 DEFAULT_MAPPING = Path(__file__).parent / "gamepad.toml"
 LIMITS = TeleopLimits().fields  # the controller's range of every teleop field

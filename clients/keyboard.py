@@ -18,8 +18,8 @@ import sys
 import termios
 from typing import TextIO
 
-from whleaper.messages import TELEMETRY_ESTOP, Mode, Teleop
-from whleaper.teleop import TeleopLimits
+from whleaper.modes.teleop import TeleopLimits
+from whleaper.wire.messages import TELEMETRY_ESTOP, Mode, Teleop
 
 LIMITS = TeleopLimits().fields  # the controller's range of every teleop field
 SPEED_STEP_M_S, SPEED_MAX_M_S = 0.1, 1.5
@@ -42,7 +42,7 @@ STEPS = {
     "c": ("split_m", -SPLIT_STEP_M, LIMITS["split_m"].lower, LIMITS["split_m"].upper),
 }
 MODES = {"1": Mode.DAMP, "2": Mode.STAND, "3": Mode.SLIDE, "4": Mode.WALK, "5": Mode.JUMP}
-# Manoeuvres (in SLIDE; whleaper/manoeuvres.py), started through the controller's mode RPC.
+# Manoeuvres (in SLIDE; whleaper/modes/manoeuvres.py), started through the controller's mode RPC.
 MANOEUVRE_KEYS = {"6": {"name": "twist"}, "7": {"name": "obstacle_avoidance"}, "8": {"name": "skate_turn"},
                   "9": {"name": "knee_swing"}, "0": {"name": "squat"}, "m": "stop"}
 # Simulator only: take the robot off its support (after SLIDE), or put it back on (after a fall).

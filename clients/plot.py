@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from whleaper.joints import JOINT_NAMES
-from whleaper.recording import RecordingError, format_summary, read_messages, read_metadata, summarize
+from whleaper.model.joints import JOINT_NAMES
+from whleaper.wire.recording import RecordingError, format_summary, read_messages, read_metadata, summarize
 
 NAME = "plot"
 
@@ -97,8 +97,8 @@ def latency_ms(data: RecordingData) -> tuple[np.ndarray, np.ndarray]:
 
 def torque_limits_nm() -> np.ndarray:
     """Each joint's peak torque (wire order): what the robot side clamps to."""
-    from whleaper.model import load_whleaper
-    from whleaper.motors import CommandLimits
+    from whleaper.model.robot import load_whleaper
+    from whleaper.modes.motors import CommandLimits
     return CommandLimits.for_robot(load_whleaper()).effort_nm
 
 
@@ -125,7 +125,7 @@ def figures(data: RecordingData, limits_nm: np.ndarray) -> dict:
 
 
 def write_plots(data: RecordingData, limits_nm: np.ndarray, out: Path) -> list[Path]:
-    from whleaper.plots import Panel, Series, plot_panels
+    from whleaper.analysis.plots import Panel, Series, plot_panels
     written = []
     t = data.tel_t
     if len(t):

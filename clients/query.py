@@ -18,11 +18,9 @@ import argparse
 import json
 import sys
 
-from whleaper.keys import KINEMATICS_QUERIES
-
-from services.transport import add_common_arguments
-
-from .api import RpcError, StackClient
+from whleaper.net.client import RpcError, StackClient
+from whleaper.net.transport import add_common_arguments
+from whleaper.wire.keys import KINEMATICS_QUERIES
 
 
 def _pose(args) -> object | None:

@@ -6,7 +6,7 @@
 Subscribes to ``whleaper/<robot id>/**``. The zenoh callback only appends (key, payload, receive
 time) to a bounded buffer and returns; when the buffer is full the message is dropped and counted
 (zenoh's threads are never blocked). A writer thread drains the buffer into the file
-(:class:`whleaper.recording.RecordingWriter`: raw payloads, zstd chunks). Stops on Ctrl-C, SIGTERM
+(:class:`whleaper.wire.recording.RecordingWriter`: raw payloads, zstd chunks). Stops on Ctrl-C, SIGTERM
 or after ``--seconds``; then prints one line per channel (messages, seq gaps, buffer drops) and
 says whether anything was dropped. Exit 0, or 2 when the file cannot be written.
 """
@@ -21,9 +21,8 @@ from collections import Counter, deque
 from pathlib import Path
 
 from whleaper.errors import InvalidInputError
-from whleaper.recording import RecordingWriter, topic_of
-
-from services.transport import Service, add_common_arguments, log
+from whleaper.net.transport import Service, add_common_arguments, log
+from whleaper.wire.recording import RecordingWriter, topic_of
 
 NAME = "recorder"
 #: Receive buffer: ~8 s of the stack's traffic at 6000 messages/s (about 2300/s when balancing).

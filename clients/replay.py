@@ -27,10 +27,9 @@ from pathlib import Path
 import zenoh
 
 from whleaper.errors import InvalidInputError
-from whleaper.keys import check_robot_id
-from whleaper.recording import RecordingError, channel_info, key_of, read_messages, read_metadata
-
-from services.transport import add_common_arguments, log, open_session
+from whleaper.net.transport import add_common_arguments, log, open_session
+from whleaper.wire.keys import check_robot_id
+from whleaper.wire.recording import RecordingError, channel_info, key_of, read_messages, read_metadata
 
 NAME = "replay"
 COARSE_SLEEP_S = 0.002  # ahead of the schedule by more than this: sleep; else publish at once

@@ -4,7 +4,7 @@
     python -m clients.teleop --gamepad [--mapping clients/gamepad.toml]
     python -m clients.teleop --keyboard
 
-Every mode sends teleop messages (DESIGN §2) at about 50 Hz with this client's id. It asks for
+Every mode sends teleop messages (docs/design.md §2) at about 50 Hz with this client's id. It asks for
 control (``take_control``) when it starts and whenever the user presses the take-over button; the
 controller follows only the client holding control, except for the emergency stop, which counts
 from any client.
@@ -26,14 +26,12 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from whleaper.analysis.scenario import Run
+from whleaper.analysis.timeline import Entry, Timeline, load_timeline
 from whleaper.errors import InvalidInputError
-from whleaper.messages import TELEMETRY_FALLEN, Mode, Teleop
-from whleaper.scenario import Run
-from whleaper.timeline import Entry, Timeline, load_timeline
-
-from services.transport import add_common_arguments, interrupt_on_sigint, log
-
-from .api import RpcError, StackClient
+from whleaper.net.client import RpcError, StackClient
+from whleaper.net.transport import add_common_arguments, interrupt_on_sigint, log
+from whleaper.wire.messages import TELEMETRY_FALLEN, Mode, Teleop
 
 NAME = "teleop"
 RESEND_S = 0.05  # scripted mode: the longest wall-clock gap between two teleop messages
@@ -311,7 +309,7 @@ def main(argv=None) -> int:
         if args.script is not None:
             limits = None
             if timeline.checks:
-                from whleaper.model import load_whleaper
+                from whleaper.model.robot import load_whleaper
                 robot = load_whleaper()
                 limits = (robot.lower_rad, robot.upper_rad)
             played = play_recorded(client, timeline, client_id, args.wait, limits=limits)
@@ -321,13 +319,13 @@ def main(argv=None) -> int:
             return played.code
         try:
             if args.gamepad:
-                from .gamepad import GamepadNotFoundError, GamepadSource
+                from clients.gamepad import GamepadNotFoundError, GamepadSource
                 try:
                     source = GamepadSource(args.mapping)
                 except GamepadNotFoundError as exc:
                     raise InvalidInputError(str(exc)) from None
             else:
-                from .keyboard import KeyboardSource
+                from clients.keyboard import KeyboardSource
                 source = KeyboardSource()
         except InvalidInputError as exc:  # no gamepad, a bad mapping file: say so, no traceback
             log(NAME, str(exc))

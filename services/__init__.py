@@ -1,10 +1,5 @@
-"""The stack's processes (simulator, controller, router, launcher) and their zenoh plumbing.
+"""The stack's processes (router, simulator, controller, bridge, launcher): entry points and their
+I/O. Their shared plumbing is :mod:`whleaper.net`, imported first so that math libraries run
+single-threaded in every service."""
 
-Math libraries run single-threaded here: a 1 kHz loop does small matrix operations, and a BLAS
-thread pool that busy-waits between them would take a core from the loop.
-"""
-
-import os
-
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import whleaper.net  # noqa: F401  (sets the math libraries' thread count before numpy loads)

@@ -1,4 +1,4 @@
-"""The hardware bridge: the robot side of the stack on the real machine (DESIGN §5).
+"""The hardware bridge: the robot side of the stack on the real machine (docs/design.md §5).
 
 It speaks the simulator's messages, so the controller cannot tell them apart: every millisecond it
 reads the IMU (MIP over serial) and the motors (impedance frames over CAN, or through the legs'
@@ -17,7 +17,7 @@ Safety, in this order, every tick:
   latches damping until ``{"op": "clear_faults"}`` finds it gone. Per-joint fault bits go up in the
   state (motor flags; 0x80: silent; 0x40: over temperature) and the IMU-valid flag drops with the IMU.
 
-    python -m services.bridge [--config-file robots/hardware.toml] [--transport can|ethercat] [--emulate] [--robot-id ID]
+    python -m services.bridge [--config-file whleaper/robots/hardware.toml] [--transport can|ethercat] [--emulate] [--robot-id ID]
 
 ``--emulate`` starts the IMU emulator (a process on a pseudo-terminal) and the motor emulators (a
 process on a CAN wire over loopback UDP), both speaking the real byte protocols, and adds the
@@ -39,20 +39,39 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from whleaper import mit_can
+from services.hardware.imu import MipImu
+from services.hardware.motors import CanMotorBus
+from whleaper.devices import mit_can
+from whleaper.devices.hardware_config import HARDWARE_FILE, load_hardware_config
 from whleaper.errors import InvalidInputError, WhleaperError
-from whleaper.hardware_config import HARDWARE_FILE, load_hardware_config
-from whleaper.messages import STATE_DAMPING, STATE_ESTOP, STATE_IMU_VALID, decode_json, encode_state
-from whleaper.model import load_whleaper
-from whleaper.motors import CommandLimits
+from whleaper.model.robot import load_whleaper
+from whleaper.modes.motors import CommandLimits
+from whleaper.net.transport import (
+    STATS_WINDOW,
+    CommandIntake,
+    LatencyStats,
+    Service,
+    add_common_arguments,
+    check_op,
+    freeze_heap,
+    log,
+    reply_error,
+    reply_json,
+)
+from whleaper.wire.error_types import reportable
+from whleaper.wire.messages import (
+    FAULT_HOT,
+    FAULT_SILENT,
+    STATE_DAMPING,
+    STATE_ESTOP,
+    STATE_IMU_VALID,
+    decode_json,
+    encode_state,
+)
+from whleaper.wire.schema import BRIDGE_RPC, check_request
 
-from .hardware.imu import MipImu
-from .hardware.motors import CanMotorBus
-from .transport import STATS_WINDOW, CommandIntake, LatencyStats, Service, add_common_arguments, check_op, freeze_heap, log, reply_error, reply_json
-
-FAULT_SILENT = 0x80
-FAULT_HOT = 0x40
-STATS_LANDING_S = 0.3  # the emulate op's longest wait for the motor frames in flight to be counted (below the controller's 0.5 s "robot side lost")
+#: The emulate op's longest wait for the motor frames in flight to be counted (below the controller's 0.5 s "robot side lost").
+STATS_LANDING_S = 0.3
 
 
 class Bridge(Service):
@@ -75,14 +94,14 @@ class Bridge(Service):
             # Each emulator is a process of its own, speaking the real bytes: the IMU on a
             # pseudo-terminal, the motors on a CAN wire over loopback UDP (SocketCAN frames). Over
             # EtherCAT, a fake master holds the microcontrollers' process images, their motors behind.
-            from .processes import ChildProcess
+            from whleaper.net.processes import ChildProcess
             imu_emu = ChildProcess("imu-emulator", "services.emulators.imu", [], stdin=True)
             motor_emu = None
             if ethercat:
-                from .emulators.ethercat import fake_ring
+                from services.emulators.ethercat import fake_ring
                 self.fake_master = fake_ring(self.hw, self.hw.ethercat_interface)
             else:
-                from .emulators.canbus import UdpCanBus
+                from services.hardware.canbus import UdpCanBus
                 can_bus = UdpCanBus("emulated-can", 0, 0)
                 motor_emu = ChildProcess("motor-emulator", "services.emulators.motors",
                                          ["--config-file", str(args.config_file), "--peer", str(can_bus.port)], stdin=True)
@@ -95,7 +114,7 @@ class Bridge(Service):
         self.imu = MipImu(imu_port, self.hw.imu_baudrate)
         self.imu.configure()
         if ethercat:
-            from .hardware.ethercat import EthercatMotorBus
+            from services.hardware.ethercat import EthercatMotorBus
             self.bus = EthercatMotorBus(self.hw.motors(), self.hw.ethercat_interface,
                                         [list(j) for j in self.hw.ethercat_slaves], reply_timeout,
                                         master=self.fake_master, **self.hw.ethercat_options)
@@ -221,15 +240,19 @@ class Bridge(Service):
                 reply_json(query, self.handle(decode_json(payload.to_bytes() if payload is not None else b"{}", "bridge request")))
             except Exception as exc:  # noqa: BLE001 - an RPC never stops the bridge
                 self.count_error(exc)
-                reply_error(query, exc)
+                reply_error(query, reportable(exc))
 
-    #: The fields each op takes besides ``op``; any other is refused, nothing applied.
-    OP_FIELDS = {"enable": set(), "disable": set(), "estop": set(), "clear_estop": set(), "clear_faults": set(),
-                 "status": set(), "stats": {"clear"},
-                 "emulate": {"imu_stall", "imu_garbage_bytes", "motor_silent", "motor_temperature_c", "stats"}}
+    def count_error(self, exc: BaseException) -> None:
+        """Counted by the type a client is told (whleaper.wire.error_types)."""
+        super().count_error(reportable(exc))
+
+    #: The fields each op takes besides ``op`` (whleaper.wire.schema.BRIDGE_RPC, with their types);
+    #: any other is refused, nothing applied.
+    OP_FIELDS = BRIDGE_RPC.op_fields()
 
     def handle(self, request: dict) -> dict:
         op = check_op(request, self.OP_FIELDS)
+        check_request(BRIDGE_RPC, op, request, op)  # types, before anything is applied
         if op == "enable":
             if self.estop:
                 raise InvalidInputError("enable: emergency stop latched (clear_estop first)")
@@ -268,7 +291,8 @@ class Bridge(Service):
                 "transport": self.hw.transport, **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
                 "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6), "timeout_s": self.hw.imu_timeout_s},
                 "errors": dict(self.errors),
-                "motors": {j: {"position_rad": st[j].position_rad, "temperature_c": st[j].temperature_c,
+                "motors": {j: {"position_rad": st[j].position_rad,
+                               "temperature_c": st[j].temperature_c if math.isfinite(st[j].temperature_c) else None,
                                "faults": st[j].faults, "replies": st[j].replies} for j in self.joints},
                 "emulated": self.emulators is not None}
 

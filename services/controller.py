@@ -2,7 +2,7 @@
 
 It subscribes ``state`` and ``teleop``, publishes ``command`` (one per state), ``telemetry``
 (100 Hz) and ``events``, and serves ``rpc/mode`` and the kinematics RPC ``rpc/kinematics/<query>``.
-The logic is :class:`whleaper.controller.Controller`; this file only moves bytes:
+The logic is :class:`whleaper.modes.controller.Controller`; this file only moves bytes:
 
 - zenoh callbacks only hand payloads over (a slot for the latest state, queues for the rest);
 - the main thread decodes, runs the tick, publishes the command, then telemetry and events, then
@@ -20,30 +20,31 @@ from __future__ import annotations
 import argparse
 import math
 import os
-from collections import deque
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from whleaper.controller import Controller, ControllerSettings
-from whleaper.errors import InvalidInputError, WhleaperError
-from whleaper.lqr import GainSchedule
-from whleaper.manoeuvres import make_manoeuvre
-from whleaper.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
-from whleaper.model import load_whleaper
-from whleaper.rpc import KinematicsService
-from whleaper.teleop import parse_mode
-from whleaper.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT, WalkSettings, walk_settings
-from whleaper.walking import MlpPolicy, PolicyFileError, policy_key
+from whleaper.control.lqr import GainSchedule
+from whleaper.errors import InvalidInputError
+from whleaper.model.robot import load_whleaper
+from whleaper.modes.controller import Controller, ControllerSettings
+from whleaper.modes.manoeuvres import make_manoeuvre
+from whleaper.modes.teleop import parse_mode
+from whleaper.net.transport import STATS_WINDOW, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
+from whleaper.resources import POLICIES_DIR
+from whleaper.walking.policy import load_walk_policies
+from whleaper.walking.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT, WalkSettings, walk_settings
+from whleaper.wire.error_types import reportable
+from whleaper.wire.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
+from whleaper.wire.rpc import KinematicsService
+from whleaper.wire.schema import MODE_RPC, check_request
 
-from .transport import STATS_WINDOW, Service, freeze_heap, add_common_arguments, log, reply_error, reply_json
-
-
-POLICY_DIR = Path(__file__).resolve().parents[1] / "policies"
+POLICY_DIR = POLICIES_DIR
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
 
 
@@ -58,7 +59,8 @@ class ControllerService(Service):
         schedule = GainSchedule.for_robot(robot)
         settings = ControllerSettings(walk=walk_settings(args.walk_wheels))
         self.ctl = Controller(robot, settings, schedule=schedule,
-                              walk_policies=load_walk_policies(args.walk_policy, args.policy_dir))
+                              walk_policies=load_walk_policies(args.walk_policy, args.policy_dir,
+                                                                 skipped=lambda msg: log("controller", msg)))
         if self.ctl.walk_policies:
             log(self.name, "walking policies: " + ", ".join(f"{k} ({p.meta.get('steps', '?')} training steps)"
                                                            for k, p in sorted(self.ctl.walk_policies.items())))
@@ -66,7 +68,8 @@ class ControllerService(Service):
             log(self.name, "no walking policy found: WALK will be refused")
         # The RPC has its own model (and data): it runs beside the loop.
         self.kinematics = KinematicsService(load_whleaper(), schedule, self._current_gain)
-        log(self.name, f"model and gain schedule ready in {time.perf_counter() - t0:.1f} s")
+        log(self.name, f"model and gain schedule ready in {time.perf_counter() - t0:.1f} s; balance tick "
+                       + ("compiled" if self.ctl.core.compiled else "in Python (the compiled tick is not built)"))
         self.dropped_states = 0  # states superseded before the loop took them
         self.compute_us: deque[float] = deque(maxlen=STATS_WINDOW)
         self.command_seq = 0
@@ -103,6 +106,10 @@ class ControllerService(Service):
         self.count_error(exc)
         if isinstance(exc, DecodeError):
             self.ctl.counters["decode_errors"] += 1
+
+    def count_error(self, exc: BaseException) -> None:
+        """Counted by the type a client is told (whleaper.wire.error_types)."""
+        super().count_error(reportable(exc))
 
     # --- main loop ----------------------------------------------------------------------------
 
@@ -188,21 +195,17 @@ class ControllerService(Service):
                                                                "mode request")))
             except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, the loop goes on
                 self._count(exc)
-                reply_error(query, exc)
+                reply_error(query, reportable(exc))
 
     # --- RPC ----------------------------------------------------------------------------------
 
     def handle_mode(self, request: dict) -> dict:
+        """One ``rpc/mode`` request (whleaper.wire.schema.MODE_RPC: its fields, types and reply)."""
         ctl = self.ctl
-        unknown = set(request) - {"mode", "estop", "clear_estop", "stats", "clear", "manoeuvre", "lock", "slope_deg"}
-        if unknown:
-            raise InvalidInputError(f"mode request: unknown field(s) {sorted(unknown)}")
+        check_request(MODE_RPC, "", request, "mode request")  # before anything is applied
         out = {"ok": True}
         if "lock" in request:
-            kinds = request["lock"]
-            if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
-                raise InvalidInputError("lock: expected a list of joint kinds, e.g. [\"hip_yaw\"] ([] unlocks)")
-            ctl.lock(kinds)
+            ctl.lock(request["lock"])
         if request.get("estop"):
             ctl.emergency_stop("mode RPC")
         if request.get("clear_estop"):
@@ -217,7 +220,7 @@ class ControllerService(Service):
             if spec == "stop":
                 ctl.stop_manoeuvre()
             else:
-                if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+                if not isinstance(spec.get("name"), str):
                     raise InvalidInputError('manoeuvre: expected {"name": …, parameters…} or "stop"')
                 params = {k: v for k, v in spec.items() if k != "name"}
                 started = ctl.start_manoeuvre(make_manoeuvre(spec["name"], **params))
@@ -256,50 +259,25 @@ class ControllerService(Service):
                 payload = query.payload
                 request = decode_json(payload.to_bytes() if payload is not None else b"{}", name)
                 reply_json(query, self.kinematics.handle(name, request))
-            except WhleaperError as exc:
-                self.count_error(exc)
-                reply_error(query, exc)
             except Exception as exc:  # noqa: BLE001 - never stop serving
                 self.count_error(exc)
-                reply_error(query, exc)
+                reply_error(query, reportable(exc))
             del query  # the query completes (its final reply goes out) when released
             self.rpc_served += 1
             spin_until = time.perf_counter() + RPC_SPIN_S
-
-
-def load_walk_policies(paths: list[Path] | None, directory: Path = POLICY_DIR) -> dict[str, MlpPolicy]:
-    """The walking policies by robot configuration: the files given (their configuration from
-    their metadata), else every ``walk_*.npz`` in ``directory`` (the repository's ``policies/``);
-    a sideways policy (``role`` in its metadata) under ``<config>/sideways``.
-    A given file that does not load stops the controller (PolicyFileError); one found in the
-    directory that does not is skipped, saying so."""
-    policies: dict[str, MlpPolicy] = {}
-    for path in paths or []:
-        policy = MlpPolicy.load(path)
-        policies[policy_key(policy.meta.get("config", "10dof"), policy.meta.get("role", "walk"))] = policy
-    if paths:
-        return policies
-    for path in sorted(Path(directory).glob("walk_*.npz")):
-        try:
-            policy = MlpPolicy.load(path)
-        except PolicyFileError as exc:
-            log("controller", f"skipping {path.name}: {exc}")
-            continue
-        policies[policy_key(policy.meta.get("config", path.stem.removeprefix("walk_")), policy.meta.get("role", "walk"))] = policy
-    return policies
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="whleaper controller", description="Whleaper controller service")
     add_common_arguments(parser)
     parser.add_argument("--walk-policy", type=Path, action="append",
-                        help=f"a walking policy (.npz, repeatable: one per joint-lock configuration); "
-                             f"default: every walk_*.npz of --policy-dir")
+                        help="a walking policy (.npz, repeatable: one per joint-lock configuration); "
+                             "default: every walk_*.npz of --policy-dir")
     parser.add_argument("--policy-dir", type=Path, default=POLICY_DIR,
-                        help=f"where the walking policies are found (default: the repository's {POLICY_DIR.name}/)")
+                        help="where the walking policies are found (default: the package's whleaper/policies/)")
     parser.add_argument("--walk-wheels", choices=WALK_WHEELS, default=WALK_WHEELS_DEFAULT,
                         help="the braked wheels around the walking policy: walking forward they hold its heading "
-                             f"and roll forward, at most {WalkSettings().forward_wheel_speed_m_s:g} m/s, where it walks "
+                             f"and roll forward, at most {WalkSettings().wheels.speed_m_s:g} m/s, where it walks "
                              "slower than asked, stopped after walking they roll back against its drift ('assist', "
                              "the default); 'steer' does not roll them forward; 'braked' leaves them braked, as in "
                              "training")

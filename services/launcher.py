@@ -5,7 +5,7 @@
     whleaper up --scenario twist --timing lockstep   # a scenario by name: runs, prints its figures, passes or fails
     whleaper up --list                           # the scenarios there are
     whleaper up --robot emulated-hardware --keyboard # the hardware bridge on emulated IMU and motors
-    whleaper up --robot hardware --gamepad       # the hardware bridge on the robot (robots/hardware.toml)
+    whleaper up --robot hardware --gamepad       # the hardware bridge on the robot (whleaper/robots/hardware.toml)
     whleaper up --gamepad | --keyboard           # drive it yourself
     whleaper up --no-teleop --keep               # just the stack; clients connect to tcp/127.0.0.1:7447
     whleaper up --record run.mcap                # also record every message (whleaper plot / replay it)
@@ -25,16 +25,16 @@ import sys
 import time
 from pathlib import Path
 
-from whleaper.keys import check_robot_id
+from whleaper.net.processes import ChildProcess, Stack, format_cpus, other_cpus, parse_cpus
+from whleaper.net.transport import interrupt_on_sigint
+from whleaper.resources import SCENARIOS_DIR
+from whleaper.wire.keys import check_robot_id
 
-from .processes import ChildProcess, Stack, format_cpus, other_cpus, parse_cpus
-from .transport import interrupt_on_sigint
-
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+SCENARIOS = SCENARIOS_DIR
 
 
 def _summary(stack: Stack) -> None:
-    from clients.api import StackClient
+    from whleaper.net.client import StackClient
     try:
         with StackClient(stack.robot_id, [stack.connect]) as client:
             status = client.sim("status")
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     parser.add_argument("--robot", choices=("simulator", "emulated-hardware", "hardware"), default="simulator",
                         help="the robot side: the pybullet simulator, the hardware bridge on emulated devices, "
                         "or the hardware bridge on the robot's devices")
-    parser.add_argument("--hardware-config", type=Path, help="the bridge's devices and joints (default robots/hardware.toml)")
+    parser.add_argument("--hardware-config", type=Path, help="the bridge's devices and joints (default whleaper/robots/hardware.toml)")
     parser.add_argument("--gui", action="store_true", help="pybullet GUI")
     parser.add_argument("--robot-id", default="whleaper")
     parser.add_argument("--port", type=int, default=7447, help="router port on loopback")
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     parser.add_argument("--lock", metavar="KINDS", help="scenario: lock these joint kinds instead (e.g. hip_yaw: 8 DOF; "
                         "hip_roll,hip_yaw: 6 DOF)")
     parser.add_argument("--policy-dir", type=Path, help="the controller's walking policies (walk_<config>.npz; default "
-                        "policies/)")
+                        "whleaper/policies/)")
     args = parser.parse_args(argv)
     if args.list:
         for path in sorted(SCENARIOS.glob("*.toml")):
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
                   controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [],
                   config=args.config, router_listen=args.router_listen,
-                  robot_side=args.robot, control_cpus=control_cpus, bridge_args=["--report-every", "5"] + (
+                  robot_side=args.robot, control_cpus=control_cpus, native_build="background", bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     interrupt_on_sigint()
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C

@@ -15,7 +15,7 @@ import threading
 
 import zenoh
 
-from .transport import DEFAULT_ROUTER, log
+from whleaper.net.transport import DEFAULT_ROUTER, log
 
 
 def main(argv=None) -> int:
@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     config.insert_json5("listen/endpoints", json.dumps(endpoints))
     config.insert_json5("connect/endpoints", "[]")
     config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("transport/link/tx/queue/size/data", "16")  # as services/config/local.json5
+    config.insert_json5("transport/link/tx/queue/size/data", "16")  # as whleaper/net/config/local.json5
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -25,7 +25,6 @@ obstacles. Scenarios and experiments measure with it.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import sys
 import time
@@ -33,16 +32,24 @@ import time
 import numpy as np
 import zenoh
 
-from whleaper.errors import InvalidInputError, WhleaperError
-from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, decode_json, encode_state
-from whleaper.model import load_whleaper
-from whleaper.rpc import POSE_FIELDS
-from whleaper.ik import PoseCommand
-
-from .sim_world import ImuNoise, SimWorld
-from .transport import (CommandIntake, LatencyStats, Service, add_common_arguments, check_op, freeze_heap, log, reply_error,
-                        reply_json)
-
+from whleaper.control.ik import PoseCommand
+from whleaper.errors import InvalidInputError
+from whleaper.model.robot import load_whleaper
+from whleaper.net.transport import (
+    CommandIntake,
+    LatencyStats,
+    Service,
+    add_common_arguments,
+    check_op,
+    freeze_heap,
+    log,
+    reply_error,
+    reply_json,
+)
+from whleaper.sim.world import ImuNoise, SimWorld
+from whleaper.wire.error_types import reportable
+from whleaper.wire.messages import STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, decode_json, encode_state
+from whleaper.wire.schema import POSE_FIELDS, SIM_RPC, check_request
 
 TRUTH_EVERY = 10  # ticks between two ground-truth messages (100 Hz), sent while someone listens
 
@@ -132,40 +139,36 @@ class Simulator(Service):
                 payload = query.payload
                 request = decode_json(payload.to_bytes() if payload is not None else b"{}", "sim request")
                 reply_json(query, self.handle(request))
-            except WhleaperError as exc:
-                self.count_error(exc)
-                reply_error(query, exc)
             except Exception as exc:  # noqa: BLE001 - an RPC never stops the simulator
                 self.count_error(exc)
-                reply_error(query, exc)
+                reply_error(query, reportable(exc))
 
-    #: The fields each op takes besides ``op``; any other is refused (a misnamed field would
-    #: otherwise be ignored silently: the lock request once was, so nothing was locked).
-    OP_FIELDS = {
-        "reset": {"seed", "pose", "q", "pitch_rad", "yaw_rad", "x_m", "y_m", "hold"},
-        "release": set(), "push": {"force_n", "duration_s"},
-        "terrain": set(inspect.signature(SimWorld.set_terrain).parameters) - {"self"},
-        "lock": {"joints"}, "status": set(), "stats": {"clear"},
-    }
+    def count_error(self, exc: BaseException) -> None:
+        """Counted by the type a client is told (whleaper.wire.error_types)."""
+        super().count_error(reportable(exc))
+
+    #: The fields each op takes besides ``op`` (whleaper.wire.schema.SIM_RPC, with their types);
+    #: any other is refused (a misnamed field would otherwise be ignored silently: the lock request
+    #: once was, so nothing was locked).
+    OP_FIELDS = SIM_RPC.op_fields()
 
     def handle(self, request: dict) -> dict:
         world = self.world
         op = check_op(request, self.OP_FIELDS)
+        check_request(SIM_RPC, op, request, op)  # types, before anything is applied
         if op == "reset":
             if "seed" in request:  # the sensor noise's random sequence restarts from this seed
                 seed = request["seed"]
-                if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                if seed < 0:
                     raise InvalidInputError("seed: expected an integer >= 0")
                 world.rng = np.random.default_rng(seed)
             pose = request.get("pose")
             command = None
             if pose is not None:
-                if not isinstance(pose, dict) or set(pose) - set(POSE_FIELDS):
-                    raise InvalidInputError(f"pose: expected an object with fields from {sorted(POSE_FIELDS)}")
                 command = PoseCommand(**{POSE_FIELDS[k]: float(v) for k, v in pose.items()})
             out = world.reset(q=request.get("q"), pose=command, pitch_rad=request.get("pitch_rad", 0.0),
                               yaw_rad=request.get("yaw_rad", 0.0), x_m=request.get("x_m", 0.0),
-                              y_m=request.get("y_m", 0.0), hold=bool(request.get("hold", True)))
+                              y_m=request.get("y_m", 0.0), hold=request.get("hold", True))
             self.event("sim_reset", "robot reset", **{k: v for k, v in out.items() if k != "q"})
             return out
         if op == "release":
@@ -178,8 +181,6 @@ class Simulator(Service):
             spec = {k: v for k, v in request.items() if k != "op"}
             return world.set_terrain(**spec)
         if op == "lock":
-            if not isinstance(request.get("joints"), list):
-                raise InvalidInputError("lock: expected {\"joints\": [joint kinds]} ([] unlocks)")
             return {"locked": world.lock(request["joints"])}
         if op == "status":
             return {"t_s": world.t, "seq": self.seq, "timing": self.args.timing,

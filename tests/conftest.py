@@ -1,13 +1,48 @@
-"""Shared fixtures: the robot model is loaded once per test session; small helpers."""
+"""Shared fixtures: the robot model is loaded once per test session; small helpers; the test kinds.
+
+Every test is of a kind (pyproject.toml registers the markers): ``process`` (it starts the stack's
+processes or opens zenoh sessions: a module's ``pytestmark`` or the test's own mark), ``slow`` (a
+long run, of either kind: deselect with ``-m "not slow"``), or else ``unit``, given here: the
+library alone, in this process. A unit test that starts a Python process of the stack (this
+interpreter, ``sys.executable``) fails, so ``-m unit`` stays what it says; tools such as the
+linters may run.
+"""
 
 import math
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pytest
 
-from services.inprocess import InProcessLoop
-from whleaper.model import load_whleaper
+from whleaper.model.robot import load_whleaper
+from whleaper.sim.inprocess import InProcessLoop
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("process") is None and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.unit)
+
+
+class ProcessStartedInUnitTest(AssertionError):
+    """A test left to the ``unit`` kind started a Python process: mark it ``process``."""
+
+
+@pytest.fixture(autouse=True)
+def _unit_tests_start_no_process(request, monkeypatch):
+    if request.node.get_closest_marker("unit") is None:
+        return
+    popen_init = subprocess.Popen.__init__
+
+    def guarded(self, args, *a, **kw):
+        argv = [args] if isinstance(args, (str, bytes)) else list(args)
+        if argv and str(argv[0]) == sys.executable:
+            raise ProcessStartedInUnitTest(f"{request.node.nodeid} starts {argv[:4]}: mark it process (or slow)")
+        popen_init(self, args, *a, **kw)
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", guarded)
 
 
 @pytest.fixture(scope="session")

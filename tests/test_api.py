@@ -9,13 +9,14 @@ import time
 import uuid
 
 import pytest
-
-from clients.api import RpcError, StackClient
-from services.processes import free_port
-from services.transport import make_config
-from whleaper.messages import encode_json, error_reply
-
 import zenoh
+
+from whleaper.net.client import RpcError, StackClient
+from whleaper.net.processes import free_port
+from whleaper.net.transport import make_config
+from whleaper.wire.messages import encode_json, error_reply
+
+pytestmark = pytest.mark.process
 
 
 @pytest.fixture()

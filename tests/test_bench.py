@@ -1,5 +1,5 @@
-"""bench/tick.py runs and prints its figures as one JSON line (the timings themselves are not
-asserted: the machine is shared)."""
+"""The benches under bench/ run and print their figures as one JSON line (the timings themselves
+are not asserted: the machine is shared; the behaviour behind them is)."""
 
 import json
 import subprocess
@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+pytestmark = pytest.mark.process
 
 BENCH = Path(__file__).resolve().parent.parent / "bench" / "tick.py"
 
@@ -32,6 +34,7 @@ def _bench(name: str, *args: str) -> dict:
     return json.loads(lines[0])
 
 
+@pytest.mark.slow
 def test_stack_benches_print_their_figures_as_one_json_line():
     rpc = _bench("rpc.py", "--queries", "60")
     assert 0.0 < rpc["latency_us"]["p50"] <= rpc["latency_us"]["p99"] and rpc["queries_per_s"] > 0
@@ -41,7 +44,7 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert lock["realtime_factor"] > 0.1 and lock["controller_mode_at_end"] == "SLIDE"
     loop = _bench("loop.py", "--seconds", "2")
     # Ticks of a 1 kHz clock for 2 s: 2000 alone, fewer on this shared 2-core machine loaded
-    # (how many is the benches' figure, not the test's: CI runs saw the bridge at 360-800 Hz).
+    # (how many is the benches' figure, not the test's).
     assert loop["ticks"] > 300 and 0.0 <= loop["on_time_ratio"] <= 1.0 and not loop["fell"]
     assert loop["latency_us"]["p50"] > 0 and loop["inprocess_latency_us"]["p50"] > 0
     bridge = _bench("bridge.py", "--seconds", "2")
@@ -53,6 +56,7 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert ecat["transport"] == "ethercat" and ecat["frames_lost"] == 0 and ecat["can_frames_sent"] >= 10 * ecat["ticks"] > 3000
 
 
+@pytest.mark.slow
 def test_the_dashboard_bench_measures_the_loop_with_and_without_the_page_open():
     dash = _bench("dashboard.py", "--seconds", "3")
     assert dash["alone"]["latency_us"]["p50"] > 0 and dash["with_dashboard"]["latency_us"]["p50"] > 0
@@ -80,12 +84,12 @@ def test_the_stalls_bench_counts_the_gaps_of_a_thread_alone_on_a_cpu():
         assert 250 <= periodic["ticks"] <= 501 and 0 <= late["p50"] <= late["p99"] <= late["max"], periodic
 
 
+@pytest.mark.slow
 def test_the_walk_runs_bench_measures_a_sideways_walk_through_the_processes():
     """bench/walk_runs.py plays the sideways scenario through a real stack (one seed here) and
-    reports, on one JSON line, how far the robot went: the committed sideways policy went
-    0.43-1.02 m to the left in 56 runs of 10 s at 0.1 m/s (README), so a run that did not fall
-    went at least 0.3 m, and its speed once up to speed is the left's (0.065-0.147 m/s in 49 runs);
-    its summary is that run's figures."""
+    reports, on one JSON line, how far the robot went: 10 s asked 0.1 m/s to the left, a run that
+    did not fall went at least 0.3 m that way (the command makes 0.95 m), at a speed once up to
+    speed to the left; its summary is that run's figures."""
     runs = _bench("walk_runs.py", "--scenario", "walk_sideways", "--seeds", "0")
     assert runs["runs"] == 1 and set(runs["per_run"]) == {"0"}
     run = runs["per_run"]["0"]
@@ -110,3 +114,26 @@ def test_the_walk_runs_bench_reads_seed_ranges_and_refuses_bad_ones():
     run = subprocess.run([sys.executable, str(BENCH.parent / "walk_runs.py"), "--seeds", "3-1"],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "'3-1' is not a range of non-negative seeds" in run.stderr and not run.stdout
+
+
+@pytest.mark.slow
+def test_the_startup_bench_times_a_first_run_and_a_cached_run_of_up():
+    """bench/startup.py: `whleaper up` with an empty compiled-tick cache goes live while the
+    compiled tick builds in the background (it does not wait for the compiler), and both kinds of
+    run report a live time; the figures themselves are the bench's."""
+    got = _bench("startup.py", "--runs", "1")
+    assert got["first_run_built_in_background"] is True, got
+    for kind in ("first_run_live_s", "cached_run_live_s"):
+        s = got[kind]
+        assert 0.0 < s["min"] <= s["median"] <= s["max"] < 120.0, got
+
+
+@pytest.mark.slow
+def test_the_scenario_bench_runs_a_scenario_through_up_and_reports_its_checks():
+    """bench/scenario_runs.py plays a scenario through `whleaper up --scenario` and reports it
+    passed, with its checks' figures (the twist yaws the base at least 4° each way)."""
+    got = _bench("scenario_runs.py", "--only", "twist")
+    assert got["scenarios"] == 1 and got["passed"] == 1, got
+    figures = got["results"]["twist"]["figures"]
+    yaw_max = [v for k, v in figures.items() if k.startswith("yaw_max_deg")]
+    assert yaw_max and yaw_max[0] >= 4.0, figures

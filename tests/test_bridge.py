@@ -10,19 +10,20 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
-
-from clients.api import RpcError, StackClient
-from services.processes import Stack
-from whleaper.messages import STATE_DAMPING, STATE_IMU_VALID, decode_state
 from conftest import wait_until
+
+from whleaper.net.client import RpcError, StackClient
+from whleaper.net.processes import Stack
+from whleaper.wire.messages import STATE_IMU_VALID, decode_state
+
+pytestmark = pytest.mark.process
 
 
 @pytest.fixture(scope="module", params=["can", "ethercat"])
 def rig(request):
     # The devices' timeouts at 200 ms (the robot's: IMU 20 ms, motors 10 ms): this shared machine,
-    # loaded, stalls the emulated devices tens of milliseconds (22 ms once; in a CI run one over
-    # 50 ms latched a silent-motor fault on a leg) in tests that are not about stalls.
+    # loaded, can stall the emulated devices tens of milliseconds (over 50 ms would latch a
+    # silent-motor fault on a leg) in tests that are not about stalls.
     args = ["--reply-timeout", "0.2", "--imu-timeout", "0.2", "--transport", request.param]
     with Stack(robot_side="emulated-hardware", bridge_args=args) as stack, StackClient(stack.robot_id, [stack.connect]) as client:
         st = bridge(client, "status")
@@ -79,10 +80,8 @@ def test_controller_commands_reach_the_motors_and_the_state_reflects_them(rig):
     assert seqs == sorted(seqs) and len(states) >= 0.99 * (seqs[-1] - seqs[0] + 1), (len(states), seqs[0], seqs[-1])
     # Clocked, not free-running on the controller's answers: never faster than 1 kHz (up to 10 %
     # over in a window the loop spends catching up a lag under 0.1 s). How near 1 kHz it keeps is
-    # bench/bridge.py's figure (issue 5's target), not this test's: on this shared 2-core machine,
-    # loaded, fresh-clone CI runs measured 777, 784, 691, 596, 399 and 358 Hz, against 924
-    # (EtherCAT) and 980 Hz (CAN) run alone; the floor only says the loop runs (the 100 Hz of
-    # telemetry is not it).
+    # bench/bridge.py's figure, not this test's: a shared 2-core machine, loaded, keeps well under
+    # it; the floor only says the loop runs (the 100 Hz of telemetry is not it).
     rate = (states[-1].seq - states[0].seq) / (states[-1].t_s - states[0].t_s)
     assert len(states) > 100 and 150 < rate < 1100, rate
 
@@ -170,7 +169,7 @@ def test_faults_put_the_bridge_in_damping_until_cleared(rig):
                               (dict(motor_temperature_c={"right_hip_pitch": 95.0}), "hot:right_hip_pitch",
                                dict(motor_temperature_c={"right_hip_pitch": 40.0}))):
         bridge(client, "emulate", **inject)
-        st = wait_until(lambda: key in (s := bridge(client, "status"))["faults"] and s)
+        st = wait_until(lambda key=key: key in (s := bridge(client, "status"))["faults"] and s)
         assert st["damping"], st
         bridge(client, "emulate", **undo)
         time.sleep(0.1)

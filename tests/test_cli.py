@@ -2,9 +2,12 @@
 
 import re
 
+import pytest
+
 from whleaper.cli import main
 
 
+@pytest.mark.slow
 def test_pendulum_command_prints_the_pendulum_and_gains_at_each_pose(capsys, tmp_path):
     png = tmp_path / "core.png"
     assert main(["pendulum", "--check", "20", "--plot", str(png)]) == 0
@@ -18,7 +21,7 @@ def test_pendulum_command_prints_the_pendulum_and_gains_at_each_pose(capsys, tmp
 
 
 def test_urdf_command_regenerates_an_identical_urdf(tmp_path):
-    from whleaper.params import DEFAULT_URDF_FILE
+    from whleaper.model.params import DEFAULT_URDF_FILE
     out = tmp_path / "whleaper.urdf"
     assert main(["urdf", "--out", str(out)]) == 0
     assert out.read_text() == DEFAULT_URDF_FILE.read_text()

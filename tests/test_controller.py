@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from whleaper.controller import Controller
+from whleaper.analysis.timeline import parse_timeline
 from whleaper.errors import InvalidInputError
-from whleaper.messages import Mode, State, Teleop, decode_telemetry
-from whleaper.model import nominal_joint_positions
-from whleaper.motors import CommandLimits, clamp_command, damping_torque, impedance_torque
-from whleaper.teleop import TeleopFilter, parse_mode
-from whleaper.timeline import parse_timeline
+from whleaper.model.robot import nominal_joint_positions
+from whleaper.modes.controller import Controller
+from whleaper.modes.motors import CommandLimits, clamp_command, damping_torque, impedance_torque
+from whleaper.modes.teleop import TeleopFilter, parse_mode
+from whleaper.wire.messages import Mode, State, Teleop, decode_telemetry
 
 DT = 1e-3
 
@@ -225,7 +225,7 @@ def test_references_and_ramps_follow_robot_time_when_states_are_skipped(ctl, rob
 def test_references_follow_the_estimate_while_the_robot_is_on_its_support(ctl, robot):
     """Held by the simulator's support, the wheels turn without moving the robot: no position or
     heading error may build up to be caught up at release."""
-    from whleaper.messages import STATE_SUPPORTED
+    from whleaper.wire.messages import STATE_SUPPORTED
     _tick(ctl, robot, 1)
     ctl.request_mode(Mode.STAND)
     ctl.request_mode(Mode.SLIDE)

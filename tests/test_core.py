@@ -4,14 +4,13 @@ import math
 
 import numpy as np
 import pytest
-
-from whleaper import wip
-from whleaper.core import BalanceCore
-from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
-from whleaper.ik import PoseCommand
-from whleaper.pendulum import equivalent_pendulum
-
 from conftest import leg_pose
+
+from whleaper.control import wip
+from whleaper.control.core import BalanceCore
+from whleaper.control.ik import PoseCommand
+from whleaper.control.pendulum import equivalent_pendulum
+from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
 
 DT = 1e-3
 
@@ -105,7 +104,7 @@ def test_core_runs_on_another_wheeled_biped(robot):
 
     import upkie_description
 
-    from whleaper.model import RobotConfig, RobotModel
+    from whleaper.model.robot import RobotConfig, RobotModel
     upkie = RobotModel(RobotConfig(Path(upkie_description.URDF_PATH), ("left_wheel", "right_wheel")))
     core = BalanceCore(upkie)
     qj = upkie.joint_vector({"left_hip": -0.4, "right_hip": 0.4, "left_knee": 0.8, "right_knee": -0.8})
@@ -135,8 +134,8 @@ def test_core_converges_to_the_camber_aware_pose_of_solve_pose(robot):
     pose = PoseCommand(base_height_m=0.48, leg_split_m=0.30)
     for k in range(300):
         out = core.tick(k * DT, quat, gyro, qj, dqj, pose)
-    from whleaper.ik import LegIK
+    from whleaper.control.ik import LegIK
     reference = LegIK(robot, posture=core.ik.posture).solve_pose(pose)
     expected = np.concatenate([reference[s].q for s in ("left", "right")])
     np.testing.assert_allclose(out.q_des[core._leg_idx], expected, atol=1e-6)
-    assert core._ik_converged  # and then it stops solving
+    assert core.state.ik_converged  # and then it stops solving

@@ -9,10 +9,10 @@ import pybullet
 import pybullet_data
 import pytest
 
-from whleaper.core import BalanceCore
-from whleaper.ik import LegIK, PoseCommand
-from whleaper.model import nominal_joint_positions
-from whleaper.params import DEFAULT_URDF_FILE
+from whleaper.control.core import BalanceCore
+from whleaper.control.ik import LegIK, PoseCommand
+from whleaper.model.params import DEFAULT_URDF_FILE
+from whleaper.model.robot import nominal_joint_positions
 
 DT = 1e-3
 
@@ -131,8 +131,8 @@ def test_a_sideways_push_that_lifts_a_wheel_does_not_send_the_speed_estimate_run
     the wheels' true speed: the base pitches under 5° and the wheels stay within 10 cm. Without
     the guard (its dead band made huge) the estimate ran to 5.8 m/s here and the LQR braked the
     robot over: what this test would see (pitch past 15°, or a fall)."""
-    import whleaper.estimation as estimation
-    from services.inprocess import InProcessLoop
+    import whleaper.control.estimation as estimation
+    from whleaper.sim.inprocess import InProcessLoop
     if not guarded:  # the Python and the native tick read it there
         monkeypatch.setattr(estimation, "SLIP_DEADBAND_M_S", 1e9)
     loop = InProcessLoop(robot)
@@ -155,9 +155,9 @@ def test_a_sideways_push_that_lifts_a_wheel_does_not_send_the_speed_estimate_run
         slips = loop.ctl.core.estimator.slip_ticks
         if guarded:
             assert loop.ctl.mode.name == "SLIDE"
-            assert slips > 50, slips  # a wheel was off the ground and discounted (124 ticks measured)
-            assert error < 0.15, error  # measured 0.11 m/s
-            assert math.degrees(pitch) < 5.0 and far < 0.1, (math.degrees(pitch), far)  # 1.8°, 3 cm
+            assert slips > 50, slips  # a wheel was off the ground and discounted
+            assert error < 0.15, error  # [m/s]
+            assert math.degrees(pitch) < 5.0 and far < 0.1, (math.degrees(pitch), far)
         else:
             assert slips == 0
             assert loop.ctl.mode.name != "SLIDE" or math.degrees(pitch) > 15.0, math.degrees(pitch)

@@ -11,13 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
-from clients.api import StackClient
-from clients.browser import BrowserNotFoundError, find_chromium, headless_chromium, tree_threads
-from clients.dashboard import PLOTTED, History, PoseEstimate, rpy_matrix, rpy_to_wxyz
-from services.processes import Stack, free_port
 from conftest import wait_until
+
+from clients.browser import BrowserNotFoundError, find_chromium, headless_chromium, tree_threads
+from clients.dashboard import PLOTTED, History, PoseEstimate
+from whleaper.net.client import StackClient
+from whleaper.net.processes import Stack, free_port
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "out" / "test-artifacts"
 
@@ -45,16 +44,8 @@ def test_the_pose_is_the_forward_speed_integrated_along_the_yaw():
     assert (p.x, p.y) == pytest.approx((0.0, 2.0), abs=1e-6)
 
 
-@pytest.mark.parametrize("rpy", [(0.1, -0.2, 0.3), (-0.4, 0.05, 2.5), (0.0, 0.0, -3.0)])
-def test_the_base_orientation_is_roll_pitch_yaw_about_fixed_axes(rpy):
-    expected = Rotation.from_euler("xyz", rpy)  # extrinsic x, y, z: R = Rz Ry Rx
-    assert rpy_matrix(*rpy) == pytest.approx(expected.as_matrix(), abs=1e-12)
-    w, x, y, z = rpy_to_wxyz(*rpy)
-    assert Rotation.from_quat([x, y, z, w]).as_matrix() == pytest.approx(expected.as_matrix(), abs=1e-12)
-
-
 def _telemetry_payload(seq: int, t: float, pitch: float) -> bytes:
-    from whleaper.messages import TELEMETRY
+    from whleaper.wire.messages import TELEMETRY
     f = np.zeros(TELEMETRY.num_floats)
     f[TELEMETRY.slices["pitch_rad"]] = pitch
     f[TELEMETRY.slices["pendulum"]] = (11.2, 0.16, 0.42, 0.0)
@@ -62,6 +53,7 @@ def _telemetry_payload(seq: int, t: float, pitch: float) -> bytes:
     return TELEMETRY.pack(0, seq, t, f, (3, 7, seq, seq, 0, 0, 0, 0))
 
 
+@pytest.mark.process
 def test_every_telemetry_message_reaches_the_page_and_junk_is_counted_not_fatal():
     """100 Hz telemetry and 1000 junk payloads on the telemetry key, through a real router: the
     dashboard takes every message, counts every junk one, and shows the newest."""
@@ -98,8 +90,8 @@ def live():
     # waits for its controller, and the page's behaviour is what is tested (bench/dashboard.py
     # measures the real-time loop with the page open). The control processes on the first CPU and
     # the dashboard and browser on the others: a lockstep stack runs flat out (the simulator spins
-    # for its answers), and on both cores it left the niced browser so little that a fresh-clone
-    # CI run had a one-line script time out after 30 s.
+    # for its answers), and on both cores it leaves the niced browser so little that a one-line
+    # script can time out.
     cpus = sorted(os.sched_getaffinity(0))
     with Stack(timing="lockstep", control_cpus=frozenset(cpus[:1])) as stack, \
             StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
@@ -143,6 +135,8 @@ def _page(driver) -> tuple[str, float, float] | None:
 
 
 
+@pytest.mark.slow
+@pytest.mark.process
 def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controller_in_damp(live):
     stack, client, url = live
     try:
@@ -155,7 +149,7 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
     allowed = sorted(os.sched_getaffinity(0))
     others = frozenset(allowed[1:]) or frozenset(allowed)  # as Stack(control_cpus={first}) would give it
     with headless_chromium(url, cpus=others) as driver:
-        # a starved page may take minutes to answer a command (a CI run's click: over selenium's 120 s)
+        # a starved page may take minutes to answer a command (longer than selenium's default 120 s)
         assert driver.command_executor.client_config.timeout == 600.0
 
         def found(xpath):
@@ -174,9 +168,10 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
             pytest.fail(f"browser threads on CPUs other than {sorted(others)}: {_browser_cpu_sets(driver)}")
         # Live: the page follows the robot's clock, and shows what the telemetry said at that time.
         # (The browser renders its 3D view in software, niced below the control loop: on this
-        # 2-core machine it gets the CPU the loop leaves, and its page updates come in bursts.)
-        first = wait_until(lambda: _page(driver), 60.0)
-        later = wait_until(lambda: (p := _page(driver)) and p[1] > first[1] + 1.0 and p, 60.0)
+        # 2-core machine it gets the CPU the loop leaves, and its page updates come in bursts; with
+        # the machine loaded besides, a second of robot time can take minutes to reach the page.)
+        first = wait_until(lambda: _page(driver), 180.0)
+        later = wait_until(lambda: (p := _page(driver)) and p[1] > first[1] + 1.0 and p, 240.0)
         status, t_page, pitch_page = later
         assert status.startswith("SLIDE")
         tel = min(client.telemetry, key=lambda m: abs(m["t_s"] - t_page))
@@ -184,9 +179,9 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
         assert pitch_page == pytest.approx(math.degrees(tel["pitch_rad"]), abs=0.01)
         driver.save_screenshot(str(ARTIFACTS / "dashboard.png"))
         driver.find_element(By.XPATH, "//button[normalize-space(.)='EMERGENCY STOP']").click()
-        st = wait_until(lambda: (s := client.mode())["mode"] == "DAMP" and s["estop"] and s, 30.0)
+        st = wait_until(lambda: (s := client.mode())["mode"] == "DAMP" and s["estop"] and s, 120.0)
         assert st["estop"]
-        wait_until(lambda: (p := _page(driver)) and "EMERGENCY STOP latched" in p[0], 60.0)
+        wait_until(lambda: (p := _page(driver)) and "EMERGENCY STOP latched" in p[0], 240.0)
         driver.save_screenshot(str(ARTIFACTS / "dashboard-estop.png"))
     assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
     assert "dashboard" not in stack.dead()

@@ -10,14 +10,14 @@ import pinocchio as pin
 import pybullet
 import pytest
 
-from whleaper.description import generate_urdf
-from whleaper.joints import JOINT_NAMES
-from whleaper.params import DEFAULT_URDF_FILE, load_parameters
+from whleaper.model.description import generate_urdf
+from whleaper.model.joints import JOINT_NAMES
+from whleaper.model.params import DEFAULT_URDF_FILE, load_parameters
 
 
 def test_committed_urdf_is_what_the_generator_writes():
     assert DEFAULT_URDF_FILE.read_text() == generate_urdf(load_parameters()), \
-        "robots/urdf/whleaper.urdf is stale: run `python -m whleaper.description`"
+        "whleaper/robots/urdf/whleaper.urdf is stale: run `python -m whleaper.model.description`"
 
 
 def test_total_mass_is_the_design_figure_12_8_kg(robot):
@@ -70,11 +70,11 @@ def test_negative_hip_pitch_moves_the_thigh_forward_and_knee_flexion_the_calf_ba
     q[robot.joint_index("left_knee")] = math.radians(60)
     centre = _wheel_centre(robot, q, "left")
     assert centre[0] == pytest.approx(0.0, abs=1e-9)  # nominal pose: wheel under the hip
-    assert -centre[2] + 0.09 == pytest.approx(0.523, abs=1e-3)  # hip height of DESIGN §1
+    assert -centre[2] + 0.09 == pytest.approx(0.523, abs=1e-3)  # hip height of docs/design.md §1
 
 
 def test_positive_hip_yaw_turns_the_wheel_heading_left(robot):
-    from whleaper.ik import wheel_angles
+    from whleaper.control.ik import wheel_angles
     q = np.zeros(robot.num_joints)
     q[robot.joint_index("left_hip_yaw")] = math.radians(5)
     data = robot.model.createData()

@@ -6,8 +6,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from whleaper.control.estimation import StateEstimator
 from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
-from whleaper.estimation import StateEstimator
 
 DT = 1e-3
 R_WHEEL, TRACK = 0.09, 0.24
@@ -126,7 +126,7 @@ def test_a_wheel_spinning_without_grip_is_not_read_as_speed(robot, rng, monkeypa
     is plain (the mean of the two would be 1.8 m/s off);
     no update is discounted while both wheels roll. Unguarded (the dead band made huge) the
     same run is more than 1.5 m/s off: what the guard prevents."""
-    import whleaper.estimation as estimation
+    import whleaper.control.estimation as estimation
     if not guarded:
         monkeypatch.setattr(estimation, "SLIP_DEADBAND_M_S", 1e9)
     est = StateEstimator(robot)
@@ -191,8 +191,8 @@ def test_bad_sensor_data_raises_typed_errors_and_leaves_the_estimator_usable(rob
 
 def test_an_imu_mounted_rotated_gives_the_same_estimate(robot, rng, tmp_path):
     """The IMU's mounting rotation (from the URDF) is undone: same tilt as an aligned IMU."""
-    from whleaper.model import RobotConfig, RobotModel
-    from whleaper.params import DEFAULT_URDF_FILE
+    from whleaper.model.params import DEFAULT_URDF_FILE
+    from whleaper.model.robot import RobotConfig, RobotModel
     text = DEFAULT_URDF_FILE.read_text().replace(
         '<child link="imu"/>\n    <origin xyz="0 0 0.05" rpy="0 0 0"/>',
         '<child link="imu"/>\n    <origin xyz="0 0 0.05" rpy="3.14159265358979 0 1.5707963267949"/>')

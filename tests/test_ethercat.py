@@ -10,14 +10,14 @@ import time
 import numpy as np
 import pytest
 
-from whleaper import ethercat_pdo as pdo
-from whleaper import mit_can
-from whleaper.errors import InvalidInputError
-from whleaper.hardware_config import load_hardware_config
-from whleaper.model import load_whleaper
 from services.emulators.ethercat import AL_SM_WATCHDOG, FIRMWARE_DAMPING, FakeMaster, FakeSlave, fake_ring
 from services.hardware import DeviceNotFoundError
-from services.hardware.ethercat import EthercatError, EthercatMotorBus, OP, SAFEOP, ERROR, INIT
+from services.hardware.ethercat import ERROR, INIT, OP, SAFEOP, EthercatError, EthercatMotorBus
+from whleaper.devices import ethercat_pdo as pdo
+from whleaper.devices import mit_can
+from whleaper.devices.hardware_config import load_hardware_config
+from whleaper.errors import InvalidInputError
+from whleaper.model.robot import load_whleaper
 
 HW = load_hardware_config(load_whleaper().joint_names)
 SLAVES = [list(s) for s in HW.ethercat_slaves]
@@ -91,7 +91,7 @@ def test_bring_up_reaches_op_with_each_slot_configured_in_preop(rig):
     master, bus = rig
     if any(s.watchdog_trips for s in master.slaves):
         # The host stalled this process past the 50 ms process-data watchdog between two of
-        # start()'s exchanges (a fresh-clone CI run found both slaves in SAFE-OP here): the slaves
+        # start()'s exchanges (a loaded machine can leave both slaves in SAFE-OP here): the slaves
         # dropped out of OP as the firmware does, and the master brings them back, as in the
         # watchdog test below. Without a trip the states are checked as start() left them.
         z = np.zeros(N)
@@ -243,7 +243,7 @@ def test_state_bits_are_pysoem_s():
 # --- configuration ---------------------------------------------------------------------------
 
 def _variant(tmp_path, old, new):
-    from whleaper.hardware_config import HARDWARE_FILE
+    from whleaper.devices.hardware_config import HARDWARE_FILE
     text = HARDWARE_FILE.read_text().replace('motors_file = "motors.toml"', f'motors_file = "{HARDWARE_FILE.parent / "motors.toml"}"')
     assert old in text
     path = tmp_path / "hardware.toml"

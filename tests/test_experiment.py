@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.process
+
 
 def _rows(path):
     with open(path) as f:
@@ -14,6 +16,7 @@ def _rows(path):
                 for row in csv.DictReader(f)}
 
 
+@pytest.mark.slow
 def test_dof_experiments_write_their_figures_and_plots(tmp_path):
     out = subprocess.run([sys.executable, "-m", "whleaper.cli", "experiment", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=600)
@@ -55,7 +58,7 @@ def test_a_run_whose_recording_has_a_gap_is_played_again_and_two_such_runs_fail_
     6-DOF detour judged the robot still on its support) gets its run played again, not judged."""
     from clients.experiment import _play
     from clients.teleop import Played
-    from whleaper.scenario import Run
+    from whleaper.analysis.scenario import Run
     good, bad = Run([], [], 0.0), Run([], [], 0.0)
     outcomes = [Played(0, run=bad, gaps=[("truth", 2.3, 10.2)]), Played(0, run=good)]
     calls = []

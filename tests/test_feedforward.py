@@ -5,12 +5,11 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from whleaper.errors import NonFiniteInputError
-from whleaper.feedforward import GravityFeedforward, balanced_attitude
-from whleaper.pendulum import equivalent_pendulum
-
 from conftest import leg_pose
+
+from whleaper.control.feedforward import GravityFeedforward, balanced_attitude
+from whleaper.control.pendulum import equivalent_pendulum
+from whleaper.errors import NonFiniteInputError
 
 G = 9.81
 
@@ -58,7 +57,7 @@ def test_asymmetric_pose_contact_forces_balance_the_whole_robot(robot, ff):
     # Moments about the whole robot's CoM vanish (the CoM is above the support line).
     q = robot.configuration(qj, pin.Quaternion(rot).coeffs())
     com = pin.centerOfMass(robot.model, robot.model.createData(), q)
-    from whleaper.pendulum import contact_point
+    from whleaper.control.pendulum import contact_point
     moment = np.zeros(3)
     data = robot.model.createData()
     pin.framesForwardKinematics(robot.model, data, q)

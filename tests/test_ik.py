@@ -7,8 +7,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from whleaper.control.ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose, wheel_angles
 from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError, UnknownJointError
-from whleaper.ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose, wheel_angles
 
 NOMINAL = [0.0, 0.0, -math.pi / 6, math.pi / 3] * 2
 MM, DEG = 1e-3, math.radians(1.0)
@@ -123,7 +123,7 @@ def test_bad_targets_raise_typed_errors(robot, ik):
 
 def test_solve_pose_puts_the_contact_points_of_cambered_wheels_where_commanded(robot, ik):
     """Splitting the legs cambers the wheels: the contact, not the centre, must land on the mark."""
-    from whleaper.pendulum import contact_point
+    from whleaper.control.pendulum import contact_point
     cmd = PoseCommand(base_height_m=0.48, base_roll_rad=0.03, leg_split_m=0.30, wheel_heading_rad=0.02)
     result = ik.solve_pose(cmd, q0=ik.posture)
     assert all(r.reachable for r in result.values())

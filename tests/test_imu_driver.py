@@ -31,7 +31,7 @@ def test_configures_and_receives_the_1khz_stream():
             received, sent = imu.samples - n0, emu.sent - sent0
             # Every packet the emulator streamed in that second reached the driver (a few may be
             # in flight), at a rate near 1 kHz: at least half of it on this shared machine, whose
-            # scheduling slows the emulator's thread (839 packets in a loaded CI run).
+            # scheduling slows the emulator's thread when it is loaded.
             assert received >= sent - 5 and sent >= 500, (received, sent)
             s = imu.latest
             assert s.gyro_rad_s == pytest.approx((0.1, -0.2, 0.3), abs=1e-6)

@@ -11,9 +11,11 @@ import time
 import uuid
 
 import pytest
-
-from services.processes import Stack, free_port
 from conftest import wait_until
+
+from whleaper.net.processes import Stack, free_port
+
+pytestmark = pytest.mark.process
 
 
 def _whleaper(*args, **kw):
@@ -40,7 +42,7 @@ def _wait_line(proc, text: str, timeout_s: float) -> list[str]:
 
 def test_up_drives_the_demo_course_and_stops_every_process():
     """The README's main job, in lockstep (deterministic). Real time on this shared 2-core machine
-    depends on what else runs: one CI run saw a stall end the course 1.1 m short, so the real-time
+    depends on what else runs: a stall can end the course a metre short, so the real-time
     course is a demo here, not a test (the skipped-tick tracking it relies on is tested in
     test_controller)."""
     robot_id = f"up-{uuid.uuid4().hex[:6]}"
@@ -51,6 +53,40 @@ def test_up_drives_the_demo_course_and_stops_every_process():
         proc.kill()
     assert proc.returncode == 0, out
     assert "stack live" in out and "t= 10.50 s  backward" in out and "'drive course' done" in out
+    summary = next(line for line in out.splitlines() if line.startswith("[up] robot at"))
+    x = float(summary.split("x ")[1].split(" m")[0])
+    y = float(summary.split("y ")[1].split(" m")[0])
+    heading = float(summary.split("heading ")[1].split("°")[0])
+    assert math.hypot(x - 2.0, y + 2.0) < 0.1 and abs(heading - 90.0) < 5.0, out
+    assert _pids(robot_id) == []
+
+
+@pytest.mark.slow
+def test_a_first_run_drives_the_course_on_the_python_tick_while_the_compiled_tick_builds(tmp_path):
+    """A fresh machine: no compiled balance tick in the cache. `whleaper up` does not wait for the
+    compiler: it starts the build in the background, and the stack goes live at once and drives
+    the whole course on the Python tick (lockstep: the same course, the same end point). The
+    build was still under way when the stack went live; it is stopped at the end."""
+    cache = tmp_path / "cache"
+    robot_id = f"up-{uuid.uuid4().hex[:6]}"
+    proc = _whleaper("up", "--timing", "lockstep", "--port", str(free_port()), "--robot-id", robot_id,
+                     env={**os.environ, "WHLEAPER_NATIVE_CACHE": str(cache)})
+    try:
+        lines = _wait_line(proc, "stack live", 120)
+        locks = list(cache.glob("*.building"))
+        assert len(locks) == 1, (list(cache.iterdir()) if cache.exists() else "no cache folder", "".join(lines))
+        out, _ = proc.communicate(timeout=300)
+        out = "".join(lines) + out
+    finally:
+        proc.kill()
+        for lock in cache.glob("*.building"):
+            try:
+                os.killpg(int(lock.read_text().strip()), signal.SIGTERM)
+            except (OSError, ValueError):
+                pass
+    assert "building in the background" in out and "this run uses the Python tick" in out, out
+    assert "balance tick in Python" in out, out  # the controller said which tick it runs
+    assert proc.returncode == 0, out
     summary = next(line for line in out.splitlines() if line.startswith("[up] robot at"))
     x = float(summary.split("x ")[1].split(" m")[0])
     y = float(summary.split("y ")[1].split(" m")[0])
@@ -99,8 +135,8 @@ def controller_only():
 
 
 def test_query_tool_prints_the_pendulum_and_ik_and_reports_errors(controller_only, robot):
-    from whleaper.model import nominal_joint_positions
-    from whleaper.pendulum import equivalent_pendulum
+    from whleaper.control.pendulum import equivalent_pendulum
+    from whleaper.model.robot import nominal_joint_positions
     common = ["--robot-id", controller_only.robot_id, "--connect", controller_only.connect]
     out = subprocess.run([sys.executable, "-m", "whleaper.cli", "query", "pendulum", "--json", *common],
                          capture_output=True, text=True, timeout=60)
@@ -150,7 +186,7 @@ def test_up_runs_the_stack_on_the_emulated_hardware_and_the_motors_wait_for_an_e
 def test_up_on_the_robot_without_its_devices_names_the_missing_one_and_exits_non_zero(tmp_path):
     """``--robot hardware`` opens the real devices: where there are none (this machine), the bridge
     says which one and the launcher stops everything it started."""
-    from whleaper.hardware_config import HARDWARE_FILE
+    from whleaper.devices.hardware_config import HARDWARE_FILE
     config = tmp_path / "hardware.toml"
     config.write_text(HARDWARE_FILE.read_text().replace("/dev/ttyACM0", str(tmp_path / "no-imu")).replace(
         'motors_file = "motors.toml"', f'motors_file = "{HARDWARE_FILE.parent / "motors.toml"}"'))

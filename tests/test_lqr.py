@@ -4,12 +4,11 @@ import math
 
 import numpy as np
 import pytest
-
-from whleaper import wip
-from whleaper.lqr import GainSchedule, LqrWeights, forward_gain
-from whleaper.pendulum import equivalent_pendulum
-
 from conftest import leg_pose
+
+from whleaper.control import wip
+from whleaper.control.lqr import GainSchedule, LqrWeights, forward_gain
+from whleaper.control.pendulum import equivalent_pendulum
 
 DT = 1e-3
 TORQUE_LIMIT = 2 * 18.0  # both wheel motors at peak
@@ -45,6 +44,7 @@ def test_closed_loop_is_stable_over_the_schedule(schedule):
             assert max(abs(np.linalg.eigvals(ad - bd @ k[None, :]))) < 1.0
 
 
+@pytest.mark.slow
 def test_scheduled_gain_is_within_2_percent_of_exact_over_the_pose_range(robot, schedule, rng):
     poses = [robot.random_positions(rng) for _ in range(300)]
     poses += [np.where(np.isfinite(robot.lower_rad), robot.lower_rad, 0.0),
@@ -67,6 +67,7 @@ def test_lookup_outside_the_table_is_clamped_flagged_and_counted(schedule):
     assert np.all(np.isfinite(gain.k_forward))
 
 
+@pytest.mark.slow
 def test_slope_gains_hold_the_robot_still_on_a_15_degree_slope(robot):
     slope = math.radians(15)
     params = wip.WipParameters.from_pendulum(equivalent_pendulum(robot, leg_pose(robot, -30, 60)))

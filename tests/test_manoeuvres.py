@@ -7,14 +7,22 @@ import math
 import numpy as np
 import pytest
 
-from whleaper.controller import Controller
+from whleaper.analysis.scenario import Check, Run, parse_checks
+from whleaper.control.ik import PoseCommand
 from whleaper.errors import InvalidInputError, UnknownJointError
-from whleaper.ik import PoseCommand
-from whleaper.manoeuvres import (BLEND_S, ManoeuvreRunner, ObstacleAvoidance, SkateTurn, Squat, Twist,
-                                 make_manoeuvre, twist_profile)
-from whleaper.messages import TELEMETRY_FALLEN, Mode, State
-from whleaper.model import nominal_joint_positions
-from whleaper.scenario import Check, Run, parse_checks
+from whleaper.model.robot import nominal_joint_positions
+from whleaper.modes.controller import Controller
+from whleaper.modes.manoeuvres import (
+    BLEND_S,
+    ManoeuvreRunner,
+    ObstacleAvoidance,
+    SkateTurn,
+    Squat,
+    Twist,
+    make_manoeuvre,
+    twist_profile,
+)
+from whleaper.wire.messages import TELEMETRY_FALLEN, Mode, State
 
 DT = 1e-3
 
@@ -111,6 +119,7 @@ def _state(robot, seq, t):
                  np.full(10, 25.0), (0,) * 10)
 
 
+@pytest.mark.slow
 def test_controller_runs_manoeuvres_only_in_slide_and_plans_without_locked_joints(robot):
     ctl = Controller(robot)
     st = _state(robot, 1, DT)
@@ -139,9 +148,10 @@ def test_controller_runs_manoeuvres_only_in_slide_and_plans_without_locked_joint
     assert np.abs(q[leg_yaw]).min() > math.radians(3.0)  # free again: the twist uses it
 
 
+@pytest.mark.slow
 def test_on_a_slope_the_wheels_add_the_torque_that_holds_the_robot_and_the_pendulum_leans_uphill(robot):
-    from whleaper import wip
-    from whleaper.core import BalanceCore
+    from whleaper.control import wip
+    from whleaper.control.core import BalanceCore
     q = nominal_joint_positions(robot)
     level, slope = BalanceCore(robot), BalanceCore(robot)
     slope.set_slope(math.radians(15.0))
@@ -162,7 +172,7 @@ def test_on_a_slope_the_wheels_add_the_torque_that_holds_the_robot_and_the_pendu
 def test_a_twist_on_the_hips_feeds_its_reaction_forward_to_the_wheels(robot):
     """The base's angular acceleration on the hip-yaw joints reacts on the legs; the wheels' torque
     difference cancels it: (M_r − M_l) d / (2R) = I ψ̈, I the base and hip-roll links' yaw inertia."""
-    from whleaper.controller import _twist_inertia
+    from whleaper.modes.controller import _twist_inertia
     ctl = Controller(robot)
     k = 0
     for k in range(1, 4):
@@ -240,7 +250,7 @@ def test_a_recording_that_misses_a_stream_for_half_a_second_has_a_gap_where_it_m
 
 
 def test_jump_phases_follow_time_leg_length_and_the_touchdown_jolt(robot):
-    from whleaper.jump import Jump, JumpPhase, JumpPoses, JumpSettings
+    from whleaper.modes.jump import Jump, JumpPhase, JumpPoses, JumpSettings
     s = JumpSettings()
     poses = JumpPoses(robot, s)
     lengths = {k: float(poses.leg_lengths(q).mean()) for k, q in poses.q.items()}

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from whleaper import messages as m
 from whleaper.errors import InvalidInputError
-from whleaper.keys import Keys
+from whleaper.wire import messages as m
+from whleaper.wire.keys import Keys
 
 
 def _state(rng):
@@ -95,5 +95,5 @@ def test_keys_live_under_the_robot_id_and_bad_ids_are_refused():
 
 def test_protocol_document_matches_the_layouts():
     text = m.PROTOCOL_DOC.read_text()
-    assert m.render_protocol_doc(text) == text, "docs/protocol.md is stale: run python -m whleaper.messages"
+    assert m.render_protocol_doc(text) == text, "docs/protocol.md is stale: run python -m whleaper.wire"
     assert f"state (kind 1, {m.STATE.size} bytes)" in text

@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from whleaper import mip
+from whleaper.devices import mip
 
 
 def test_ping_frame_is_the_documented_one():

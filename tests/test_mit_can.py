@@ -5,7 +5,7 @@ from the bit layout, replies with temperature and faults, the special frames, ba
 import numpy as np
 import pytest
 
-from whleaper import mit_can
+from whleaper.devices import mit_can
 from whleaper.errors import InvalidInputError, NonFiniteInputError
 
 MODELS = mit_can.load_motor_models()

@@ -5,11 +5,17 @@ import math
 import numpy as np
 import pytest
 
-from whleaper.errors import (MissingWheelJointError, ModelConfigurationError, NonFiniteInputError,
-                             ShapeMismatchError, UnknownJointError, UnknownFrameError)
-from whleaper.joints import JOINT_NAMES, NUM_JOINTS
-from whleaper.model import RobotConfig, RobotModel, whleaper_config
-from whleaper.params import DEFAULT_URDF_FILE
+from whleaper.errors import (
+    MissingWheelJointError,
+    ModelConfigurationError,
+    NonFiniteInputError,
+    ShapeMismatchError,
+    UnknownFrameError,
+    UnknownJointError,
+)
+from whleaper.model.joints import JOINT_NAMES, NUM_JOINTS
+from whleaper.model.params import DEFAULT_URDF_FILE
+from whleaper.model.robot import RobotConfig, RobotModel, whleaper_config
 
 
 def test_joint_array_order_is_the_wire_order(robot):

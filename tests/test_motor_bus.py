@@ -10,11 +10,11 @@ import uuid
 import can
 import pytest
 
-from whleaper import mit_can
-from services.emulators.canbus import UdpCanBus
 from services.emulators.motors import MotorEmulator
 from services.hardware import DeviceNotFoundError
+from services.hardware.canbus import UdpCanBus
 from services.hardware.motors import CanMotorBus, MotorTimeoutError
+from whleaper.devices import mit_can
 
 MODELS = mit_can.load_motor_models()
 JOINTS = {"left_hip_pitch": (3, MODELS["hip_18nm"]), "left_knee": (4, MODELS["knee_50nm"]),

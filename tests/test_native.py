@@ -1,17 +1,16 @@
-"""The compiled balance tick (whleaper/native) against the Python tick: same outputs to 1e-9 over a
+"""The compiled balance tick (whleaper/control/native) against the Python tick: same outputs to 1e-9 over a
 synthetic trajectory, the same errors, and it must build here (no skip)."""
 
-import time
 
 import numpy as np
 import pytest
 
-from whleaper import native
-from whleaper.core import BalanceCore
+from whleaper.control import native
+from whleaper.control.core import BalanceCore
+from whleaper.control.ik import PoseCommand
+from whleaper.control.lqr import GainSchedule
+from whleaper.control.synthetic import synthetic_inputs
 from whleaper.errors import InvalidInputError
-from whleaper.ik import PoseCommand
-from whleaper.lqr import GainSchedule
-from whleaper.synthetic import synthetic_inputs
 
 DT = 1e-3
 TOL = 1e-9  # absolute, or relative for values above 1
@@ -81,12 +80,12 @@ def test_native_tick_equals_the_python_tick(robot, schedule, module):
         for name, (x, y) in pairs.items():
             worst[name] = max(worst.get(name, 0.0), _error(x, y))
         assert b.gain.in_range == a.gain.in_range
-        assert nat_core._ik_converged == py_core._ik_converged
+        assert nat_core.state.ik_converged == py_core.state.ik_converged
     print("\nworst native-vs-Python difference:", {k: f"{v:.1e}" for k, v in worst.items()})
     assert max(worst.values()) <= TOL, worst
     assert (nat_core.ik.solves, nat_core.ik.failures) == (py_core.ik.solves, py_core.ik.failures)
     assert nat_core.estimator.slip_ticks == py_core.estimator.slip_ticks > 300  # most of the spin's 400
-    assert py_core._ik_converged  # the held pose was reached: the last ticks skipped the QP
+    assert py_core.state.ik_converged  # the held pose was reached: the last ticks skipped the QP
     assert (nat_core.x_ref, nat_core.psi_ref) == pytest.approx((py_core.x_ref, py_core.psi_ref), abs=TOL)
 
 
@@ -109,18 +108,3 @@ def test_native_tick_raises_the_python_errors(robot, schedule, module):
 def test_balance_core_uses_the_native_tick_when_available(robot, schedule, module):
     assert BalanceCore(robot, schedule)._native is not None
     assert BalanceCore(robot, schedule, native=False)._native is None
-
-
-def test_native_tick_timing(robot, schedule, module):
-    """Micro-benchmark (printed, not asserted): 5000 ticks with the pose changing every tick."""
-    inputs = list(synthetic_inputs(robot, 5500, DT))
-    report = {}
-    for name, core in zip(("python", "native"), _cores(robot, schedule)):
-        samples = []
-        for t, quat, gyro, qj, dqj, pose in inputs:
-            t0 = time.perf_counter_ns()
-            core.tick(t, quat, gyro, qj, dqj, pose, speed_m_s=0.3, yaw_rate_rad_s=0.1)
-            samples.append((time.perf_counter_ns() - t0) * 1e-3)
-        p50, p99 = np.percentile(samples[500:], [50, 99])
-        report[name] = f"p50 {p50:.1f} us, p99 {p99:.1f} us"
-    print("\ntick timing over 5000 ticks:", report)

@@ -6,12 +6,11 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
-from whleaper.model import RobotConfig, RobotModel
-from whleaper.pendulum import contact_point, equivalent_pendulum
-
 from conftest import leg_pose
+
+from whleaper.control.pendulum import contact_point, equivalent_pendulum
+from whleaper.errors import InvalidInputError, NonFiniteInputError, ShapeMismatchError
+from whleaper.model.robot import RobotConfig, RobotModel
 
 
 def _without_wheels(robot):

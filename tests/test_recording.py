@@ -20,9 +20,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from whleaper import messages as m
-from whleaper.recording import (BINARY_TOPICS, INVALID_SUFFIX, RecordingWriter, channel_info, read_messages,
-                                read_metadata, ros1_schema, summarize)
+from whleaper.wire import messages as m
+from whleaper.wire.recording import (
+    BINARY_TOPICS,
+    INVALID_SUFFIX,
+    RecordingWriter,
+    channel_info,
+    read_messages,
+    read_metadata,
+    ros1_schema,
+    summarize,
+)
 
 RECORD_S = 10.0  # wall-clock seconds of the shared real-time recording
 TELEOP_CLIENT = 4343
@@ -102,8 +110,8 @@ def _logged_int(lines, pattern: str) -> int:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Recorded:
-    from clients.api import StackClient
-    from services.processes import Stack
+    from whleaper.net.client import StackClient
+    from whleaper.net.processes import Stack
     path = tmp_path_factory.mktemp("recording") / "run.mcap"
     # Not a command: text, empty, one byte short, and command-sized with a state's kind.
     junk = [b"junk", b"", bytes(m.COMMAND.size - 1), bytes([m.VERSION, m.MessageKind.STATE]) + bytes(m.COMMAND.size - 2)]
@@ -141,6 +149,7 @@ def recorded(tmp_path_factory) -> Recorded:
     return Recorded(path, stack.robot_id, seq, junk, sim_ticks, states, mode, sim_errors, list(recorder.lines))
 
 
+@pytest.mark.process
 def test_an_independent_ros1_decoder_reads_every_binary_message_as_the_project_decoders_do(recorded):
     from mcap.reader import make_reader
     from mcap_ros1.decoder import DecoderFactory
@@ -167,6 +176,7 @@ def test_an_independent_ros1_decoder_reads_every_binary_message_as_the_project_d
     assert checked["telemetry"] > 15 * RECORD_S and checked["teleop"] == recorded.teleop_sent
 
 
+@pytest.mark.process
 def test_the_recorded_run_has_every_message_the_publishers_sent(recorded):
     assert recorded.controller_mode == "SLIDE"  # it balanced throughout
     from mcap.reader import make_reader
@@ -183,7 +193,7 @@ def test_the_recorded_run_has_every_message_the_publishers_sent(recorded):
         assert s[topic].messages == s[topic].last_seq - s[topic].first_seq + 1 - s[topic].missing, topic
     # No seq gap. Tolerated: at most 10 ms of each stream (state and command 10 of ~10 500,
     # telemetry 1 of ~1050) for a stall of this shared 2-core machine longer than zenoh's transmit
-    # queue (16 batches, services/config/local.json5) rides out, which congestion control "drop"
+    # queue (16 batches, whleaper/net/config/local.json5) rides out, which congestion control "drop"
     # (what a 1 kHz loop wants: it never blocks on a slow receiver) turns into a loss at the sender
     # that no receiver can recover. With zenoh's default queue (2 batches) one busy process beside
     # the stack lost 139 states in 30 s. bench/record.py is the strict check (ok only with none missing).
@@ -199,8 +209,7 @@ def test_the_recorded_run_has_every_message_the_publishers_sent(recorded):
     # ground truth every 10 of its ticks, a command per state the controller handled (under load
     # it skips a state superseded before it was read), telemetry every 10 ms of robot time (the
     # first state handled past it: 11 ms when the controller skips). How near 1 kHz it keeps
-    # is bench/record.py's figure, not this test's: 59 520 states in its 60 s run alone (990 Hz);
-    # loaded, in fresh-clone CI on this shared 2-core machine, 792 and 650 Hz.
+    # is bench/record.py's figure, not this test's: well under it on a loaded 2-core machine.
     assert 150 < s["state"].rate_hz < 1000 * 1.03, s["state"].rate_hz
     assert s["state"].duration_s == pytest.approx(RECORD_S + 0.5, abs=1.5)
     assert s["command"].rate_hz <= s["state"].rate_hz * 1.01
@@ -213,6 +222,7 @@ def test_the_recorded_run_has_every_message_the_publishers_sent(recorded):
     assert any("no message dropped" in line for line in recorded.recorder_lines)
 
 
+@pytest.mark.process
 def test_junk_on_the_command_key_is_counted_and_set_apart_and_the_file_stays_decodable(recorded):
     s = summarize(recorded.path)
     invalid = [msg.data for msg in read_messages(recorded.path, topics=["command" + INVALID_SUFFIX])]
@@ -225,6 +235,7 @@ def test_junk_on_the_command_key_is_counted_and_set_apart_and_the_file_stays_dec
                f"missing {s['command'].missing}, dropped 0" in line for line in recorded.recorder_lines)
 
 
+@pytest.mark.process
 def test_plot_writes_the_figures_and_a_summary_with_plausible_numbers(recorded, tmp_path):
     out = subprocess.run([sys.executable, "-m", "whleaper.cli", "plot", str(recorded.path), "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=120)
@@ -250,10 +261,12 @@ def test_plot_writes_the_figures_and_a_summary_with_plausible_numbers(recorded, 
     assert all(0.0 <= float(v) <= 100.0 for v in re.findall(r"([\d.]+)% of", summary))  # clamped at the limits
 
 
+@pytest.mark.process
 def test_replay_into_a_fresh_router_delivers_every_message_byte_identical_in_order_at_the_recorded_pace(recorded):
     import zenoh
-    from services.processes import ChildProcess, free_port
-    from services.transport import DEFAULT_CONFIG, make_config
+
+    from whleaper.net.processes import ChildProcess, free_port
+    from whleaper.net.transport import DEFAULT_CONFIG, make_config
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = ChildProcess("router", "services.router", ["--listen", endpoint])
     robot_id = f"replay-{uuid.uuid4().hex[:6]}"
@@ -282,8 +295,9 @@ def test_replay_into_a_fresh_router_delivers_every_message_byte_identical_in_ord
     assert received[-1][2] - received[0][2] == pytest.approx(recorded_s, rel=0.10)
 
 
+@pytest.mark.process
 def test_up_with_record_writes_a_finished_recording(tmp_path):
-    from services.processes import free_port
+    from whleaper.net.processes import free_port
     path = tmp_path / "up.mcap"
     robot_id = f"up-{uuid.uuid4().hex[:6]}"
     proc = subprocess.Popen([sys.executable, "-m", "whleaper.cli", "up", "--no-teleop", "--port", str(free_port()),
@@ -313,13 +327,15 @@ def test_up_with_record_writes_a_finished_recording(tmp_path):
     assert [p for p in pids if int(p) != os.getpid()] == []
 
 
+@pytest.mark.slow
+@pytest.mark.process
 def test_replay_drives_the_dashboard_with_the_recorded_numbers(recorded):
     """The dashboard (in this process, as its page's server) on a replayed recording, no robot:
     it receives every recorded telemetry message and shows the recorded values."""
-    from clients.api import StackClient
     from clients.dashboard import Dashboard
-    from services.processes import ChildProcess, free_port
-    from whleaper.messages import decode_telemetry
+    from whleaper.net.client import StackClient
+    from whleaper.net.processes import ChildProcess, free_port
+    from whleaper.wire.messages import decode_telemetry
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = ChildProcess("router", "services.router", ["--listen", endpoint])
     robot_id = f"replay-{uuid.uuid4().hex[:6]}"

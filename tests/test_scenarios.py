@@ -4,13 +4,15 @@ still reach the controller on a tick that varies by a few ms), each judged by it
 simulator's ground truth; and the locked-joint variants, which must fail where the paper says a
 robot with fewer hip DOF cannot do the manoeuvre."""
 
-from pathlib import Path
 
 import pytest
 
-from services.processes import TEST_IMU_NOISE, Stack
+from whleaper.net.processes import TEST_IMU_NOISE, Stack
+from whleaper.resources import SCENARIOS_DIR
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+pytestmark = pytest.mark.process
+
+SCENARIOS = SCENARIOS_DIR
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +47,8 @@ def test_twist_with_hip_yaw_locked_is_refused_and_the_base_does_not_yaw(stack):
     assert figure(fig, "fell") == 0.0 and figure(fig, "yaw_max_deg") < 1.0
     # The script locked the simulated joints too, not only told the controller (a lock request
     # with a misnamed field once left the simulator's robot whole): both hip yaws still at zero.
-    from clients.api import RpcError, StackClient
-    from whleaper.model import load_whleaper
+    from whleaper.model.robot import load_whleaper
+    from whleaper.net.client import RpcError, StackClient
     with StackClient(stack.robot_id, [stack.connect]) as client:
         truth = client.sim("status")["truth"]
         assert truth["locked"] == ["hip_yaw"], truth["locked"]
@@ -101,7 +103,7 @@ def test_squat_at_1_m_s_goes_down_to_036_and_up_to_056_without_a_fall(stack):
 def test_every_scenario_file_parses_has_checks_and_sets_up_what_an_earlier_run_may_have_changed():
     """Scenarios share a stack (here and in the experiments): each resets the terrain, the robot,
     the joint locks and the controller's slope in its first entry."""
-    from whleaper.timeline import load_timeline
+    from whleaper.analysis.timeline import load_timeline
     for path in SCENARIOS.glob("*.toml"):
         timeline = load_timeline(path)
         if path.stem == "course":
@@ -125,6 +127,7 @@ def test_jump_in_place_clears_the_ground_by_15_cm_lands_and_balances_again(stack
     assert figure(fig, "wheel_clearance_m") >= 0.15 and figure(fig, "drift_m") < 0.5
 
 
+@pytest.mark.slow
 def test_crossing_a_010_m_barrier_at_half_a_metre_per_second_succeeds_in_9_of_10_seeded_runs():
     """Ten runs with IMU noise (gyro 0.005 rad/s, accelerometer 0.05 m/s² std), each seeded."""
     passed, figures = 0, []

@@ -8,8 +8,8 @@ import numpy as np
 import pybullet
 import pytest
 
-from services.sim_world import ImuNoise, SimWorld
-from services.transport import DEFAULT_CONFIG, make_config
+from whleaper.net.transport import DEFAULT_CONFIG, make_config
+from whleaper.sim.world import ImuNoise, SimWorld
 
 
 @pytest.fixture
@@ -105,14 +105,16 @@ def test_locked_joints_do_not_move_whatever_the_command(robot, world):
     assert world.read().q[roll] < -0.2  # unlocked, the command moves it
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("locks", [(), ("hip_yaw",), ("hip_roll", "hip_yaw")])
 def test_a_robot_with_locked_hips_still_turns_on_its_wheels_while_sliding(robot, locks):
     """0.6 rad/s asked for 0.87 s while sliding at 0.5 m/s (the detour's steer): every
-    configuration turns more than 15° (measured 22-23°, 10, 8 and 6 DOF alike), the locked joints
+    configuration turns more than 15° (10, 8 and 6 DOF alike: the wheels do the turning), the locked joints
     within a degree of where they were locked. A rigid lock (pybullet's joint motor) turned the
     6-DOF robot 0.1°."""
     from conftest import Loop
-    from whleaper.messages import Mode
+
+    from whleaper.wire.messages import Mode
     loop = Loop(robot)
     loop.world.lock(list(locks))
     loop.ctl.lock(list(locks))
@@ -153,7 +155,7 @@ def test_default_zenoh_configuration_stays_on_this_machine():
 def test_both_zenoh_configurations_give_the_1khz_messages_a_deep_transmit_queue():
     """zenoh's default data queue (2 batches) dropped express states at the sender in a stall of a
     few ms; 16 batches (zenoh's maximum) rode out a busy machine in bench/record.py."""
-    from services.transport import CONFIG_DIR
+    from whleaper.net.transport import CONFIG_DIR
 
     for name in ("local.json5", "network.json5"):
         config = make_config(CONFIG_DIR / name)
@@ -164,7 +166,7 @@ def test_latency_stats_count_a_late_answer_as_late_and_a_missing_one_against_on_
     """The loop benchmark's figures: an answer arriving after the next state went out is in the
     latency (2.5 ms here, not on time); a state never answered lowers the on-time ratio; repeated,
     unknown and too-old answers are ignored."""
-    from services.transport import LatencyStats
+    from whleaper.net.transport import LatencyStats
 
     stats = LatencyStats(1e-3)
     stats.sent(1, 0.000)

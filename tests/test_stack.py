@@ -9,13 +9,15 @@ import time
 import numpy as np
 import pytest
 
-from clients.api import RpcError, StackClient
 from clients.teleop import play
-from services.processes import Stack
-from whleaper.messages import Mode, Teleop
-from whleaper.teleop import TeleopFilter
-from whleaper.timeline import load_timeline, parse_timeline
-from whleaper.params import REPO_ROOT
+from whleaper.analysis.timeline import load_timeline, parse_timeline
+from whleaper.modes.teleop import TeleopFilter
+from whleaper.net.client import RpcError, StackClient
+from whleaper.net.processes import Stack
+from whleaper.resources import SCENARIOS_DIR
+from whleaper.wire.messages import Mode, Teleop
+
+pytestmark = pytest.mark.process
 
 TEST_CLIENT = 4242
 
@@ -51,7 +53,7 @@ class Run:
         out, end = [], self.robot_time() + seconds
         next_t = self.robot_time()
         while True:
-            tel = self.client.wait_telemetry(lambda t: t["t_s"] >= next_t, 10.0)
+            tel = self.client.wait_telemetry(lambda t, after=next_t: t["t_s"] >= after, 10.0)
             assert tel is not None
             if tel["t_s"] >= end:
                 return out
@@ -78,6 +80,7 @@ def _yaw_unwrapped(yaws):
     return np.unwrap(np.array(yaws))
 
 
+@pytest.mark.slow
 def test_balances_30_s_at_nominal_height(run):
     start = run.start_balancing()
     run.wait(1.0)  # settling
@@ -121,7 +124,7 @@ def _expected_pose(timeline, t_slide: float):
 
 
 def test_drives_the_scripted_course_to_where_the_script_says(run):
-    timeline = load_timeline(REPO_ROOT / "scenarios" / "course.toml")
+    timeline = load_timeline(SCENARIOS_DIR / "course.toml")
     c = run.client
     c.mode("damp")
     c.sim("reset", hold=True)
@@ -229,9 +232,9 @@ def test_recovers_from_a_10_degree_tilt(run):
 
 
 def test_every_kinematics_query_answers_like_the_library_and_errors_get_error_replies(run, robot):
-    from whleaper.model import nominal_joint_positions
-    from whleaper.pendulum import equivalent_pendulum
-    from whleaper.ik import LegIK, PoseCommand
+    from whleaper.control.ik import LegIK, PoseCommand
+    from whleaper.control.pendulum import equivalent_pendulum
+    from whleaper.model.robot import nominal_joint_positions
     c = run.client
     q = nominal_joint_positions(robot)
     q[robot.joint_index("left_hip_roll")] = -0.1
@@ -337,7 +340,7 @@ def _garbage(rng, valid: bytes, n: int):
 
 
 def test_10000_bad_payloads_on_each_key_stop_no_service(run, rng):
-    from whleaper.messages import encode_command, encode_state, encode_teleop
+    from whleaper.wire.messages import encode_command, encode_state, encode_teleop
     start = run.start_balancing()
     run.wait(0.5)
     c = run.client
@@ -369,7 +372,7 @@ def test_a_flood_of_stale_states_neither_displaces_the_real_ones_nor_starves_the
     as fast as just before; when an old state could displace a newer one it ran 5-9x slower), the
     robot keeps balancing where it was, and the mode RPC (the way an emergency stop comes in)
     keeps answering within 0.5 s."""
-    from whleaper.messages import encode_state
+    from whleaper.wire.messages import encode_state
     start = run.start_balancing()
     run.wait(0.2)
     t0 = time.monotonic()

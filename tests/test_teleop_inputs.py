@@ -6,11 +6,11 @@ import os
 
 import pytest
 
-from whleaper.teleop import TeleopLimits
-
 from clients.gamepad import GamepadNotFoundError, GamepadSource, MappingError
 from clients.keyboard import KeyboardSource
-from whleaper.messages import Mode
+from whleaper.modes.teleop import TeleopLimits
+from whleaper.resources import SCENARIOS_DIR
+from whleaper.wire.messages import Mode
 
 # Standard Xbox layout under SDL2 (clients/gamepad.toml).
 LX, LY, LT, RX, RY, RT = range(6)
@@ -311,11 +311,10 @@ def test_a_scenario_asks_a_same_meaning_request_again_once_when_it_timed_out(cap
 def test_a_scenario_variant_says_the_lock_it_plays_not_the_one_its_script_was_written_with():
     """The 8-DOF obstacle course (hip yaw locked by ``with_locks``) said 'all joints free' at its
     start: each entry with a lock now says what it locks."""
-    from pathlib import Path
 
     from clients.teleop import _describe, with_locks
-    from whleaper.timeline import load_timeline
-    course = load_timeline(Path(__file__).resolve().parents[1] / "scenarios" / "obstacle_avoidance.toml")
+    from whleaper.analysis.timeline import load_timeline
+    course = load_timeline(SCENARIOS_DIR / "obstacle_avoidance.toml")
     assert "lock none" in _describe(course.entries[0])
     first = with_locks(course, ("hip_yaw",)).entries[0]
     assert "lock hip_yaw" in _describe(first) and "free" not in _describe(first)

@@ -1,22 +1,25 @@
 """Walking through the real processes (simulator and controller over zenoh, lockstep): the
-committed policies (policies/walk_10dof.npz, walk_8dof.npz, walk_6dof.npz) run by the controller's WALK mode on
+committed policies (whleaper/policies/walk_10dof.npz, walk_8dof.npz, walk_6dof.npz) run by the controller's WALK mode on
 the simulator's robot. Seeded runs with IMU noise (gyro 0.005 rad/s, accelerometer 0.05 m/s² std).
 
 The committed policies step, stay up and stop; walking forward, the controller's heading and
-speed loops around the 10-DOF one (whleaper.walker) bring it near the commanded speed, and after
-a stop a hold keeps it from drifting (see the README). Walking sideways, the controller hands the pure sideways command to the committed sideways
-policy (policies/walk_10dof_sideways.npz; to the right, on the robot's mirror image); the test
-checks its runs against bounds below the figures of seeded runs, not every one of the scenario's
-checks (its 0.3 m forward and 2 mrad joint-stop bounds are missed in about half the runs)."""
+speed loops around the 10-DOF one (whleaper.walking.walker) bring it near the commanded speed, and after
+a stop a hold keeps it from drifting (docs/walking.md). Walking sideways, the controller hands the
+pure sideways command to the committed sideways policy (whleaper/policies/walk_10dof_sideways.npz;
+to the right, on the robot's mirror image); the test checks its runs against bounds below the
+figures of seeded runs (bench/walk_runs.py measures them), not every one of the scenario's checks
+(its 0.3 m forward and 2 mrad joint-stop bounds are tighter than the sideways gait keeps)."""
 
 import pytest
-
-from services.processes import TEST_IMU_NOISE, Stack
 from test_scenarios import figure, run_scenario
 
+from whleaper.net.processes import TEST_IMU_NOISE, Stack
+
+pytestmark = [pytest.mark.process, pytest.mark.slow]
+
 NOISE = list(TEST_IMU_NOISE)
-# How far a simulated joint may be pressed past its range (measured: 0.0006-0.0024 rad walking).
-# The targets are clamped to the ranges (tests/test_walking.py), but a policy that asks for a
+# How far a simulated joint may be pressed past its range (a few milliradians walking).
+# The targets are clamped to the ranges (tests/test_walker.py), but a policy that asks for a
 # joint's end of range has the PD and the landing impacts press it into pybullet's joint stop,
 # which yields a few milliradians.
 JOINT_STOP_RAD = 0.005
@@ -42,17 +45,14 @@ def test_slide_walk_slide_switching_succeeds_in_9_of_10_seeded_runs(noisy):
 
 def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(noisy):
     """0.3 m/s for 20 s, then zero: 25 s in WALK without a fall; at least 4.8 m forward along its
-    first heading (the scenario asks 4; with the wheels holding its heading and rolling forward
-    where it is slow, the default: 4.92–5.90 m in 47 runs of seeds 0–19; with them braked, as
-    trained, 0.98–5.31 m, median 4.4 m, in 10 seeds: a turn shortens it); at least 0.25 m/s over
-    the ground from 5 s into the command to its end (0.276–0.320 m/s, median 0.307, in 17 runs);
-    and within the scenario's 0.15 m of standing still over the last 1.5 s (it steps in place,
-    held against its drift after the stop by the policy and the wheels: 0.02–0.18 m, within
-    0.15 m in 44 of 47 runs; seed 7 once measured 0.17 m; by the policy alone 0.04–0.13 m in 10).
+    first heading (the scenario asks 4; the wheels hold its heading and roll forward where it is
+    slow, so a turn does not shorten it); at least 0.25 m/s over the ground from 5 s into the
+    command to its end; and within the scenario's 0.15 m of standing still over the last 1.5 s (it
+    steps in place, held against its drift after the stop by the policy and the wheels).
 
-    A policy that falls in one run of ten fails a single run one time in ten (a fresh-clone CI
-    run had seed 7 fall after 4.9 s), so a second seed runs when the first misses: the test fails
-    when both do (about one time in a hundred at that rate)."""
+    A policy that falls in one run of ten fails a single run one time in ten, so a second seed
+    runs when the first misses: the test fails when both do (about one time in a hundred at that
+    rate). bench/walk_runs.py measures the rates over many seeds (docs/walking.md)."""
     runs = []
     for seed in ("3", "7"):
         code, fig, out = run_scenario(noisy, "walk_forward", "--seed", seed, timeout_s=300.0)
@@ -65,18 +65,16 @@ def test_the_policy_walks_forward_for_20_s_without_falling_and_stops_on_command(
     assert ok, (runs, out[-3000:])
 
 
-# The 6-DOF policy (no fall in 9 of 10) fell in a fresh-clone CI run of seed 8: measured by runs, not here.
+# The 6-DOF policy falls about one run in ten: its rate is measured by bench/walk_runs.py, not here.
 @pytest.mark.parametrize("locks, seeds", [("hip_yaw", ("4", "2"))], ids=["8dof"])
 def test_the_8_and_6_dof_policies_walk_forward_on_robots_with_their_hips_locked(noisy, locks, seeds):
-    """policies/walk_8dof.npz and walk_6dof.npz on the simulator's robot with its hip yaws (and
+    """whleaper/policies/walk_8dof.npz and walk_6dof.npz on the simulator's robot with its hip yaws (and
     hip rolls) locked: the scenario locks them in the simulator and tells the controller, which
-    picks the policy of that configuration. 25 s in WALK without a fall, at least 2 m forward
-    (measured, seeds 0-9: 8 DOF 4.02-5.19 m, no fall in 10; 6 DOF 2.90-4.05 m, no fall in 9),
-    within 0.3 m of standing still over the last 1.5 s after the stop (0.01-0.16 m in those runs;
-    a fresh-clone CI run of seed 4 measured 0.305 m: it steps in place, and a step can carry it),
-    so a second seed runs when the first misses the stop or the distance: the test fails when
-    both do. The fall and the locks are checked on the first run."""
-    from clients.api import StackClient
+    picks the policy of that configuration. 25 s in WALK without a fall, at least 2 m forward,
+    within 0.3 m of standing still over the last 1.5 s after the stop (it steps in place, and a
+    step can carry it past), so a second seed runs when the first misses the stop or the distance:
+    the test fails when both do. The fall and the locks are checked on the first run."""
+    from whleaper.net.client import StackClient
     runs = []
     for k, seed in enumerate(seeds):
         code, fig, out = run_scenario(noisy, "walk_forward", "--seed", seed, "--lock", locks, timeout_s=300.0)
@@ -101,23 +99,11 @@ def test_the_sideways_policy_walks_sideways_with_hip_roll_and_yaw_keeping_its_he
     asked way, and at least 0.07 m/s once up to speed (from 2 s into the command, past its 1 s
     ramp, to its end), the heading within 45° of where it started and less than 0.6 m forward or
     back, and stopped: within 0.2 m of standing still over the last 1.5 s.
-    Measured (2026-12-21, fourth session, two stacks side by side, seeds 0/2, 4, 6, 80-105 and
-    40-59 each way), the policy asked 1.2 times the teleop's speed (``sideways_gain``): once up to
-    speed a median 0.101 m/s to the left (0.065-0.147) and 0.094 m/s to the right (0.057-0.121),
-    no fall in 95 of 98, these bounds in 86 of 98; asked the teleop's 0.1 m/s, 0.094 m/s each way
-    and 5 falls in 58.
-    Before, asked the teleop's speed (2026-12-18, the committed file): without a recording client
-    (left seeds 0, 4, 6, 80-94, right 2, 4, 6, 80-94) no fall in 36 of 36, 0.52-0.92 m to the left (median 0.77 m),
-    0.70-1.02 m to the right (median 0.88 m), stopped within 0.02-0.19 m; with a recording client
-    beside the stack (seeds 40-59 each way) a fall in 1 of 20 each way, median 0.75 and 0.80 m.
-    The command makes 0.95 m (ramped in over 1 s); the walking policy alone turned 89-227° in an
-    arc.
+    The command makes 0.95 m (ramped in over 1 s); the walking policy alone turns in an arc.
 
-    The sideways policy misses these bounds in about one run in eight (12 of the 98 above: three
-    falls, four forward drifts past 0.6 m, four runs under 0.07 m/s and one stop), and the same
-    seed varies from run to run (a fresh-clone CI run once had seeds 2 and 4 both fall to the
-    right, with an earlier file). So up to three
-    seeds run, each when the one before missed: the test fails when all three do."""
+    The sideways policy misses these bounds in about one run in eight (a fall, a forward drift, a
+    slow run or a late stop), and the same seed varies from run to run. So up to three seeds run,
+    each when the one before missed: the test fails when all three do."""
     runs = []
     for seed in seeds:
         code, fig, out = run_scenario(noisy, scenario, "--seed", seed, timeout_s=300.0)

@@ -5,11 +5,10 @@ import math
 import numpy as np
 import pytest
 import scipy.signal
-
-from whleaper import wip
-from whleaper.pendulum import equivalent_pendulum
-
 from conftest import leg_pose
+
+from whleaper.control import wip
+from whleaper.control.pendulum import equivalent_pendulum
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,12 @@
-"""Evaluates walking through the controller (``whleaper.controller.Controller``: WALK mode, the
+"""Evaluates walking through the controller (``whleaper.modes.controller.Controller``: WALK mode, the
 handover to a sideways policy, the loops and holds around the policies) on the simulator's world,
-in one process without zenoh (:class:`services.inprocess.InProcessLoop`): the check between
+in one process without zenoh (:class:`whleaper.sim.inprocess.InProcessLoop`): the check between
 training runs that the acceptance runs through the processes (``scenarios/walk_*.toml``) make
 slower.
 
-    python -m training.evaluate_controller --lateral 0.1 --seeds 4            # policies/, seeds 0-3
+    python -m training.evaluate_controller --lateral 0.1 --seeds 4            # whleaper/policies/, seeds 0-3
     python -m training.evaluate_controller --lateral -0.1 --seeds 3 --first-seed 4   # seeds 4-6
-    python -m training.evaluate_controller --policy policies/walk_10dof.npz --policy RUN/walk_10dof_sideways.npz
+    python -m training.evaluate_controller --policy whleaper/policies/walk_10dof.npz --policy RUN/walk_10dof_sideways.npz
 
 Each run: balance on the LQR, WALK, ``--stand`` seconds stepping in place, then the command for
 ``--seconds``. IMU noise as the stack tests' (gyro 0.005 rad/s, accelerometer 0.05 m/s²), seeded;
@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from whleaper.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT
+from whleaper.resources import POLICIES_DIR
+from whleaper.walking.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,11 +36,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def evaluate(robot, policies: dict, command, seed: int, seconds: float = 10.0, stand_s: float = 3.0,
              walk_wheels: str = WALK_WHEELS_DEFAULT) -> dict:
     """One run (see the module's docstring); ``walk_wheels``: the controller's ``--walk-wheels``."""
-    from services.inprocess import InProcessLoop
-    from whleaper.controller import ControllerSettings
-    from whleaper.walker import walk_settings
-    from services.sim_world import ImuNoise, SimWorld
-    from whleaper.messages import Mode
+    from whleaper.modes.controller import ControllerSettings
+    from whleaper.sim.inprocess import InProcessLoop
+    from whleaper.sim.world import ImuNoise, SimWorld
+    from whleaper.walking.walker import walk_settings
+    from whleaper.wire.messages import Mode
     world = SimWorld(robot, imu_noise=ImuNoise(0.005, 0.05), seed=seed,
                      ground_friction=1.0 if seed == 0 else 0.7 + 0.1 * seed)
     try:
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     p.add_argument("--policy", type=Path, action="append", default=[],
                    help="a policy file (repeatable: a walking policy and its sideways one); default every "
                         "walk_*.npz of --policy-dir")
-    p.add_argument("--policy-dir", type=Path, default=ROOT / "policies")
+    p.add_argument("--policy-dir", type=Path, default=POLICIES_DIR)
     p.add_argument("--speed", type=float, default=0.0, help="forward speed [m/s]")
     p.add_argument("--lateral", type=float, default=0.1, help="lateral speed [m/s], to the left positive")
     p.add_argument("--yaw-rate", type=float, default=0.0, help="[rad/s]")
@@ -94,8 +95,8 @@ def main(argv=None) -> int:
         p.error(f"--seeds must be at least 1, got {args.seeds}")
     if args.first_seed < 0:
         p.error(f"--first-seed must be at least 0, got {args.first_seed}")
-    from services.controller import load_walk_policies
-    from whleaper.model import load_whleaper
+    from whleaper.model.robot import load_whleaper
+    from whleaper.walking import load_walk_policies
     robot = load_whleaper()
     policies = load_walk_policies(args.policy or None, args.policy_dir)
     runs = []

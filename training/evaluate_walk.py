@@ -1,7 +1,7 @@
 """Evaluates a walking policy file in the training environment (in-process, no services): for
 each command and seed, how long it stays up, how far it goes and whether it steps.
 
-    python -m training.evaluate_walk                                  # policies/walk_10dof.npz
+    python -m training.evaluate_walk                                  # whleaper/policies/walk_10dof.npz
     python -m training.evaluate_walk --policy FILE --command 0.3,0,0 --command 0,0.1,0 --seeds 5
 
 Prints one JSON line per run and a summary line: ``survived_s`` (of ``--seconds``), ``forward_m``
@@ -22,13 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
+from whleaper.resources import POLICIES_DIR
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool = False) -> dict:
     import pybullet
+
     from training.walk_env import WalkEnv
-    from whleaper.walking import POLICY_DT_S, gait_period, lateral_stride_gain
+    from whleaper.walking.policy import POLICY_DT_S, gait_period, lateral_stride_gain
     env = WalkEnv(seed=seed, locked=tuple(policy.meta.get("locked", ())), randomize=randomize, command=command,
                   episode_s=seconds + 1.0, reference_lift_m=float(policy.meta.get("swing_lift_m", 0.0)),
                   reference_stride=bool(policy.meta.get("stride", False)),
@@ -53,7 +56,7 @@ def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool 
             yaw = base()[1]
             turned += math.remainder(yaw - yaw_prev, 2.0 * math.pi)  # unwrapped: a whole turn counts 360°
             yaw_prev = yaw
-            for i, link in enumerate(w.wheel_links):
+            for link in w.wheel_links:
                 z = pybullet.getLinkState(w.body, link, physicsClientId=w.client)[0][2] - env.robot.wheel_radius_m
                 max_lift = max(max_lift, z)
             foot = env.in_contact
@@ -74,7 +77,7 @@ def evaluate(policy, command, seed: int, seconds: float = 20.0, randomize: bool 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--policy", type=Path, default=ROOT / "policies" / "walk_10dof.npz")
+    p.add_argument("--policy", type=Path, default=POLICIES_DIR / "walk_10dof.npz")
     p.add_argument("--command", action="append", default=[], metavar="VX,VY,WZ",
                    help="forward m/s, lateral m/s, yaw rate rad/s (repeatable; default 0.3,0,0 and 0,0.1,0)")
     p.add_argument("--seeds", type=int, default=3, help="runs per command (with --randomize; without, one: "
@@ -82,7 +85,7 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--randomize", action="store_true", help="friction, mass and pushes as in training")
     args = p.parse_args(argv)
-    from whleaper.walking import MlpPolicy
+    from whleaper.walking.policy import MlpPolicy
     policy = MlpPolicy.load(args.policy)
     commands = [tuple(float(v) for v in c.split(",")) for c in args.command] or [(0.3, 0.0, 0.0), (0.0, 0.1, 0.0)]
     results = []

@@ -8,8 +8,8 @@ exports it for the controller.
 A run lives in ``--run-dir`` (default ``training/runs/walk_<config>``): ``model.zip`` and
 ``vecnormalize.pkl`` (the checkpoint, saved every ``--save-every`` steps and at the end),
 ``progress.csv`` (per update: steps, mean episode reward and length, wall time) and
-``reward_curve.png``. The policy goes to ``policies/walk_<config>.npz`` (numpy only, see
-:class:`whleaper.walking.MlpPolicy`). ``--lock hip_roll --lock hip_yaw`` trains the 6-DOF robot,
+``reward_curve.png``. The policy goes to ``whleaper/policies/walk_<config>.npz`` (numpy only, see
+:class:`whleaper.walking.policy.MlpPolicy`). ``--lock hip_roll --lock hip_yaw`` trains the 6-DOF robot,
 ``--lock hip_yaw`` the 8-DOF one: one policy per configuration.
 """
 
@@ -24,8 +24,10 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
+from whleaper.resources import POLICIES_DIR
+
 ROOT = Path(__file__).resolve().parents[1]
-POLICIES = ROOT / "policies"
+POLICIES = POLICIES_DIR
 DEFAULT_LR = 3e-4  # Adam's step size where no stage and no --learning-rate says otherwise
 _STEP = {"gait": 1.0, "air_time": 1.0, "foot_slip": -5.0, "swing_height": 2.0}
 _GAIT = {**_STEP, "gait": 2.0, "air_time": 2.0, "swing_height": 4.0}
@@ -50,17 +52,15 @@ class Stage(NamedTuple):
 #: The curriculum. First balance and track the command (a robot that cannot stand yet falls when
 #: made to step); then step: the gait and air-time rewards up, the swing foot rewarded for
 #: following its clearance profile (a dense signal: a little lift earns a little), and a foot
-#: that rolls or slides on the ground penalised. By 2 M steps the first stage's policy shuffled
-#: itself along on its braked wheels, feet down; 2.5 M steps of the stepping rewards alone stopped
-#: the shuffle but lifted no foot. So from 4.5 M steps the actions become residuals about a
-#: reference gait that steps in place (:func:`whleaper.walking.reference_offsets`), its lift
-#: raised in steps so that the balancing policy is never far from what it can recover, with the
-#: gait rewards doubled and an exploration kick: by then PPO's action spread had collapsed to
-#: about 0.02 (no entropy bonus), so the stage resets it to e^-2.3 = 0.1 and keeps a small
-#: entropy bonus. Then the reference also strides (the feet placed ahead and behind by the
-#: commanded speed). At 9 M steps the stepping policy walked at a third of the commanded speed and
-#: its training episodes swung between 8 and 13 s: the last stage weighs command tracking more,
-#: with smaller steps and no entropy bonus.
+#: that rolls or slides on the ground penalised (a balancing policy shuffles itself along on its
+#: braked wheels, feet down). The stepping rewards alone stop the shuffle but need not lift a
+#: foot, so then the actions become residuals about a reference gait that steps in place
+#: (:func:`whleaper.walking.policy.reference_offsets`), its lift raised in steps so that the
+#: balancing policy is never far from what it can recover, with the gait rewards doubled and an
+#: exploration kick: without an entropy bonus PPO's action spread collapses, so the stage resets
+#: it to e^-2.3 = 0.1 and keeps a small entropy bonus. Then the reference also strides (the feet
+#: placed ahead and behind by the commanded speed). The last stage weighs command tracking more
+#: (the stepping policy walks slower than commanded), with smaller steps and no entropy bonus.
 CURRICULUM = [
     Stage(0, {}, 0.0, False),
     Stage(2_000_000, _STEP, 0.0, False),
@@ -92,6 +92,7 @@ def make_env(rank: int, seed: int, locked, physics_dt: float, weights: dict, lat
     """A picklable factory of the ``rank``-th environment (worker processes build their own);
     ``lateral_speed_m_s`` None: the environment's default range."""
     from functools import partial
+
     from training.walk_env import monitored_env
     extra = {} if lateral_speed_m_s is None else {"lateral_speed_m_s": lateral_speed_m_s}
     if swing_kernel_m is not None:
@@ -110,7 +111,8 @@ def export(model, vecnorm, path: Path, meta: dict) -> Path:
     """The deterministic actor (mlp_extractor.policy_net + action_net) and the observation
     normalisation, as a numpy archive."""
     import torch.nn as nn
-    from whleaper.walking import MlpPolicy
+
+    from whleaper.walking.policy import MlpPolicy
     layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)] + [model.policy.action_net]
     weights = [(m.weight.detach().cpu().numpy().astype(float), m.bias.detach().cpu().numpy().astype(float)) for m in layers]
     rms = vecnorm.obs_rms
@@ -150,8 +152,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=float, default=3e6, help="environment steps to train (this call)")
     p.add_argument("--envs", type=int, default=8, help="environments stepped together (one batch for the network)")
     p.add_argument("--subproc", action="store_true",
-                   help="each environment in its own worker process (measured here: 956 steps/s for 8 in "
-                        "processes, 987 for 8 shared over 2 workers, against 1535 for 8 in this process, "
+                   help="each environment in its own worker process (slower than all in this process, "
                         "where the network's evaluation is batched and no pipe is crossed)")
     p.add_argument("--lock", action="append", default=[], choices=["hip_roll", "hip_yaw"])
     p.add_argument("--physics-dt", type=float, default=0.005)
@@ -175,7 +176,7 @@ def main(argv=None) -> int:
     p.add_argument("--learning-rate", type=float, help="Adam's step size (default the curriculum stage's, else 3e-4; "
                    "also on --resume: a smaller one to fine-tune)")
     p.add_argument("--ent-coef", type=float, help="entropy bonus (PPO's ent_coef; 0 from scratch), also on --resume: "
-                   "without one the actions' spread collapsed to about 0.02 within 2.5 M steps")
+                   "without one the actions' spread collapses")
     p.add_argument("--lateral-share", type=float, default=0.0, metavar="P",
                    help="share of the drawn commands that are pure sideways walking (--lateral-speed, no turning; default 0)")
     p.add_argument("--lateral-speed", metavar="LOW,HIGH",
@@ -195,20 +196,20 @@ def main(argv=None) -> int:
                         "0.1; narrower pays the last of the commanded speed more, and costs a creep more); kept in "
                         "the policy's metadata")
     p.add_argument("--gait-period", type=float, metavar="S",
-                   help="the gait clock's period [s] (default whleaper.walking.GAIT_PERIOD_S, 0.6; a multiple of 0.04 "
+                   help="the gait clock's period [s] (default whleaper.walking.policy.GAIT_PERIOD_S, 0.6; a multiple of 0.04 "
                         "in [0.4, 1]): the phase the policy sees and its reference gait's; kept in the policy's metadata "
                         "(gait_period_s), which the controller runs it with")
     p.add_argument("--lateral-yaw", type=float, default=0.0, metavar="RAD_S",
                    help="the sideways commands also turn, at a yaw rate within ± this (default 0: they do not)")
     p.add_argument("--leg-kp", metavar="ROLL,YAW,PITCH,KNEE",
-                   help="the legs' PD stiffness [N m/rad] (default whleaper.walking.WALK_KP: 40,30,40,60); kept in "
+                   help="the legs' PD stiffness [N m/rad] (default whleaper.walking.policy.WALK_KP: 40,30,40,60); kept in "
                         "the policy's metadata, which the controller runs it with")
     p.add_argument("--leg-kd", metavar="ROLL,YAW,PITCH,KNEE", help="the legs' PD damping [N m s/rad] (default 1,0.8,1,1.5)")
     p.add_argument("--wheel-heading-hold", action="store_true",
-                   help="hold the heading with the braked wheels outside the policy (whleaper.walking.WheelHeadingHold), "
+                   help="hold the heading with the braked wheels outside the policy (whleaper.walking.policy.WheelHeadingHold), "
                         "in training and, through the policy's metadata, in the controller")
     p.add_argument("--wheel-speed-hold", action="store_true",
-                   help="hold the forward speed with the braked wheels too (whleaper.walking.WheelSpeedHold on the leg "
+                   help="hold the forward speed with the braked wheels too (whleaper.walking.policy.WheelSpeedHold on the leg "
                         "odometry), in training and in the controller")
     p.add_argument("--role", choices=["walk", "sideways"], default="walk",
                    help="what the policy is for (in its metadata): the configuration's walking policy, or its "
@@ -227,7 +228,7 @@ def main(argv=None) -> int:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
     torch.set_num_threads(1)
 
-    from whleaper.walking import robot_config
+    from whleaper.walking.policy import robot_config
     name = robot_config(args.lock)
     run = args.run_dir or ROOT / "training" / "runs" / f"walk_{name}"
     run.mkdir(parents=True, exist_ok=True)
@@ -249,7 +250,7 @@ def main(argv=None) -> int:
             lateral_speed = check_lateral_speed(args.lateral_speed.split(","))
         except ValueError as exc:
             p.error(f"--lateral-speed {args.lateral_speed}: {exc}")
-    from whleaper.walking import PolicyFileError, lateral_stride_gain
+    from whleaper.walking.policy import PolicyFileError, lateral_stride_gain
     try:
         lateral_stride_gain({"lateral_stride_gain": args.lateral_stride_gain})
     except PolicyFileError as exc:
@@ -267,7 +268,7 @@ def main(argv=None) -> int:
         except ValueError as exc:
             p.error(f"--mean-kernel-m-s: {exc}")
     if args.gait_period is not None:
-        from whleaper.walking import gait_period
+        from whleaper.walking.policy import gait_period
         try:
             gait_period({"gait_period_s": args.gait_period})
         except PolicyFileError as exc:
@@ -280,7 +281,7 @@ def main(argv=None) -> int:
             except ValueError:
                 p.error(f"--{key.replace('_', '-')} {text}: expected four numbers")
     if leg_gains:
-        from whleaper.walking import leg_gains as check_leg_gains
+        from whleaper.walking.policy import leg_gains as check_leg_gains
         try:
             check_leg_gains(leg_gains)
         except PolicyFileError as exc:

@@ -1,18 +1,19 @@
 """A gymnasium environment for learning to walk, over the same simulated robot as the simulator
-process (:class:`services.sim_world.SimWorld`: the URDF, the emulated motors' impedance law, torque
+process (:class:`whleaper.sim.world.SimWorld`: the URDF, the emulated motors' impedance law, torque
 and velocity limits, the IMU and the joint locks), stepped in-process for speed.
 
-The policy acts at 50 Hz (:data:`whleaper.walking.POLICY_DT_S`) on joint-position targets about
+The policy acts at 50 Hz (:data:`whleaper.walking.policy.POLICY_DT_S`) on joint-position targets about
 the standing pose, the wheels' about the angle they were braked at (ankles, not drive); the physics runs at ``physics_dt`` (5 ms by default:
-``bench/walk_env.py`` measured 1 ms physics four times slower, and the legs' PD is stable at 5 ms).
-It sees what the controller can build on the real robot (:func:`whleaper.walking.observation`).
+1 ms physics is about four times slower, and the legs' PD is stable at 5 ms).
+It sees what the controller can build on the real robot (:func:`whleaper.walking.policy.observation`).
 
 Rewards (per policy step), after the robot's paper (§III-B) and legged_gym:
 large negative terms for termination (a fall: tilt beyond 50°, base low, or a link other than a
 wheel on the ground) and for joint-limit violation; command tracking (forward and lateral speed,
 yaw rate; also, off by default, their means over the last gait period, where a stepping base's
 sway averages out); feet air time; base height; gait phase (the stance foot on the ground, the swing foot
-off it, and following a half sine of 6 cm clearance); penalties on vertical speed, base rotation, roll/pitch rate, torque and action rate, and
+off it, and following a half sine of 6 cm clearance); penalties on vertical speed, base rotation, roll/pitch rate, torque and action
+rate, and
 on a foot that rolls or slides while on the ground (which keeps the wheels from shuffling the
 robot along instead of stepping).
 Domain randomisation: ground and wheel friction, base mass, pushes (sudden changes of base velocity).
@@ -27,13 +28,28 @@ import gymnasium as gym
 import numpy as np
 import pybullet
 
-from services.sim_world import Sensors, SimWorld
-from whleaper.model import load_whleaper
-from whleaper.walking import (ACTION_SIZE, COMMAND_RANGE, GAIT_PERIOD_S, OBS_SIZE, POLICY_DT_S, SWING_LIFT_M,
-                              LegJoints, WheelHeadingHold, WheelSpeedHold, gait_period, gravity_in_base, joint_targets,
-                              observation, reference_offsets, stand_pose, walk_gains)
-from whleaper.walking import lateral_stride_gain as check_stride_gain  # the name is the argument's below
-from whleaper.walking import check_lateral_speed
+from whleaper.model.robot import load_whleaper
+from whleaper.sim.world import Sensors, SimWorld
+from whleaper.walking.policy import (
+    ACTION_SIZE,
+    COMMAND_RANGE,
+    GAIT_PERIOD_S,
+    OBS_SIZE,
+    POLICY_DT_S,
+    SWING_LIFT_M,
+    LegJoints,
+    WheelHeadingHold,
+    WheelSpeedHold,
+    check_lateral_speed,
+    gait_period,
+    gravity_in_base,
+    joint_targets,
+    observation,
+    reference_offsets,
+    stand_pose,
+    walk_gains,
+)
+from whleaper.walking.policy import lateral_stride_gain as check_stride_gain  # the name is the argument's below
 
 #: Reward weights (per policy step).
 WEIGHTS = {
@@ -52,14 +68,14 @@ WEIGHTS = {
 #: ``track_mean`` (off by default): the commanded planar velocity against the base's mean over the
 #: last gait period (:func:`period_mean_velocity`), by default on ``track_lat``'s narrow kernel
 #: (``mean_kernel_m_s``, :func:`mean_tracking`). A stepping
-#: base sways sideways at the step rate (0.135 m/s std about a 0.03 m/s mean, the stiff-roll
-#: sideways policy): on the instantaneous kernels that sway costs more than the mean speed earns
+#: base sways sideways at the step rate (e.g. 0.135 m/s std about a 0.03 m/s mean): on the
+#: instantaneous kernels that sway costs more than the mean speed earns
 #: (its 0.03 → 0.1 m/s mean gains ``track_lat`` 10 %, halving the sway 50 %), so they teach a
 #: policy to sway less, not to go sideways. Over a period the sway averages out; the forward creep
 #: of a sideways gait is penalised too.
 #: ``track_mean_yaw`` (off by default): the commanded yaw rate against the base's mean over the
 #: last gait period, on a kernel of 0.1 rad/s (a turn of 40° in 10 s keeps 61 %). ``heading``'s
-#: kernel is spent once the base is 0.5 rad off (the sideways policies turn 80-150° in 10 s), and
+#: kernel is spent once the base is 0.5 rad off (a sideways gait that turns as it goes gets there), and
 #: ``track_yaw``'s instantaneous one, wide for the gait's yaw sway, barely sees a slow turn.
 #: ``imitation`` (off by default): the leg joints against the standing pose plus the reference gait
 #: the step's targets were built on (0.08 rad off on each of the eight keeps 36 %): a policy that
@@ -119,29 +135,29 @@ class WalkEnv(gym.Env):
 
     ``locked``: joint kinds held fixed (``hip_roll``, ``hip_yaw``: the 8- and 6-DOF robots);
     ``command``: a fixed command, else one drawn every ``command_every_s`` from
-    :data:`whleaper.walking.COMMAND_RANGE` (a fifth of them zero: standing still, stepping);
+    :data:`whleaper.walking.policy.COMMAND_RANGE` (a fifth of them zero: standing still, stepping);
     ``randomize``: friction, mass and pushes; ``episode_s``: the time limit; ``weights``: reward
     weights other than :data:`WEIGHTS`'s; ``reference_lift_m``: the reference gait's swing-foot
-    lift the actions are residuals about (:func:`whleaper.walking.reference_offsets`; 0: none),
+    lift the actions are residuals about (:func:`whleaper.walking.policy.reference_offsets`; 0: none),
     ``reference_stride``: whether the reference also strides with the command; ``lateral_share``:
     the share of the drawn commands that are pure sideways walking (``lateral_speed_m_s``, by
     default 0.05-0.15 m/s, either way, no forward speed, no turning), a curriculum for the sideways gait;
     ``lateral_side``: ``both`` ways (the default), or only ``left`` or ``right`` (a policy for the
     controller to run on the robot's mirror image the other way: ``mirrored_side``); ``leg_gains``: ``leg_kp``,
-    ``leg_kd`` (hip roll, yaw, pitch, knee) other than :data:`whleaper.walking.WALK_KP`'s; ``lateral_yaw_rad_s``: those
+    ``leg_kd`` (hip roll, yaw, pitch, knee) other than :data:`whleaper.walking.policy.WALK_KP`'s; ``lateral_yaw_rad_s``: those
     commands also turn, at a yaw rate drawn within ± this (the policy cannot see its heading, only
     its yaw rate: a heading hold outside it needs a policy that follows a yaw-rate command);
     ``wheel_heading_hold``: the heading held by the wheels outside the policy
-    (:class:`whleaper.walking.WheelHeadingHold`, from each drawn command's start, turned at its yaw
+    (:class:`whleaper.walking.policy.WheelHeadingHold`, from each drawn command's start, turned at its yaw
     rate), as the controller holds it for a policy trained so (``wheel_heading_hold`` in its metadata);
-    ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.WheelSpeedHold`
-    on :class:`whleaper.walker.LegOdometry`'s speed, from each command's start); ``lateral_stride_gain``:
-    the reference's sideways stride scaled by this (:func:`whleaper.walking.reference_offsets`);
+    ``wheel_speed_hold``: the forward speed held by the wheels too (:class:`whleaper.walking.policy.WheelSpeedHold`
+    on :class:`whleaper.walking.walker.LegOdometry`'s speed, from each command's start); ``lateral_stride_gain``:
+    the reference's sideways stride scaled by this (:func:`whleaper.walking.policy.reference_offsets`);
     ``swing_kernel_m``: the width of ``swing_height``'s kernel [m] (the default 5 cm pays a wheel
     left on the ground 53 % of the term at the top of a 4 cm swing; 2 cm pays it 2 %);
     ``mean_kernel_m_s``: the width of ``track_mean``'s kernel [m/s] (:func:`mean_tracking`; the default
     0.1 keeps 96 % of it at 0.08 m/s of 0.1, 0.05 keeps 85 %); ``gait_period_s``: the gait clock's
-    period [s] (:func:`whleaper.walking.gait_period`; the phase, the reference, the gait and swing
+    period [s] (:func:`whleaper.walking.policy.gait_period`; the phase, the reference, the gait and swing
     rewards, the period the mean speeds are taken over, and the air time a swing must pass,
     0.25 s at 0.6 s, scaled with it)."""
 
@@ -178,7 +194,7 @@ class WalkEnv(gym.Env):
         self.heading_hold = WheelHeadingHold(self.robot) if wheel_heading_hold else None
         self.speed_hold = WheelSpeedHold(self.robot) if wheel_speed_hold else None
         if self.speed_hold is not None:
-            from whleaper.walker import LegOdometry
+            from whleaper.walking.walker import LegOdometry
             self.odometry = LegOdometry(self.robot)
         self.lower, self.upper = self.world.limits.lower_rad, self.world.limits.upper_rad
         span = self.upper - self.lower

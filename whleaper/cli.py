@@ -22,11 +22,11 @@ import time
 
 import numpy as np
 
-from . import description
-from .lqr import GainSchedule, LqrWeights, forward_gain, yaw_gain
-from .model import load_whleaper
-from .pendulum import equivalent_pendulum
-from .wip import WipParameters
+from whleaper.control.lqr import GainSchedule, LqrWeights, forward_gain, yaw_gain
+from whleaper.control.pendulum import equivalent_pendulum
+from whleaper.control.wip import WipParameters
+from whleaper.model import description
+from whleaper.model.robot import load_whleaper
 
 #: Named poses: (hip roll, hip yaw, hip pitch, knee) in degrees, same on both legs unless a pair.
 POSES_DEG = {
@@ -80,7 +80,7 @@ def cmd_pendulum(args: argparse.Namespace) -> int:
           f"I_p {schedule.i_grid[0]:.3f}..{schedule.i_grid[-1]:.3f} kg m² ({len(schedule.l_grid)}x{len(schedule.i_grid)}); "
           f"largest gain error against exact Riccati solves at {args.check} random poses: {100 * max(errors):.3f} %")
     if args.plot:
-        from .plots import plot_control_core
+        from whleaper.analysis.plots import plot_control_core
         print(f"plot: {plot_control_core(robot, args.plot, args.dt, weights, schedule)}")
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--check", type=int, default=200, help="random poses to check the gain schedule at")
     p.add_argument("--plot", metavar="PNG", help="also write a figure: pendulum over the squat, gains, LQR responses")
     p.set_defaults(func=cmd_pendulum)
-    u = sub.add_parser("urdf", help="regenerate robots/urdf/whleaper.urdf from robots/whleaper.toml")
+    u = sub.add_parser("urdf", help="regenerate whleaper/robots/urdf/whleaper.urdf from whleaper/robots/whleaper.toml")
     u.add_argument("--params", default=description.DEFAULT_PARAMETER_FILE)
     u.add_argument("--out", default=description.DEFAULT_URDF_FILE)
     u.set_defaults(func=cmd_urdf)

@@ -45,3 +45,9 @@ class MissingWheelJointError(ModelConfigurationError):
 
 class ParameterError(WhleaperError):
     """The robot parameter file is malformed or inconsistent."""
+
+
+class InternalError(WhleaperError):
+    """A service failed on a request for a reason of its own (a fault in the service, not in the
+    request): what a client is told instead of the service's private exception class
+    (``whleaper.wire.error_types``)."""

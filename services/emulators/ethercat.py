@@ -29,10 +29,9 @@ import time
 
 import can
 
-from whleaper import ethercat_pdo as pdo
-from whleaper.mit_can import MotorRange
-
-from .motors import MotorEmulator, _command
+from services.emulators.motors import MotorEmulator, _command
+from whleaper.devices import ethercat_pdo as pdo
+from whleaper.devices.mit_can import MotorRange
 
 INIT, PREOP, SAFEOP, OP, ERROR = 0x01, 0x02, 0x04, 0x08, 0x10
 AL_NO_VALID_OUTPUTS, AL_SM_WATCHDOG, AL_INCONSISTENT_SETTINGS = 0x0019, 0x001B, 0x0026
@@ -343,7 +342,7 @@ class FakeMaster:
 
 
 def fake_ring(hw, interface: str = "fake0") -> FakeMaster:
-    """The robot's two legs as configured in a :class:`~whleaper.hardware_config.HardwareConfig`."""
+    """The robot's two legs as configured in a :class:`~whleaper.devices.hardware_config.HardwareConfig`."""
     models = dict(zip(hw.joint_names, zip(hw.can_ids, hw.models)))
     slaves = [FakeSlave(f"XMC4300 leg {i + 1}", {models[j][0]: models[j][1] for j in joints})
               for i, joints in enumerate(hw.ethercat_slaves)]

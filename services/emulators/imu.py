@@ -19,9 +19,8 @@ import tty
 
 import numpy as np
 
-from whleaper import mip
-
-from . import EmulatorThread, run_as_process
+from services.emulators import EmulatorThread, run_as_process
+from whleaper.devices import mip
 
 
 class ImuEmulator(EmulatorThread):

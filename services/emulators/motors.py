@@ -4,7 +4,8 @@ A motor in motor mode applies ``tau = kp (q_des − q) + kd (dq_des − dq) + ta
 model's peak torque) to a simple rotor (inertia, viscous friction) between two commands, heats up
 with the torque squared and cools towards ambient, and replies to every frame with its position,
 velocity, torque, temperature and fault flags. Faults to inject: a motor that stops replying, a
-fault flag, a temperature. Runs on python-can's in-process loopback bus (tests, the bridge's ``--emulate``), python-can's virtual bus, or a real interface.
+fault flag, a temperature. Runs on python-can's in-process loopback bus (tests, the bridge's ``--emulate``), python-can's
+virtual bus, or a real interface.
 
     with MotorEmulator("whleaper-can", {1: models["hip_18nm"], 2: …}) as emu: …
 """
@@ -18,11 +19,10 @@ from dataclasses import dataclass, field
 
 import can
 
-from whleaper import mit_can
-from whleaper.mit_can import MotorRange
-
-from . import EmulatorThread, run_as_process
-from .canbus import open_bus
+from services.emulators import EmulatorThread, run_as_process
+from services.hardware.canbus import open_bus
+from whleaper.devices import mit_can
+from whleaper.devices.mit_can import MotorRange
 
 MASTER_ID = 0  # replies go to the master's id, the motor's own id in their first byte
 OVER_TEMPERATURE_C = 90.0  # the emulated motor's own protection: it latches a fault flag and stops
@@ -68,9 +68,9 @@ class EmulatedMotor:
 
 class MotorEmulator(EmulatorThread):
     def __init__(self, channel: str, motors: dict[int, MotorRange], interface: str = "loopback", bus=None):
-        """``interface``: ``loopback`` (in-process, :mod:`services.emulators.canbus`), or any
+        """``interface``: ``loopback`` (in-process, :mod:`services.hardware.canbus`), or any
         python-can interface (``virtual``, ``socketcan`` on a real or vcan interface); or an open
-        ``bus`` (a :class:`~services.emulators.canbus.UdpCanBus` to another process)."""
+        ``bus`` (a :class:`~services.hardware.canbus.UdpCanBus` to another process)."""
         self.bus = bus if bus is not None else open_bus(interface, channel)
         self.motors = {i: EmulatedMotor(i, model) for i, model in motors.items()}
         self._order = list(self.motors.values())
@@ -171,9 +171,10 @@ def _command(emulator: MotorEmulator, words: list[str]) -> str | None:
 def main(argv=None) -> int:
     """The motors of a hardware file, emulated in a process of their own on a UDP CAN wire."""
     import argparse
-    from whleaper.hardware_config import HARDWARE_FILE, load_hardware_config
-    from whleaper.model import load_whleaper
-    from .canbus import UdpCanBus
+
+    from services.hardware.canbus import UdpCanBus
+    from whleaper.devices.hardware_config import HARDWARE_FILE, load_hardware_config
+    from whleaper.model.robot import load_whleaper
     parser = argparse.ArgumentParser(prog="python -m services.emulators.motors", description=main.__doc__)
     parser.add_argument("--config-file", default=str(HARDWARE_FILE))
     parser.add_argument("--peer", type=int, required=True, help="the bridge's UDP port")

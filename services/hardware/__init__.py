@@ -1,5 +1,5 @@
 """Device drivers of the hardware bridge (serial IMU, CAN motors): thin shells over the byte
-protocols in ``whleaper.mip`` and ``whleaper.mit_can``."""
+protocols in ``whleaper.devices.mip`` and ``whleaper.devices.mit_can``."""
 
 from whleaper.errors import WhleaperError
 

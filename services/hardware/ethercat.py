@@ -1,7 +1,7 @@
 """The motor bus through the legs' EtherCAT microcontrollers (pysoem, SOEM's master).
 
 Each XMC4300 is one EtherCAT slave holding five motors on its CAN bus; the process data carries the
-motors' own MIT frames (layout: :mod:`whleaper.ethercat_pdo`, ``docs/ethercat.md``). Same interface as
+motors' own MIT frames (layout: :mod:`whleaper.devices.ethercat_pdo`, ``docs/ethercat.md``). Same interface as
 :class:`~services.hardware.motors.CanMotorBus`, so the bridge picks the transport by configuration:
 
     bus = EthercatMotorBus(motors, interface="enp2s0", slaves=[["left_hip_roll", …], ["right_hip_roll", …]])
@@ -34,12 +34,11 @@ import time
 
 import numpy as np
 
-from whleaper import ethercat_pdo as pdo
+from services.hardware import DeviceNotFoundError
+from services.hardware.motors import MotorBus
+from whleaper.devices import ethercat_pdo as pdo
+from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import WhleaperError
-from whleaper.mit_can import MotorRange
-
-from . import DeviceNotFoundError
-from .motors import MotorBus
 
 
 class EthercatError(WhleaperError):

@@ -1,4 +1,4 @@
-"""The IMU driver: a MicroStrain 3DM-GX5 on a serial port, through ``whleaper.mip``.
+"""The IMU driver: a MicroStrain 3DM-GX5 on a serial port, through ``whleaper.devices.mip``.
 
     imu = MipImu("/dev/ttyACM0")   # DeviceNotFoundError if there is no such port
     imu.configure()                # idle, select accel/gyro/quaternion/timestamp at 1 kHz, stream
@@ -17,10 +17,9 @@ import time
 
 import serial
 
-from whleaper import mip
+from services.hardware import DeviceNotFoundError
+from whleaper.devices import mip
 from whleaper.errors import WhleaperError
-
-from . import DeviceNotFoundError
 
 #: The data fields streamed, each at the base rate (decimation 1: 1 kHz on a GX5-AHRS).
 STREAM_FIELDS = [(mip.SENSOR_ACCEL, 1), (mip.SENSOR_GYRO, 1), (mip.SENSOR_QUATERNION, 1), (mip.SENSOR_TIMESTAMP, 1)]

@@ -1,5 +1,5 @@
 """The motor bus: impedance commands to each joint's motor, replies back, as MIT frames
-(``whleaper.mit_can``), over CAN (:class:`CanMotorBus`) or through the legs' EtherCAT
+(``whleaper.devices.mit_can``), over CAN (:class:`CanMotorBus`) or through the legs' EtherCAT
 microcontrollers (:class:`services.hardware.ethercat.EthercatMotorBus`), one interface for both:
 
     bus = CanMotorBus({"left_knee": (4, models["knee_50nm"]), …}, channel="can0", interface="socketcan")
@@ -19,17 +19,14 @@ import abc
 import time
 from dataclasses import dataclass
 
+import can
 import numpy as np
 
-import can
-
-from whleaper import mit_can
+from services.hardware import DeviceNotFoundError
+from services.hardware.canbus import open_bus
+from whleaper.devices import mit_can
+from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import WhleaperError
-from whleaper.mit_can import MotorRange
-
-from services.emulators.canbus import open_bus
-
-from . import DeviceNotFoundError
 
 
 class MotorTimeoutError(WhleaperError):
@@ -83,7 +80,7 @@ class MotorBus(abc.ABC):
     def _transmit(self, row: int, data: bytes) -> bool:
         """Queues (or sends) one frame to motor ``row``; False if the transport refused it."""
 
-    def _flush(self) -> None:
+    def _flush(self) -> None:  # noqa: B027  (a hook: most transports send at once)
         """Sends what :meth:`_transmit` queued (a transport that sends at once has nothing to do)."""
 
     @abc.abstractmethod
@@ -93,7 +90,7 @@ class MotorBus(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None: ...
 
-    def start(self) -> None:
+    def start(self) -> None:  # noqa: B027  (a hook: most transports need no start)
         """The cycle begins now (a transport whose devices watch the cycle's regularity starts it)."""
 
     def link_faults(self) -> dict[str, str]:
@@ -189,7 +186,7 @@ class CanMotorBus(MotorBus):
     def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str, interface: str = "socketcan",
                  reply_timeout_s: float = 0.01, bus=None):
         """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
-        in-process emulated motors (:mod:`services.emulators.canbus`); or an open ``bus``."""
+        in-process emulated motors (:mod:`services.hardware.canbus`); or an open ``bus``."""
         try:
             self.bus = bus if bus is not None else open_bus(interface, channel)
         except (can.CanError, OSError, ValueError) as exc:

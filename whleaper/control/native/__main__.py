@@ -1,0 +1,5 @@
+import sys
+
+from whleaper.control.native import main
+
+sys.exit(main())

@@ -1,0 +1,270 @@
+"""zenoh plumbing shared by the services and clients: configuration, sessions, readiness, events.
+
+Every process is its own zenoh session (docs/design.md §2). ``--config`` picks a json5 file (default
+``whleaper/net/config/local.json5``: loopback only, multicast scouting off, connect to the stack's
+router); ``--connect``/``--listen`` replace its endpoints; ``--robot-id`` picks the key space.
+
+Readiness: a service prints ``READY <name>`` on stdout (and declares a liveliness token
+``whleaper/<id>/alive/<name>``) once everything it serves is declared; the launcher and the tests
+wait for that line instead of sleeping.
+
+zenoh rules followed here: callbacks never block and never call zenoh (they hand data to the main
+thread), and sessions are closed explicitly (an unclosed session can hang the process at exit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from whleaper.errors import InvalidInputError
+from whleaper.modes.motors import clamp_command
+from whleaper.resources import ZENOH_CONFIG_DIR
+from whleaper.wire.keys import Keys
+from whleaper.wire.messages import DecodeError, decode_command, encode_json, error_reply
+
+CONFIG_DIR = ZENOH_CONFIG_DIR
+DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+#: Timing samples a service keeps for its statistics (the latest 10 min at 1 kHz): bounded, so a
+#: service that runs for days does not grow.
+STATS_WINDOW = 600_000
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot-id", default=os.environ.get("WHLEAPER_ROBOT_ID", "whleaper"),
+                        help="key space whleaper/<robot id>/… (default: $WHLEAPER_ROBOT_ID or 'whleaper')")
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="zenoh json5 configuration")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the config's)")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to listen on (repeatable; replaces the config's)")
+
+
+def make_config(path: Path = DEFAULT_CONFIG, connect: list[str] | None = None, listen: list[str] | None = None,
+                mode: str | None = None) -> zenoh.Config:
+    config = zenoh.Config.from_file(str(path))
+    if mode is not None:
+        config.insert_json5("mode", json.dumps(mode))
+    if connect is not None:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen is not None:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return config
+
+
+def open_session(args: argparse.Namespace, mode: str | None = None) -> zenoh.Session:
+    return zenoh.open(make_config(args.config, args.connect, args.listen, mode))
+
+
+class Service:
+    """A running process: its session, keys, stop flag (SIGINT/SIGTERM), events and error counts."""
+
+    def __init__(self, name: str, args: argparse.Namespace):
+        self.name, self.args = name, args
+        self.keys = Keys(args.robot_id)
+        self.session = open_session(args)
+        self.stop = threading.Event()
+        self.errors: Counter[str] = Counter()  # rejected inputs by error type
+        self._events_pub = self.session.declare_publisher(self.keys.events)
+        self._token = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+
+    def ready(self) -> None:
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+        log(self.name, f"ready (robot id {self.keys.robot_id!r})")
+        print(f"READY {self.name}", flush=True)
+
+    def event(self, kind: str, message: str, **extra) -> None:
+        """Publishes an event (JSON). Call from the main thread, never from a zenoh callback."""
+        body = {"source": self.name, "kind": kind, "message": message, **extra}
+        self._events_pub.put(encode_json(body))
+
+    def links(self) -> dict:
+        """This session's zenoh id and the peers and routers it is directly connected to."""
+        info = self.session.info
+        return {"zid": str(info.zid()), "peers": sorted(str(z) for z in info.peers_zid()),
+                "routers": sorted(str(z) for z in info.routers_zid())}
+
+    def count_error(self, exc: BaseException) -> None:
+        self.errors[type(exc).__name__] += 1
+
+    def close(self) -> None:
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+        finally:
+            self.session.close()
+
+
+def freeze_heap() -> None:
+    """Moves everything allocated at start-up out of the garbage collector's sight: the periodic
+    full collections then scan only what the loop allocates (no multi-millisecond pauses)."""
+    gc.collect()
+    gc.freeze()
+
+
+def interrupt_on_sigint() -> None:
+    """Ctrl-C and SIGINT raise KeyboardInterrupt here, whatever this process inherited: a shell
+    without job control starts its background commands with SIGINT ignored, and Python then
+    leaves it ignored (``whleaper up &`` in a script would not stop on SIGINT)."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def log(name: str, message: str) -> None:
+    print(f"[{name}] {message}", file=sys.stderr, flush=True)
+
+
+def reply_json(query: zenoh.Query, body: dict) -> None:
+    query.reply(query.key_expr, encode_json(body))
+
+
+def reply_error(query: zenoh.Query, exc: BaseException) -> None:
+    query.reply_err(encode_json(error_reply(exc)))
+
+
+def check_op(request: dict, op_fields: dict[str, set[str]]) -> str:
+    """The request's ``op``, after checking that it is one of ``op_fields`` and that the request
+    has no field that op does not take (InvalidInputError otherwise: a misnamed field is refused,
+    never ignored)."""
+    op = request.get("op")
+    if op not in op_fields:
+        raise InvalidInputError(f"op {op!r}: expected {', '.join(op_fields)}")
+    unknown = set(request) - op_fields[op] - {"op"}
+    if unknown:
+        raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(op_fields[op]) or 'none'}")
+    return op
+
+
+class LatencyStats:
+    """State→command latency of the answers, as the simulator sees them (one clock).
+
+    Every answered state counts once, also when its answer arrives after the next state went out
+    (late: in the latency figures, not on time); a state never answered counts against on-time.
+    """
+
+    HISTORY = 128  # states remembered for late answers (an answer more than 100 states old is stale)
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.clear()
+
+    def clear(self):
+        self.latencies_us: deque[float] = deque(maxlen=STATS_WINDOW)  # the latest answers
+        self.ticks = 0
+        self.answered = 0
+        self.on_time = 0
+        self._sent_at = np.zeros(self.HISTORY)
+        self._open_seq = np.full(self.HISTORY, -1, dtype=np.int64)  # sent, not answered yet (-1: none)
+
+    def sent(self, seq: int, t: float) -> None:
+        self.ticks += 1
+        self._sent_at[seq % self.HISTORY], self._open_seq[seq % self.HISTORY] = t, seq
+
+    def answer(self, seq: int, t: float) -> None:
+        """A command answering state ``seq`` arrived at ``t`` (the first answer counts; an
+        unknown, too old or repeated seq is ignored)."""
+        slot = seq % self.HISTORY
+        if seq >= 0 and self._open_seq[slot] == seq:
+            self._open_seq[slot] = -1
+            latency = t - float(self._sent_at[slot])
+            self.latencies_us.append(1e6 * latency)
+            self.answered += 1
+            self.on_time += latency <= self.period_s
+
+    def summary(self) -> dict:
+        lat = np.array(self.latencies_us) if self.latencies_us else np.zeros(1)
+        return {"ticks": self.ticks, "answered": self.answered, "on_time": self.on_time,
+                "on_time_ratio": self.on_time / self.ticks if self.ticks else 0.0,
+                "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                               "max": float(lat.max())}}
+
+
+class CommandIntake:
+    """The robot side's command bookkeeping, one mechanism for the simulator and the hardware
+    bridge: takes every command payload that arrived, counts decode errors and stale commands,
+    adopts the newest valid one (clamped to the joint limits; ``enable`` cleared: None, damping),
+    and runs the watchdog over ticks without a fresh command.
+
+    Per tick: :meth:`new_state` when a state goes out, :meth:`poll` while waiting, :meth:`end_tick`
+    before the command is applied."""
+
+    HISTORY = 100  # a command answering a state older than this is stale
+
+    def __init__(self, sub, limits, stats: LatencyStats, watchdog_ticks: int, count_error):
+        self.sub, self.limits, self.stats = sub, limits, stats
+        self.watchdog_ticks, self._count_error = watchdog_ticks, count_error
+        self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
+        self.applied_seq = -1  # state_seq of the command in use
+        self.seq = 0  # the state out now
+        self.stale_commands = 0
+        self.ticks_without_command = 10 ** 9  # start in damping
+        self.watchdog_trips = 0
+        self.answered = False  # the command answering the current state has arrived
+        self.fresh = False  # a new valid command arrived in this tick
+
+    def new_state(self, seq: int, sent_at: float) -> None:
+        self.seq, self.answered, self.fresh = seq, False, False
+        self.stats.sent(seq, sent_at)
+
+    def poll(self) -> None:
+        """Takes every command that has arrived; adopts the newest valid one."""
+        while True:
+            sample = self.sub.try_recv()
+            if sample is None:
+                return
+            arrival = time.perf_counter()
+            try:
+                cmd = decode_command(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self._count_error(exc)
+                continue
+            seq = cmd.state_seq
+            self.stats.answer(seq, arrival)  # before the staleness check: a late answer is still an answer
+            if seq <= self.applied_seq or self.seq - seq > self.HISTORY or seq > self.seq:
+                self.stale_commands += 1
+                continue
+            if seq == self.seq:
+                self.answered = True
+            self.command = clamp_command(self.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
+                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
+            self.applied_seq = seq
+            self.fresh = True
+
+    def wait(self, until: float, for_answer: bool = False) -> None:
+        """Takes commands as they arrive (a yielding spin: a blocked thread's wake-up costs more
+        than the answer) until ``time.perf_counter()`` reaches ``until`` or, ``for_answer``, the
+        answer to the current state has come."""
+        while True:
+            self.poll()
+            if (for_answer and self.answered) or time.perf_counter() >= until:
+                return
+            os.sched_yield()
+
+    def end_tick(self) -> bool:
+        """Counts this tick for the watchdog; True on the tick it trips."""
+        self.ticks_without_command = 0 if self.fresh else self.ticks_without_command + 1
+        tripped = self.ticks_without_command == self.watchdog_ticks
+        self.watchdog_trips += tripped
+        return tripped
+
+    @property
+    def damping(self) -> bool:
+        """No command in use (none yet, or ``enable`` cleared), or the watchdog tripped."""
+        return self.command is None or self.ticks_without_command >= self.watchdog_ticks
+
+    def counters(self) -> dict:
+        return {"ticks_without_command": min(self.ticks_without_command, 10 ** 6), "watchdog_trips": self.watchdog_trips,
+                "stale_commands": self.stale_commands}
