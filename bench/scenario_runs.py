@@ -2,8 +2,9 @@
 (router, simulator, controller and the scripted teleop, deterministic physics), each judged by its
 own checks on the simulator's ground truth.
 
-Prints one JSON line: per scenario, whether it passed, its figures (one per check) and the wall
-time it took; and the count passed. ``--tree DIR`` runs the scenarios of another checkout of the
+Prints one JSON line: per scenario, whether it passed (its checks, or for a script without
+checks such as the demo course, a clean exit), its figures (one per check), where the robot ended
+(x, y, heading) and the wall time it took; and the count passed. ``--tree DIR`` runs the scenarios of another checkout of the
 project with its own code (to compare a change with the code before it, in one run of this
 machine); ``--only`` names some. The walking scenarios are left out unless ``--walking`` (they
 take minutes each).
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -39,9 +41,12 @@ def run(tree: Path, name: str, timeout_s: float = 600.0) -> dict:
                          cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True,
                          timeout=timeout_s)
     lines = [line[line.index('{"scenario"'):] for line in out.stdout.splitlines() if '{"scenario"' in line]
-    figures = json.loads(lines[-1])["figures"] if lines else None
-    return {"passed": out.returncode == 0 and figures is not None, "figures": figures,
-            "wall_s": round(time.monotonic() - t0, 1), **({} if lines else {"output": out.stdout[-2000:] + out.stderr[-2000:]})}
+    figures = json.loads(lines[-1])["figures"] if lines else None  # None: a script without checks
+    end = re.search(r"\[up\] robot at x ([-+\d.]+) m, y ([-+\d.]+) m, heading ([-+\d.]+)°", out.stdout)
+    passed = out.returncode == 0 and (figures is not None or end is not None)
+    return {"passed": passed, "figures": figures,
+            "end": {"x_m": float(end[1]), "y_m": float(end[2]), "heading_deg": float(end[3])} if end else None,
+            "wall_s": round(time.monotonic() - t0, 1), **({} if passed else {"output": out.stdout[-2000:] + out.stderr[-2000:]})}
 
 
 def main() -> int:

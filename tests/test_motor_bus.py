@@ -9,6 +9,7 @@ import uuid
 
 import can
 import pytest
+from conftest import wait_until
 
 from services.emulators.motors import MotorEmulator
 from services.hardware import DeviceNotFoundError
@@ -91,6 +92,13 @@ def test_commands_at_1khz_all_reach_the_motors_and_the_replies_carry_their_state
     assert all(m.enabled for m in emu.motors.values())
     n = _run(bus, {"left_hip_pitch": (0.5, 0.0, 40.0, 1.0, 0.0), "left_knee": (1.0, 0.0, 60.0, 1.5, 0.0),
                    "left_wheel": (0.0, 10.0, 0.0, 0.5, 0.0)}, 0.5)
+    # The emulator runs in a thread of this process: on a loaded machine its last frames may land
+    # after _run's 20 ms; wait (bounded) for them and their replies rather than for a fixed time.
+    def landed():
+        bus.poll()
+        return all(emu.motors[can_id].commands >= n and bus.status[joint].replies >= n
+                   for joint, (can_id, _) in JOINTS.items())
+    wait_until(landed, 5.0)
     for joint, (can_id, model) in JOINTS.items():
         motor, status = emu.motors[can_id], bus.status[joint]
         assert motor.commands == n, joint  # every command frame arrived
