@@ -40,6 +40,17 @@ def _wait_line(proc, text: str, timeout_s: float) -> list[str]:
     raise AssertionError(f"{text!r} not printed:\n{''.join(lines[-30:])}")
 
 
+def _assert_course_driven(out: str, robot_id: str) -> None:
+    """The demo course ended where it goes (2 m forward, a quarter turn left, 2 m back: x 2 m,
+    y -2 m, heading 90°) within 10 cm and 5°, and no process of the robot is left."""
+    summary = next(line for line in out.splitlines() if line.startswith("[up] robot at"))
+    x = float(summary.split("x ")[1].split(" m")[0])
+    y = float(summary.split("y ")[1].split(" m")[0])
+    heading = float(summary.split("heading ")[1].split("°")[0])
+    assert math.hypot(x - 2.0, y + 2.0) < 0.1 and abs(heading - 90.0) < 5.0, out
+    assert _pids(robot_id) == []
+
+
 def test_up_drives_the_demo_course_and_stops_every_process():
     """The README's main job, in lockstep (deterministic). Real time on this shared 2-core machine
     depends on what else runs: a stall can end the course a metre short, so the real-time
@@ -53,12 +64,7 @@ def test_up_drives_the_demo_course_and_stops_every_process():
         proc.kill()
     assert proc.returncode == 0, out
     assert "stack live" in out and "t= 10.50 s  backward" in out and "'drive course' done" in out
-    summary = next(line for line in out.splitlines() if line.startswith("[up] robot at"))
-    x = float(summary.split("x ")[1].split(" m")[0])
-    y = float(summary.split("y ")[1].split(" m")[0])
-    heading = float(summary.split("heading ")[1].split("°")[0])
-    assert math.hypot(x - 2.0, y + 2.0) < 0.1 and abs(heading - 90.0) < 5.0, out
-    assert _pids(robot_id) == []
+    _assert_course_driven(out, robot_id)
 
 
 @pytest.mark.slow
@@ -87,12 +93,7 @@ def test_a_first_run_drives_the_course_on_the_python_tick_while_the_compiled_tic
     assert "building in the background" in out and "this run uses the Python tick" in out, out
     assert "balance tick in Python" in out, out  # the controller said which tick it runs
     assert proc.returncode == 0, out
-    summary = next(line for line in out.splitlines() if line.startswith("[up] robot at"))
-    x = float(summary.split("x ")[1].split(" m")[0])
-    y = float(summary.split("y ")[1].split(" m")[0])
-    heading = float(summary.split("heading ")[1].split("°")[0])
-    assert math.hypot(x - 2.0, y + 2.0) < 0.1 and abs(heading - 90.0) < 5.0, out
-    assert _pids(robot_id) == []
+    _assert_course_driven(out, robot_id)
 
 
 def _sigint_ignored():
