@@ -46,7 +46,7 @@ def _live_s(cache: Path | None, timeout_s: float = 180.0) -> tuple[float, bool]:
         for line in proc.stdout:
             if "[up] stack live" in line:
                 live = time.monotonic() - t0
-                building = _building(cache)
+                building = native.building(cache)
                 break
             if time.monotonic() - t0 > timeout_s:
                 break
@@ -60,29 +60,6 @@ def _live_s(cache: Path | None, timeout_s: float = 180.0) -> tuple[float, bool]:
     if live is None:
         raise RuntimeError(f"the stack was not live within {timeout_s:g} s")
     return live, building
-
-
-def _building(cache: Path | None) -> bool:
-    if cache is None:
-        return native.building()
-    old = os.environ.get("WHLEAPER_NATIVE_CACHE")
-    os.environ["WHLEAPER_NATIVE_CACHE"] = str(cache)
-    try:
-        return native.building()
-    finally:
-        if old is None:
-            os.environ.pop("WHLEAPER_NATIVE_CACHE")
-        else:
-            os.environ["WHLEAPER_NATIVE_CACHE"] = old
-
-
-def _stop_build(cache: Path) -> None:
-    """Stops a background build under ``cache`` (its lock file names the builder)."""
-    for lock in cache.glob("*.building"):
-        try:
-            os.killpg(int(lock.read_text().strip()), signal.SIGTERM)
-        except (OSError, ValueError):
-            pass
 
 
 def _summary(values: list[float]) -> dict:
@@ -103,7 +80,7 @@ def main() -> int:
             try:
                 live, built = _live_s(Path(tmp))
             finally:
-                _stop_build(Path(tmp))
+                native.stop_background_build(Path(tmp))
             first.append(live)
             building.append(built)
         progress(f"cached run {k + 1}/{args.runs} ...")

@@ -52,13 +52,11 @@ from whleaper.net.transport import (
     LatencyStats,
     Service,
     add_common_arguments,
-    check_op,
     freeze_heap,
     log,
     reply_error,
     reply_json,
 )
-from whleaper.wire.error_types import reportable
 from whleaper.wire.messages import (
     FAULT_HOT,
     FAULT_SILENT,
@@ -68,7 +66,7 @@ from whleaper.wire.messages import (
     decode_json,
     encode_state,
 )
-from whleaper.wire.schema import BRIDGE_RPC, check_request
+from whleaper.wire.schema import BRIDGE_RPC, check_op_request
 
 #: The emulate op's longest wait for the motor frames in flight to be counted (below the controller's 0.5 s "robot side lost").
 STATS_LANDING_S = 0.3
@@ -240,19 +238,10 @@ class Bridge(Service):
                 reply_json(query, self.handle(decode_json(payload.to_bytes() if payload is not None else b"{}", "bridge request")))
             except Exception as exc:  # noqa: BLE001 - an RPC never stops the bridge
                 self.count_error(exc)
-                reply_error(query, reportable(exc))
-
-    def count_error(self, exc: BaseException) -> None:
-        """Counted by the type a client is told (whleaper.wire.error_types)."""
-        super().count_error(reportable(exc))
-
-    #: The fields each op takes besides ``op`` (whleaper.wire.schema.BRIDGE_RPC, with their types);
-    #: any other is refused, nothing applied.
-    OP_FIELDS = BRIDGE_RPC.op_fields()
+                reply_error(query, exc)
 
     def handle(self, request: dict) -> dict:
-        op = check_op(request, self.OP_FIELDS)
-        check_request(BRIDGE_RPC, op, request, op)  # types, before anything is applied
+        op = check_op_request(BRIDGE_RPC, request)  # its fields and their types, before anything is applied
         if op == "enable":
             if self.estop:
                 raise InvalidInputError("enable: emergency stop latched (clear_estop first)")

@@ -39,12 +39,10 @@ from whleaper.net.transport import STATS_WINDOW, Service, add_common_arguments, 
 from whleaper.resources import POLICIES_DIR
 from whleaper.walking.policy import load_walk_policies
 from whleaper.walking.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT, WalkSettings, walk_settings
-from whleaper.wire.error_types import reportable
 from whleaper.wire.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
 from whleaper.wire.rpc import KinematicsService
 from whleaper.wire.schema import MODE_RPC, check_request
 
-POLICY_DIR = POLICIES_DIR
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
 
 
@@ -106,10 +104,6 @@ class ControllerService(Service):
         self.count_error(exc)
         if isinstance(exc, DecodeError):
             self.ctl.counters["decode_errors"] += 1
-
-    def count_error(self, exc: BaseException) -> None:
-        """Counted by the type a client is told (whleaper.wire.error_types)."""
-        super().count_error(reportable(exc))
 
     # --- main loop ----------------------------------------------------------------------------
 
@@ -195,7 +189,7 @@ class ControllerService(Service):
                                                                "mode request")))
             except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, the loop goes on
                 self._count(exc)
-                reply_error(query, reportable(exc))
+                reply_error(query, exc)
 
     # --- RPC ----------------------------------------------------------------------------------
 
@@ -261,7 +255,7 @@ class ControllerService(Service):
                 reply_json(query, self.kinematics.handle(name, request))
             except Exception as exc:  # noqa: BLE001 - never stop serving
                 self.count_error(exc)
-                reply_error(query, reportable(exc))
+                reply_error(query, exc)
             del query  # the query completes (its final reply goes out) when released
             self.rpc_served += 1
             spin_until = time.perf_counter() + RPC_SPIN_S
@@ -273,7 +267,7 @@ def main(argv=None) -> int:
     parser.add_argument("--walk-policy", type=Path, action="append",
                         help="a walking policy (.npz, repeatable: one per joint-lock configuration); "
                              "default: every walk_*.npz of --policy-dir")
-    parser.add_argument("--policy-dir", type=Path, default=POLICY_DIR,
+    parser.add_argument("--policy-dir", type=Path, default=POLICIES_DIR,
                         help="where the walking policies are found (default: the package's whleaper/policies/)")
     parser.add_argument("--walk-wheels", choices=WALK_WHEELS, default=WALK_WHEELS_DEFAULT,
                         help="the braked wheels around the walking policy: walking forward they hold its heading "

@@ -40,16 +40,14 @@ from whleaper.net.transport import (
     LatencyStats,
     Service,
     add_common_arguments,
-    check_op,
     freeze_heap,
     log,
     reply_error,
     reply_json,
 )
 from whleaper.sim.world import ImuNoise, SimWorld
-from whleaper.wire.error_types import reportable
 from whleaper.wire.messages import STATE_DAMPING, STATE_IMU_VALID, STATE_SUPPORTED, decode_json, encode_state
-from whleaper.wire.schema import POSE_FIELDS, SIM_RPC, check_request
+from whleaper.wire.schema import POSE_FIELDS, SIM_RPC, check_op_request
 
 TRUTH_EVERY = 10  # ticks between two ground-truth messages (100 Hz), sent while someone listens
 
@@ -141,21 +139,11 @@ class Simulator(Service):
                 reply_json(query, self.handle(request))
             except Exception as exc:  # noqa: BLE001 - an RPC never stops the simulator
                 self.count_error(exc)
-                reply_error(query, reportable(exc))
-
-    def count_error(self, exc: BaseException) -> None:
-        """Counted by the type a client is told (whleaper.wire.error_types)."""
-        super().count_error(reportable(exc))
-
-    #: The fields each op takes besides ``op`` (whleaper.wire.schema.SIM_RPC, with their types);
-    #: any other is refused (a misnamed field would otherwise be ignored silently: the lock request
-    #: once was, so nothing was locked).
-    OP_FIELDS = SIM_RPC.op_fields()
+                reply_error(query, exc)
 
     def handle(self, request: dict) -> dict:
         world = self.world
-        op = check_op(request, self.OP_FIELDS)
-        check_request(SIM_RPC, op, request, op)  # types, before anything is applied
+        op = check_op_request(SIM_RPC, request)  # its fields and their types, before anything is applied
         if op == "reset":
             if "seed" in request:  # the sensor noise's random sequence restarts from this seed
                 seed = request["seed"]
@@ -193,7 +181,7 @@ class Simulator(Service):
             if request.get("clear"):
                 self.stats.clear()
             return out
-        raise AssertionError(op)  # every op of OP_FIELDS is handled above
+        raise AssertionError(op)  # every op of SIM_RPC is handled above
 
 
 def main(argv=None) -> int:

@@ -73,23 +73,19 @@ def test_a_first_run_drives_the_course_on_the_python_tick_while_the_compiled_tic
     compiler: it starts the build in the background, and the stack goes live at once and drives
     the whole course on the Python tick (lockstep: the same course, the same end point). The
     build was still under way when the stack went live; it is stopped at the end."""
+    from whleaper.control import native
     cache = tmp_path / "cache"
     robot_id = f"up-{uuid.uuid4().hex[:6]}"
     proc = _whleaper("up", "--timing", "lockstep", "--port", str(free_port()), "--robot-id", robot_id,
                      env={**os.environ, "WHLEAPER_NATIVE_CACHE": str(cache)})
     try:
         lines = _wait_line(proc, "stack live", 120)
-        locks = list(cache.glob("*.building"))
-        assert len(locks) == 1, (list(cache.iterdir()) if cache.exists() else "no cache folder", "".join(lines))
+        assert native.building(cache), (list(cache.iterdir()) if cache.exists() else "no cache folder", "".join(lines))
         out, _ = proc.communicate(timeout=300)
         out = "".join(lines) + out
     finally:
         proc.kill()
-        for lock in cache.glob("*.building"):
-            try:
-                os.killpg(int(lock.read_text().strip()), signal.SIGTERM)
-            except (OSError, ValueError):
-                pass
+        native.stop_background_build(cache)
     assert "building in the background" in out and "this run uses the Python tick" in out, out
     assert "balance tick in Python" in out, out  # the controller said which tick it runs
     assert proc.returncode == 0, out

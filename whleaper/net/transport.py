@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from whleaper.errors import InvalidInputError
 from whleaper.modes.motors import clamp_command
 from whleaper.resources import ZENOH_CONFIG_DIR
+from whleaper.wire.error_types import reportable
 from whleaper.wire.keys import Keys
 from whleaper.wire.messages import DecodeError, decode_command, encode_json, error_reply
 
@@ -99,7 +99,8 @@ class Service:
                 "routers": sorted(str(z) for z in info.routers_zid())}
 
     def count_error(self, exc: BaseException) -> None:
-        self.errors[type(exc).__name__] += 1
+        """Counts a refused input by the type a client is told (whleaper.wire.error_types)."""
+        self.errors[type(reportable(exc)).__name__] += 1
 
     def close(self) -> None:
         try:
@@ -132,20 +133,8 @@ def reply_json(query: zenoh.Query, body: dict) -> None:
 
 
 def reply_error(query: zenoh.Query, exc: BaseException) -> None:
-    query.reply_err(encode_json(error_reply(exc)))
-
-
-def check_op(request: dict, op_fields: dict[str, set[str]]) -> str:
-    """The request's ``op``, after checking that it is one of ``op_fields`` and that the request
-    has no field that op does not take (InvalidInputError otherwise: a misnamed field is refused,
-    never ignored)."""
-    op = request.get("op")
-    if op not in op_fields:
-        raise InvalidInputError(f"op {op!r}: expected {', '.join(op_fields)}")
-    unknown = set(request) - op_fields[op] - {"op"}
-    if unknown:
-        raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(op_fields[op]) or 'none'}")
-    return op
+    """The error reply for ``exc``, of a type a client may be told (whleaper.wire.error_types)."""
+    query.reply_err(encode_json(error_reply(reportable(exc))))
 
 
 class LatencyStats:

@@ -110,7 +110,7 @@ class Rpc:
         raise KeyError(name)
 
     def op_fields(self) -> dict[str, set[str]]:
-        """The fields each op takes besides ``op`` (``whleaper.net.transport.check_op``'s table)."""
+        """The fields each op takes besides ``op``."""
         return {o.op: {m.name for m in o.request} for o in self.operations}
 
 
@@ -595,6 +595,23 @@ def check_request(rpc: Rpc, op: str, request: dict, what: str) -> None:
     """``request`` (without its ``op``) is as ``rpc``'s ``op`` takes it (see :func:`check_members`)."""
     body = {k: v for k, v in request.items() if not (rpc.by_op and k == "op")}
     check_members(rpc.op(op).request, body, what)
+
+
+def check_op_request(rpc: Rpc, request: dict) -> str:
+    """The ``op`` of a request to an RPC that takes one (``rpc/sim``, ``rpc/bridge``), after
+    checking that it is one of ``rpc``'s and that the request is as that op takes it: no field the
+    op does not take (a misnamed field is refused, never ignored), every required one, each of its
+    type. InvalidInputError otherwise, before anything is applied."""
+    op = request.get("op")
+    ops = [o.op for o in rpc.operations]
+    if op not in ops:
+        raise InvalidInputError(f"op {op!r}: expected {', '.join(ops)}")
+    names = {m.name for m in rpc.op(op).request}
+    unknown = set(request) - names - {"op"}
+    if unknown:
+        raise InvalidInputError(f"{op}: unknown fields {sorted(unknown)}; it takes {sorted(names) or 'none'}")
+    check_request(rpc, op, request, op)
+    return op
 
 
 def _problems(m: Member, value, path: str, present: frozenset[str], out: list[str]) -> None:

@@ -21,6 +21,7 @@ import importlib.util
 import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import sysconfig
@@ -67,14 +68,15 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("WHLEAPER_NATIVE_CACHE") or Path.home() / ".cache" / "whleaper")
 
 
-def library_path() -> Path:
-    """Where the build for this source, these flags and this ``pin`` version is cached."""
+def library_path(cache_dir: Path | None = None) -> Path:
+    """Where the build for this source, these flags and this ``pin`` version is cached (in
+    ``cache_dir``, default ``$WHLEAPER_NATIVE_CACHE`` or ``~/.cache/whleaper/``)."""
     key = hashlib.sha256()
     key.update(SOURCE.read_bytes())
     key.update("\0".join(compile_command(Path("OUT"))).encode())
     key.update(importlib.metadata.version("pin").encode())
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-    return _cache_dir() / f"{MODULE}-{key.hexdigest()[:16]}{suffix}"
+    return (cache_dir or _cache_dir()) / f"{MODULE}-{key.hexdigest()[:16]}{suffix}"
 
 
 def build(path: Path, nice: int = 0) -> None:
@@ -104,18 +106,36 @@ def _lock_path(path: Path) -> Path:
     return path.with_name(path.name + ".building")
 
 
-def building() -> bool:
-    """Whether a build of this source is under way (its lock file names a live process)."""
+def _builder(cache_dir: Path | None = None) -> int | None:
+    """The process building this source (its lock file names it), if it is alive."""
     try:
-        pid = int(_lock_path(library_path()).read_text().strip() or 0)
+        pid = int(_lock_path(library_path(cache_dir)).read_text().strip() or 0)
     except (OSError, ValueError):
-        return False
+        return None
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
-        return False
+        return None
     except PermissionError:
         pass
+    return pid
+
+
+def building(cache_dir: Path | None = None) -> bool:
+    """Whether a build of this source is under way (its lock file names a live process)."""
+    return _builder(cache_dir) is not None
+
+
+def stop_background_build(cache_dir: Path | None = None) -> bool:
+    """Stops a background build under way (its process group: the builder and its compiler);
+    True if there was one."""
+    pid = _builder(cache_dir)
+    if pid is None:
+        return False
+    try:
+        os.killpg(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return False
     return True
 
 
@@ -145,7 +165,7 @@ def build_locked(path: Path, nice: int = 0) -> bool:
     try:
         fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:
-        if building():
+        if building(path.parent):
             return False
         lock.unlink(missing_ok=True)  # a build that died left it
         return build_locked(path, nice)
@@ -158,6 +178,13 @@ def build_locked(path: Path, nice: int = 0) -> bool:
         return True
     finally:
         lock.unlink(missing_ok=True)
+
+
+def _ensure_built(path: Path, nice: int = 0) -> None:
+    """Builds ``path`` here, or waits for the process that is building it."""
+    build_locked(path, nice)
+    while not path.is_file() and building(path.parent):
+        time.sleep(0.5)
 
 
 def load(*, raise_errors: bool = False, background: bool = True):
@@ -177,9 +204,7 @@ def load(*, raise_errors: bool = False, background: bool = True):
             if background and not raise_errors:
                 start_background_build()
                 return None
-            build_locked(path)
-            while not path.is_file() and building():  # another process is building it
-                time.sleep(0.5)
+            _ensure_built(path)
         spec = importlib.util.spec_from_file_location(MODULE, path)
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
@@ -208,9 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     path = library_path()
     try:
-        build_locked(path, args.nice)
-        while not path.is_file() and building():
-            time.sleep(0.5)
+        _ensure_built(path, args.nice)
         load(raise_errors=True)
     except Exception as exc:  # report, exit non-zero: the Python tick still serves
         print(f"the native balance tick could not be built: {exc}", file=sys.stderr)
@@ -219,5 +242,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["available", "build", "building", "compile_command", "library_path", "load", "main",
+__all__ = ["available", "build", "building", "compile_command", "library_path", "load", "main", "stop_background_build",
            "start_background_build"]
