@@ -2,7 +2,11 @@
 telemetry.
 
     whleaper dashboard                                # http://127.0.0.1:8080, robot id 'whleaper'
-    whleaper dashboard --host 0.0.0.0 --port 8080     # reachable from the operator's machine
+    ssh -L 8080:127.0.0.1:8080 robot.local            # the operator's machine: the page over SSH
+    whleaper dashboard --host 0.0.0.0 --token new     # or served on the network behind a token
+
+Off loopback the page needs an access token (``--token``; clients/webgate.py): a ``--host`` that
+is not this machine only is refused without one (docs/security.md).
 
 It shows the robot in 3D in its estimated pose (joint angles from telemetry; base orientation from
 roll, pitch, yaw; position integrated from the forward speed along the yaw; the wheels on the
@@ -34,13 +38,15 @@ from collections import deque
 import numpy as np
 
 from clients.teleop import TeleopSender
+from clients.webgate import TokenGate, new_token
 from whleaper.model.joints import JOINT_NAMES
 from whleaper.model.params import DEFAULT_URDF_FILE
 from whleaper.model.robot import load_whleaper
 from whleaper.modes.motors import CommandLimits
 from whleaper.modes.teleop import TeleopLimits
 from whleaper.net.client import StackClient
-from whleaper.net.transport import add_common_arguments, interrupt_on_sigint, log
+from whleaper.net.processes import free_port
+from whleaper.net.transport import add_common_arguments, interrupt_on_sigint, is_loopback, log
 from whleaper.rotations import rpy_matrix, rpy_to_wxyz
 from whleaper.wire.messages import Mode, decode_telemetry
 
@@ -111,7 +117,9 @@ class PoseEstimate:
 
 class Dashboard:
     def __init__(self, client: StackClient, host: str = "127.0.0.1", port: int = 8080, rate_hz: float = 10.0,
-                 history_s: float = 10.0, client_id: int | None = None):
+                 history_s: float = 10.0, client_id: int | None = None, token: str | None = None):
+        """``token``: the page is served on ``host:port`` behind this access token
+        (:class:`clients.webgate.TokenGate`), viser itself on a loopback port."""
         import viser
         import yourdfpy
         from viser.extras import ViserUrdf
@@ -131,8 +139,14 @@ class Dashboard:
         self._stop = threading.Event()
         self.teleop = TeleopSender(client, self.client_id, take_control=False)  # takes control on "drive"
 
-        self.server = viser.ViserServer(host=host, port=port, label="Whleaper", verbose=False)
-        self.port = self.server.get_port()
+        self.gate = None
+        if token is None:
+            self.server = viser.ViserServer(host=host, port=port, label="Whleaper", verbose=False)
+            self.port = self.server.get_port()
+        else:
+            self.server = viser.ViserServer(host="127.0.0.1", port=free_port(), label="Whleaper", verbose=False)
+            self.gate = TokenGate(host, port, self.server.get_port(), token)
+            self.port = self.gate.start()
         self.server.scene.set_up_direction("+z")
         self.server.initial_camera.position = (1.3, -1.3, 0.9)
         self.server.initial_camera.look_at = (0.0, 0.0, 0.35)
@@ -234,7 +248,9 @@ class Dashboard:
             self.action.content = f"mode RPC {body} failed: `{exc}`"
 
     def emergency_stop(self) -> None:
-        """Teleop emergency stop (three messages: one may be lost) and the mode RPC's."""
+        """The ``estop`` key's emergency stop (an observer's certificate may put it), the teleop
+        one (three messages: one may be lost) and the mode RPC's."""
+        self.client.emergency_stop(f"dashboard {self.client_id}")
         self.teleop.update(estop=True)
         for _ in range(3):
             self._send_teleop()
@@ -249,7 +265,7 @@ class Dashboard:
     def _send_teleop(self) -> None:
         """One teleop message with the sliders' values (a take-over while one is pending)."""
         self.teleop.update(**{name: float(s.value) for name, s in self.sliders.items()})
-        self.teleop.send(time.monotonic())
+        self.teleop.send()
 
     # --- the refresh loop ---------------------------------------------------------------------
 
@@ -357,13 +373,19 @@ class Dashboard:
         self._stop.set()
         for sub in self._subs:
             sub.undeclare()
+        if self.gate is not None:
+            self.gate.stop()
         self.server.stop()
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="whleaper dashboard", description=__doc__.splitlines()[0])
     add_common_arguments(parser)
-    parser.add_argument("--host", default="127.0.0.1", help="address the page is served on (0.0.0.0: every interface)")
+    parser.add_argument("--host", default="127.0.0.1", help="address the page is served on (default: this machine "
+                        "only, reached from elsewhere by an SSH tunnel; any other needs --token)")
+    parser.add_argument("--token", default=os.environ.get("WHLEAPER_DASHBOARD_TOKEN") or None,
+                        help="serve the page behind this access token ('new': make one; default "
+                             "$WHLEAPER_DASHBOARD_TOKEN): the address to open is printed with it")
     parser.add_argument("--port", type=int, default=8080)
     parser.add_argument("--rate", type=float, default=10.0, help="page refresh rate [Hz] (the plots: a quarter of it)")
     parser.add_argument("--history", type=float, default=10.0, help="seconds shown in the plots")
@@ -371,19 +393,25 @@ def main(argv=None) -> int:
     parser.add_argument("--nice", type=int, default=10, help="scheduling niceness added to this process: the page "
                         "must never take a core from the control loop (0: none)")
     args = parser.parse_args(argv)
+    if not is_loopback(args.host) and not args.token:
+        parser.error(f"--host {args.host}: anyone who reaches that address would get the robot's controls; "
+                     "give --token (--token new makes one), or keep the page on loopback and open it through "
+                     "`ssh -L 8080:127.0.0.1:8080 <robot>` (docs/security.md)")
+    token = new_token() if args.token == "new" else args.token
     interrupt_on_sigint()
     if args.nice:
         os.nice(args.nice)
     client = StackClient.from_args(args)
     try:
-        dash = Dashboard(client, args.host, args.port, args.rate, args.history)
+        dash = Dashboard(client, args.host, args.port, args.rate, args.history, token=token)
     except OSError as exc:  # the port taken
         log(NAME, f"cannot serve on {args.host}:{args.port}: {exc}")
         client.close()
         return 2
-    print(f"READY {NAME} http://{args.host}:{dash.port}", flush=True)
-    log(NAME, f"open http://{'127.0.0.1' if args.host in ('0.0.0.0', '::') else args.host}:{dash.port} "
-        f"(robot id {args.robot_id!r})")
+    query = f"/?token={token}" if token else ""
+    print(f"READY {NAME} http://{args.host}:{dash.port}{query}", flush=True)
+    shown = "<this machine's address>" if args.host in ("0.0.0.0", "::") else args.host
+    log(NAME, f"open http://{shown}:{dash.port}{query} (robot id {args.robot_id!r})")
     try:
         dash.run(report_every_s=args.report_every)
     except KeyboardInterrupt:

@@ -39,7 +39,7 @@ STREAM_GAP_S = 0.5  # [s of robot time] a recording missing a 100 Hz stream this
 
 
 class TeleopSender:
-    """The message this client sends, updated by an input source, sent with a fresh seq."""
+    """The message this client sends, updated by an input source (StackClient stamps its seq and t_s)."""
 
     def __init__(self, client: StackClient, client_id: int, take_control: bool = True):
         """``take_control``: the first messages take teleop control (else only after
@@ -55,13 +55,12 @@ class TeleopSender:
             self._take_control_left = 10
         self.msg = replace(self.msg, **{k: v for k, v in fields.items() if k != "take_control"})
 
-    def send(self, t_s: float) -> None:
+    def send(self) -> None:
         take = self._take_control_left > 0
         self._take_control_left -= take
-        msg = replace(self.msg, seq=self.msg.seq + 1, t_s=t_s, take_control=take)
-        self.client.send_teleop(msg)
+        self.client.send_teleop(replace(self.msg, take_control=take))
         # A mode request is an edge: ask once, then send "no request" so the same mode can be asked again.
-        self.msg = replace(msg, mode_request=Mode.NONE, clear_estop=False)
+        self.msg = replace(self.msg, mode_request=Mode.NONE, clear_estop=False)
 
 
 def _describe(entry: Entry) -> str:
@@ -137,7 +136,7 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
             if tel is not None and time.monotonic() - last_sent > RESEND_S:
                 # Telemetry is late or lost: keep sending, or the controller's teleop timeout
                 # would ramp the script's speeds to zero.
-                sender.send(tel["t_s"])
+                sender.send()
                 last_sent = time.monotonic()
             time.sleep(0.002)
             continue
@@ -171,10 +170,10 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
                 log(NAME, f"t={entry.t:6.2f} s  refused: {exc}")
         sent += 1
         if sent % 2 == 1:  # telemetry is 100 Hz of robot time: teleop at 50 Hz
-            sender.send(tel["t_s"])
+            sender.send()
             last_sent = time.monotonic()
         if t >= timeline.duration_s:
-            sender.send(tel["t_s"])
+            sender.send()
             break
     final = client.telemetry[-1]
     client.recording = None
@@ -268,7 +267,7 @@ def run_interactive(client: StackClient, source, client_id: int, rate_hz: float 
         if fields:
             sender.update(**fields)
         tel = client.telemetry[-1] if client.telemetry else None
-        sender.send(tel["t_s"] if tel else 0.0)
+        sender.send()
         if hasattr(source, "show") and tel is not None:
             source.show(tel)
         next_t += period

@@ -1,6 +1,6 @@
 """The controller process: answers every state with a command, at the robot side's pace.
 
-It subscribes ``state`` and ``teleop``, publishes ``command`` (one per state), ``telemetry``
+It subscribes ``state``, ``teleop`` and ``estop``, publishes ``command`` (one per state), ``telemetry``
 (100 Hz) and ``events``, and serves ``rpc/mode`` and the kinematics RPC ``rpc/kinematics/<query>``.
 The logic is :class:`whleaper.modes.controller.Controller`; this file only moves bytes:
 
@@ -10,7 +10,9 @@ The logic is :class:`whleaper.modes.controller.Controller`; this file only moves
 - kinematics queries run in a worker thread with their own model data, beside the loop.
 
 Every payload that fails to decode is counted (telemetry ``decode_errors``, ``rpc/mode`` status)
-and dropped; the service keeps running. It starts in DAMP, whatever it was doing before a restart.
+and dropped; the service keeps running. Teleop messages pass :class:`TeleopGate` first (replayed
+and stale ones are dropped and counted); a sample on ``estop`` latches the emergency stop, whatever
+its payload. It starts in DAMP, whatever it was doing before a restart.
 
     python -m services.controller [--robot-id ID] [--connect …]
 """
@@ -34,14 +36,14 @@ from whleaper.errors import InvalidInputError
 from whleaper.model.robot import load_whleaper
 from whleaper.modes.controller import Controller, ControllerSettings
 from whleaper.modes.manoeuvres import make_manoeuvre
-from whleaper.modes.teleop import parse_mode
+from whleaper.modes.teleop import TeleopGate, parse_mode
 from whleaper.net.transport import STATS_WINDOW, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
 from whleaper.resources import POLICIES_DIR
 from whleaper.walking.policy import load_walk_policies
 from whleaper.walking.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT, WalkSettings, walk_settings
 from whleaper.wire.messages import DecodeError, Mode, decode_json, decode_state, decode_teleop, encode_command
 from whleaper.wire.rpc import KinematicsService
-from whleaper.wire.schema import MODE_RPC, check_request
+from whleaper.wire.schema import ESTOP_MESSAGE, MODE_RPC, check_members, check_request
 
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
 
@@ -78,6 +80,9 @@ class ControllerService(Service):
         # Channels, not callbacks: zenoh's threads fill them without the GIL; the loop polls them.
         self.state_sub = self.session.declare_subscriber(k.state, zenoh.handlers.RingChannel(256))
         self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(1024))
+        self.teleop_gate = TeleopGate()
+        self._stale_reported = 0  # stale teleop messages already reported in an event
+        self.estop_sub = self.session.declare_subscriber(k.estop, zenoh.handlers.RingChannel(64))
         self.mode_rpc = self.session.declare_queryable(k.mode, zenoh.handlers.FifoChannel(64))
         self.kinematics_rpc = self.session.declare_queryable(k.kinematics("*"), zenoh.handlers.FifoChannel(256))
         self.worker = threading.Thread(target=self._serve_kinematics, name="kinematics-rpc", daemon=True)
@@ -165,13 +170,32 @@ class ControllerService(Service):
 
     def _drain_teleop(self) -> None:
         while True:
+            sample = self.estop_sub.try_recv()
+            if sample is None:
+                break
+            try:
+                body = decode_json(sample.payload.to_bytes(), "emergency stop")
+                check_members(ESTOP_MESSAGE, body, "emergency stop")
+                source = body.get("source", "")
+            except InvalidInputError as exc:  # counted, and obeyed all the same: stopping is always safe
+                self._count(exc)
+                source = "a malformed message"
+            self.ctl.emergency_stop(f"the estop key ({source or 'no source given'})")
+        gate = self.teleop_gate
+        while True:
             sample = self.teleop_sub.try_recv()
             if sample is None:
-                return
+                break
             try:
-                self.ctl.on_teleop(decode_teleop(sample.payload.to_bytes()))
+                msg = decode_teleop(sample.payload.to_bytes())
             except DecodeError as exc:
                 self._count(exc)
+                continue
+            if gate.admit(msg, time.time()):
+                self.ctl.on_teleop(msg)
+        if gate.stale > self._stale_reported and (self._stale_reported == 0 or gate.stale >= 2 * self._stale_reported):
+            self._stale_reported = gate.stale  # the 1st, 2nd, 4th, 8th …: a clock off by seconds is told, not flooded
+            self.ctl.report_stale_teleop(gate.stale, gate.replayed, gate.last_offset_s, gate.bound_s)
 
     def _after_tick(self) -> None:
         ctl = self.ctl
@@ -223,7 +247,8 @@ class ControllerService(Service):
                    slope_deg=math.degrees(ctl.core.slope_rad), fallen=ctl.fallen,
                    counters={**ctl.counters, "wheel_slip_ticks": ctl.core.estimator.slip_ticks},
                    errors=dict(self.errors), dropped_states=self.dropped_states, teleop_holder=ctl.teleop.holder,
-                   teleop_timed_out=ctl.teleop.timed_out, t_s=ctl.t_s, rpc_served=self.rpc_served,
+                   teleop_timed_out=ctl.teleop.timed_out, teleop_dropped=self.teleop_gate.counters(),
+                   t_s=ctl.t_s, rpc_served=self.rpc_served,
                    zenoh=self.links())
         if request.get("stats"):
             lat = np.array(self.compute_us) if self.compute_us else np.zeros(1)

@@ -80,7 +80,11 @@ def main(argv=None) -> int:
     parser.add_argument("--robot-id", default="whleaper")
     parser.add_argument("--port", type=int, default=7447, help="router port on loopback")
     parser.add_argument("--router-listen", action="append", metavar="ENDPOINT",
-                        help="router endpoints (default tcp/127.0.0.1:PORT; e.g. tcp/0.0.0.0:7447 for an operator station)")
+                        help="the router's loopback endpoints (default tcp/127.0.0.1:PORT)")
+    parser.add_argument("--tls-listen", action="append", metavar="ENDPOINT", default=[],
+                        help="also take operator stations over mutual TLS here, e.g. tls/0.0.0.0:7448 "
+                             "(with --certs; docs/security.md)")
+    parser.add_argument("--certs", type=Path, metavar="DIR", help="the robot's certificate bundle (whleaper certs)")
     parser.add_argument("--config", type=Path, help="zenoh configuration of the services")
     parser.add_argument("--control-cpus", metavar="LIST", help="pin the router, simulator or bridge and controller to "
                         "these CPUs (e.g. 0, or 2-3) and every other process to the rest, so a dashboard or browser "
@@ -89,7 +93,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
     parser.add_argument("--csv", type=Path, help="scenario: write its recorded ground truth to this CSV")
     parser.add_argument("--dashboard", action="store_true", help="also serve the operator's page (whleaper dashboard)")
-    parser.add_argument("--dashboard-host", default="127.0.0.1", help="the page's address (0.0.0.0: the operator's machine)")
+    parser.add_argument("--dashboard-host", default="127.0.0.1", help="the page's address (default this machine only: "
+                        "open it from elsewhere through an SSH tunnel; any other needs --dashboard-token)")
+    parser.add_argument("--dashboard-token", help="the page's access token ('new': make one; docs/security.md)")
     parser.add_argument("--dashboard-port", type=int, default=8080)
     parser.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message of the run into this "
                         "MCAP file (the recorder starts before the teleop client and stops first)")
@@ -109,6 +115,9 @@ def main(argv=None) -> int:
             print(f"[up] no scenario {args.scenario!r}; scenarios are {names}", file=sys.stderr)
             return 2
     check_robot_id(args.robot_id)
+    if args.tls_listen and args.certs is None:
+        print("[up] --tls-listen needs --certs DIR (the robot's bundle: `whleaper certs DIR`, docs/security.md)", file=sys.stderr)
+        return 2
     try:
         control_cpus = parse_cpus(args.control_cpus) if args.control_cpus is not None else None
     except ValueError as exc:
@@ -120,7 +129,7 @@ def main(argv=None) -> int:
         args.no_teleop, args.keep = True, True  # the scripts drive the simulator (its support, its terrain)
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
                   controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [],
-                  config=args.config, router_listen=args.router_listen,
+                  config=args.config, router_listen=args.router_listen, certs=args.certs, tls_listen=args.tls_listen,
                   robot_side=args.robot, control_cpus=control_cpus, native_build="background", bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     interrupt_on_sigint()
@@ -131,7 +140,8 @@ def main(argv=None) -> int:
     try:
         side = {"simulator": f"simulator ({args.timing})", "emulated-hardware": "hardware bridge (emulated devices)",
                 "hardware": "hardware bridge (the robot's devices)"}[args.robot]
-        print(f"[up] starting router (tcp/127.0.0.1:{args.port}), {side} and controller, "
+        tls = f", operator stations on {', '.join(args.tls_listen)} (mutual TLS)" if args.tls_listen else ""
+        print(f"[up] starting router (tcp/127.0.0.1:{args.port}{tls}), {side} and controller, "
               f"robot id {args.robot_id!r}", flush=True)
         stack.__enter__()
         print(f"[up] stack live in {time.monotonic() - t0:.1f} s", flush=True)
@@ -147,7 +157,8 @@ def main(argv=None) -> int:
                   "Ctrl-C stops", flush=True)
         if args.dashboard:
             page = stack.start_child("dashboard", "clients.dashboard", stack.common() + [
-                "--host", args.dashboard_host, "--port", str(args.dashboard_port)])
+                "--host", args.dashboard_host, "--port", str(args.dashboard_port)]
+                + (["--token", args.dashboard_token] if args.dashboard_token else []))
             url = page.wait_ready(stack.ready_timeout_s).split()[-1]
             print(f"[up] dashboard on {url}", flush=True)
         if args.record is not None:

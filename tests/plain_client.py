@@ -33,7 +33,7 @@ MODES = {1: "DAMP", 2: "STAND", 3: "SLIDE", 4: "WALK", 5: "JUMP"}
 
 def teleop_payload(seq: int, speed: float = 0.0) -> bytes:
     v = dict(NOMINAL, speed=speed)
-    return TELEOP.pack(1, 3, TAKE_CONTROL, seq, time.monotonic(), v["speed"], v["yaw_rate"], v["height"], v["roll"],
+    return TELEOP.pack(1, 3, TAKE_CONTROL, seq, time.time(), v["speed"], v["yaw_rate"], v["height"], v["roll"],
                        v["split"], v["heading"], v["twist"], v["lateral"], CLIENT_ID, 0)
 
 

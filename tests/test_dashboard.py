@@ -6,6 +6,8 @@ telemetry decimated for display, the planar pose integrated from the speed, the 
 import math
 import os
 import re
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -185,3 +187,40 @@ def test_the_page_shows_the_robot_live_and_its_emergency_stop_puts_the_controlle
         driver.save_screenshot(str(ARTIFACTS / "dashboard-estop.png"))
     assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
     assert "dashboard" not in stack.dead()
+
+
+@pytest.mark.process
+def test_the_dashboard_refuses_a_network_address_without_an_access_token():
+    out = subprocess.run([sys.executable, "-m", "clients.dashboard", "--host", "0.0.0.0", "--port", str(free_port())],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "--token" in out.stderr and "ssh -L" in out.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.process
+def test_the_page_behind_a_token_gives_no_controls_without_it():
+    """The dashboard served behind an access token: a browser without the token gets the refusal
+    page (no 3D view, no buttons); with ``?token=…`` it gets the controls, and its cookie then
+    lets the page's own requests (its websocket) through."""
+    try:
+        find_chromium()
+    except BrowserNotFoundError as exc:
+        pytest.fail(f"the dashboard's browser test needs Chromium: {exc}")
+    from selenium.webdriver.common.by import By
+    token = "t0ken-" + os.urandom(8).hex()
+    with Stack(controller=False, simulator=False) as stack:
+        port = free_port()
+        dash = stack.start_child("dashboard", "clients.dashboard", stack.common() + ["--port", str(port), "--token", token])
+        url = dash.wait_ready(60.0).split()[-1]
+        assert url == f"http://127.0.0.1:{port}/?token={token}"
+        bare = f"http://127.0.0.1:{port}/"
+        with headless_chromium(bare) as driver:
+            assert "needs its access token" in driver.find_element(By.TAG_NAME, "body").text
+            assert driver.find_elements(By.TAG_NAME, "button") == [] and driver.find_elements(By.TAG_NAME, "canvas") == []
+            driver.get(f"{bare}?token=wrong")
+            assert driver.find_elements(By.TAG_NAME, "button") == []
+            driver.get(url)
+            wait_until(lambda: driver.find_elements(By.XPATH, "//button[normalize-space(.)='EMERGENCY STOP']"), 180.0)
+            assert driver.find_elements(By.TAG_NAME, "canvas")  # the 3D view, over the page's websocket
+        assert "dashboard" not in stack.dead()

@@ -133,7 +133,7 @@ def recorded(tmp_path_factory) -> Recorded:
             seq, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < RECORD_S:  # the test holds teleop control at ~50 Hz, numbered 1, 2, …
                 seq += 1
-                client.send_teleop(m.Teleop(client_id=TELEOP_CLIENT, seq=seq, t_s=time.monotonic() - t0))
+                client.send_teleop(m.Teleop(client_id=TELEOP_CLIENT, seq=seq))
                 if seq == 250:
                     for payload in junk:
                         junk_pub.put(payload)

@@ -8,6 +8,8 @@
 - ``whleaper pendulum``: loads the model and prints, at a few poses, the equivalent pendulum and
   the LQR gains the controller would use there.
 - ``whleaper urdf``: regenerates the URDF from the parameter file.
+- ``whleaper certs DIR``: the robot's certificate authority and the certificates of the robot,
+  its operators and observers, for running on a network (docs/security.md).
 
 The process commands are imported only when used: the library itself never imports zenoh or
 pybullet.
@@ -19,6 +21,7 @@ import argparse
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -86,6 +89,22 @@ def cmd_pendulum(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certs(args: argparse.Namespace) -> int:
+    from whleaper.errors import InvalidInputError
+    from whleaper.net.security import make_certificates
+    try:
+        bundles = make_certificates(args.dir, args.host, args.operator, args.observer, args.days)
+    except InvalidInputError as exc:
+        print(f"whleaper certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"authority: {args.dir / 'ca'} (ca.key signs new certificates: keep it off the operator stations)")
+    for bundle in bundles:
+        print(f"{bundle.common_name():>8}: {bundle.directory} (ca.pem, cert.pem, key.pem)")
+    if not bundles:
+        print("nothing new: give --operator NAME, --observer NAME or --host to make more")
+    return 0
+
+
 def cmd_urdf(args: argparse.Namespace) -> int:
     return description.main(["--params", str(args.params), "--out", str(args.out)])
 
@@ -125,6 +144,17 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--params", default=description.DEFAULT_PARAMETER_FILE)
     u.add_argument("--out", default=description.DEFAULT_URDF_FILE)
     u.set_defaults(func=cmd_urdf)
+    c = sub.add_parser("certs", help="make the certificates for running on a network (docs/security.md)",
+                       description="Makes (once) a certificate authority in DIR/ca, the robot's bundle in DIR/robot "
+                       "(its router's TLS certificate) and a bundle per operator and observer "
+                       "(DIR/operator-NAME, DIR/observer-NAME): copy each bundle to its machine.")
+    c.add_argument("dir", type=Path, help="where the authority and the bundles go")
+    c.add_argument("--host", action="append", default=[], help="a name or address operators reach the robot by "
+                   "(repeatable; the robot's certificate is made again with them)")
+    c.add_argument("--operator", action="append", default=[], metavar="NAME", help="an operator's bundle (repeatable)")
+    c.add_argument("--observer", action="append", default=[], metavar="NAME", help="an observer's bundle (repeatable)")
+    c.add_argument("--days", type=int, default=3650, help="validity of new certificates")
+    c.set_defaults(func=cmd_certs)
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -272,6 +272,13 @@ class Controller:
         if self.mode != Mode.DAMP:
             self._enter(Mode.DAMP, f"emergency stop from {source}")
 
+    def report_stale_teleop(self, stale: int, replayed: int, offset_s: float, bound_s: float) -> None:
+        """An event: teleop messages were dropped as stale (the service's TeleopGate), the latest
+        stamped ``offset_s`` from this computer's clock."""
+        self._event("teleop_dropped", f"{stale} teleop message(s) dropped as stale: the latest stamped {offset_s:+.2f} s "
+                    f"from the controller's clock (bound ±{bound_s:g} s); synchronise the clocks (chrony)",
+                    stale=stale, replayed=replayed)
+
     def damp(self, reason: str) -> None:
         """Goes to DAMP (from any mode) for ``reason``."""
         if self.mode != Mode.DAMP:

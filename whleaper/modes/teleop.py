@@ -10,6 +10,11 @@ Control is never handed back: the holder keeps it, silent or not, until another 
 
 Time here is robot time (the state's stamp): the robot side is the clock, so limits, ramps and the
 timeout behave the same in real time and in lockstep simulation.
+
+Before a message reaches the filter, :class:`TeleopGate` drops a replayed one (its ``seq`` does not
+advance past the client's last) and a stale one (its ``t_s``, the sender's UNIX time, further than
+``TELEOP_CLOCK_BOUND_S`` from the controller's): both counted. An emergency stop passes the gate
+whatever its stamp: stopping is always obeyed.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from dataclasses import dataclass, field
 
 from whleaper.control.ik import PoseCommand
 from whleaper.errors import InvalidInputError
-from whleaper.wire.messages import TELEOP_LIMITS, TELEOP_TIMEOUT_S, Limit, Mode, Teleop
+from whleaper.wire.messages import TELEOP_CLOCK_BOUND_S, TELEOP_LIMITS, TELEOP_TIMEOUT_S, Limit, Mode, Teleop
 
 
 def _default_limits() -> dict[str, Limit]:
@@ -107,6 +112,46 @@ class TeleopFilter:
         v = self.values
         return PoseCommand(base_height_m=v["height_m"], base_roll_rad=v["roll_rad"], leg_split_m=v["split_m"],
                            wheel_heading_rad=v["heading_rad"], base_twist_rad=v["twist_rad"])
+
+
+class TeleopGate:
+    """Drops replayed and stale teleop messages, per client, before they are used.
+
+    A client's messages must carry a ``seq`` that advances past its last admitted one (a repeat
+    or an older one is a replay) and a ``t_s`` within ``bound_s`` of the controller's UNIX clock
+    (``now_s``; the stations' clocks are kept synchronised, docs/security.md). A client that
+    restarts counts its ``seq`` from 1 again: that is admitted when its ``t_s`` is more than
+    ``bound_s`` after the client's last admitted message, which no recorded message can be. At
+    most ``max_clients`` are remembered (the least recently admitted forgotten first), so a flood
+    of client ids cannot grow the table."""
+
+    def __init__(self, bound_s: float = TELEOP_CLOCK_BOUND_S, max_clients: int = 256):
+        self.bound_s, self.max_clients = bound_s, max_clients
+        self._last: dict[int, tuple[int, float]] = {}  # client id -> (seq, t_s) of its last admitted message
+        self.replayed = 0
+        self.stale = 0
+        self.last_offset_s: float | None = None  # t_s - now_s of the latest stale message
+
+    def admit(self, msg: Teleop, now_s: float) -> bool:
+        """Whether ``msg``, arriving at controller time ``now_s`` (UNIX seconds), may be used. An
+        emergency stop always may (a stale or replayed one is not counted as dropped)."""
+        offset = msg.t_s - now_s
+        if not abs(offset) <= self.bound_s:  # also NaN
+            self.stale += not msg.estop
+            self.last_offset_s = offset
+            return msg.estop
+        last = self._last.get(msg.client_id)
+        if last is not None and msg.seq <= last[0] and msg.t_s <= last[1] + self.bound_s:
+            self.replayed += not msg.estop
+            return msg.estop
+        self._last.pop(msg.client_id, None)
+        self._last[msg.client_id] = (msg.seq, msg.t_s)
+        if len(self._last) > self.max_clients:
+            del self._last[next(iter(self._last))]
+        return True
+
+    def counters(self) -> dict:
+        return {"replayed": self.replayed, "stale": self.stale}
 
 
 def parse_mode(name) -> Mode:

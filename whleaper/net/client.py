@@ -14,10 +14,11 @@ import argparse
 import os
 import time
 from collections import deque
+from dataclasses import replace
 
 import zenoh
 
-from whleaper.net.transport import DEFAULT_CONFIG, make_config
+from whleaper.net.transport import make_config
 from whleaper.wire.keys import Keys
 from whleaper.wire.messages import DecodeError, Teleop, decode_json, decode_telemetry, encode_json, encode_teleop
 
@@ -46,12 +47,18 @@ def _error_reply(key: str, timeout_s: float, payload: bytes) -> Exception:
     return RpcError(str(err.get("type", "Error")), str(err.get("message", "")))
 
 
+#: The last teleop seq sent per client id by this process (shared by its StackClients).
+_TELEOP_SEQ: dict[int, int] = {}
+
+
 class StackClient:
-    def __init__(self, robot_id: str = "whleaper", connect: list[str] | None = None, config=DEFAULT_CONFIG,
+    def __init__(self, robot_id: str = "whleaper", connect: list[str] | None = None, config=None,
                  listen: list[str] | None = None, telemetry: bool = False, events: bool = False,
-                 truth: bool = False):
+                 truth: bool = False, certs=None):
+        """``config``: a zenoh json5 file (default local.json5, network.json5 with ``certs``);
+        ``certs``: this station's bundle, to reach a robot over mutual TLS (docs/security.md)."""
         self.keys = Keys(robot_id)
-        self.session = zenoh.open(make_config(config, connect, listen))
+        self.session = zenoh.open(make_config(config, connect, listen, certs=certs))
         self._teleop_pub = None
         self.telemetry: deque = deque(maxlen=2000)  # decoded telemetry, newest last
         self.events: deque = deque(maxlen=2000)
@@ -75,7 +82,7 @@ class StackClient:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, **kwargs) -> StackClient:
-        return cls(args.robot_id, args.connect, args.config, args.listen, **kwargs)
+        return cls(args.robot_id, args.connect, args.config, args.listen, certs=args.certs, **kwargs)
 
     def _on_telemetry(self, sample) -> None:
         try:
@@ -140,10 +147,22 @@ class StackClient:
     def kinematics(self, query: str, **fields) -> dict:
         return self.call(self.keys.kinematics(query), fields)
 
-    def send_teleop(self, msg: Teleop) -> None:
+    def send_teleop(self, msg: Teleop) -> Teleop:
+        """Sends ``msg`` stamped as the controller requires (docs/protocol.md): ``t_s`` this
+        machine's UNIX time, and ``seq`` the next of its client id in this process (or the
+        message's own, if it set one, and later stamps go on past it). Returns what was sent."""
         if self._teleop_pub is None:
             self._teleop_pub = self.session.declare_publisher(self.keys.teleop)
-        self._teleop_pub.put(encode_teleop(msg))
+        seq = msg.seq or _TELEOP_SEQ.get(msg.client_id, 0) + 1
+        _TELEOP_SEQ[msg.client_id] = max(seq, _TELEOP_SEQ.get(msg.client_id, 0))
+        sent = replace(msg, seq=seq, t_s=time.time())
+        self._teleop_pub.put(encode_teleop(sent))
+        return sent
+
+    def emergency_stop(self, source: str = "") -> None:
+        """Puts the emergency stop (key ``estop``): the controller latches it and damps. Every
+        authenticated role may, an observer too; ``source`` goes into the controller's event."""
+        self.session.put(self.keys.estop, encode_json({"source": source} if source else {}))
 
     def wait_telemetry(self, predicate, timeout_s: float) -> dict | None:
         """The first telemetry (newest first) satisfying ``predicate``, waiting up to ``timeout_s``."""

@@ -187,13 +187,18 @@ class Stack:
     clients, ``stack.robot_id`` the key space. ``native_build``: with ``"wait"`` (tests, benches)
     the compiled tick is built before the controller starts, if it is not built yet; with
     ``"background"`` (``whleaper up``) the build starts in the background and the controller
-    starts at once on the Python tick (the next start uses the compiled one)."""
+    starts at once on the Python tick (the next start uses the compiled one).
+
+    ``certs`` (the robot's bundle) and ``tls_listen`` (e.g. ``tls/0.0.0.0:7448``): the router also
+    takes operator stations over mutual TLS, with the rights per role (docs/security.md); the
+    stack's own processes stay on loopback TCP."""
 
     def __init__(self, timing: str = "lockstep", robot_id: str | None = None, port: int | None = None,
                  sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
                  controller: bool = True, simulator: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
                  router_listen: list[str] | None = None, robot_side: str = "simulator", bridge_args: list[str] = (),
-                 control_cpus: frozenset[int] | None = None, native_build: str = "wait"):
+                 control_cpus: frozenset[int] | None = None, native_build: str = "wait",
+                 certs: Path | None = None, tls_listen: list[str] = ()):
         if native_build not in ("wait", "background"):
             raise ValueError(f"native_build {native_build!r}: expected wait or background")
         self.native_build = native_build
@@ -208,6 +213,9 @@ class Stack:
         self.with_controller, self.with_simulator = controller, simulator
         self.config = config
         self.router_listen = router_listen or [self.connect]
+        self.certs, self.tls_listen = certs, list(tls_listen)
+        if self.tls_listen and certs is None:
+            raise ValueError("tls_listen needs certs (the robot's bundle)")
         self.children: dict[str, ChildProcess] = {}
         self.control_cpus = _usable(control_cpus, "control_cpus") if control_cpus is not None else None
 
@@ -235,7 +243,9 @@ class Stack:
             from whleaper.control import native
             native.load(background=self.native_build == "background")  # not inside the controller's start-up
         try:
-            router_args = [a for ep in self.router_listen for a in ("--listen", ep)]
+            router_args = [a for ep in self.router_listen + self.tls_listen for a in ("--listen", ep)]
+            if self.certs is not None:
+                router_args += ["--certs", str(self.certs), "--robot-id", self.robot_id]
             self.start_child("router", "services.router", router_args).wait_ready(self.ready_timeout_s)
             if not self.with_simulator:
                 sim = None

@@ -3,6 +3,8 @@
 Every process is its own zenoh session (docs/design.md §2). ``--config`` picks a json5 file (default
 ``whleaper/net/config/local.json5``: loopback only, multicast scouting off, connect to the stack's
 router); ``--connect``/``--listen`` replace its endpoints; ``--robot-id`` picks the key space.
+``--certs DIR`` (a bundle from ``whleaper certs``) makes the process a client of a robot's router
+over mutual TLS, with ``whleaper/net/config/network.json5`` as its default (docs/security.md).
 
 Readiness: a service prints ``READY <name>`` on stdout (and declares a liveliness token
 ``whleaper/<id>/alive/<name>``) once everything it serves is declared; the launcher and the tests
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import ipaddress
 import json
 import os
 import signal
@@ -36,6 +39,7 @@ from whleaper.wire.messages import DecodeError, decode_command, encode_json, err
 
 CONFIG_DIR = ZENOH_CONFIG_DIR
 DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
+NETWORK_CONFIG = CONFIG_DIR / "network.json5"  # an operator station: a TLS client of the robot's router
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 #: Timing samples a service keeps for its statistics (the latest 10 min at 1 kHz): bounded, so a
 #: service that runs for days does not grow.
@@ -45,16 +49,47 @@ STATS_WINDOW = 600_000
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot-id", default=os.environ.get("WHLEAPER_ROBOT_ID", "whleaper"),
                         help="key space whleaper/<robot id>/… (default: $WHLEAPER_ROBOT_ID or 'whleaper')")
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="zenoh json5 configuration")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="zenoh json5 configuration (default: local.json5, or network.json5 with --certs)")
+    parser.add_argument("--certs", type=Path, default=os.environ.get("WHLEAPER_CERTS") or None, metavar="DIR",
+                        help="this station's certificate bundle (ca.pem, cert.pem, key.pem from `whleaper certs`): "
+                             "connect to the robot over mutual TLS, e.g. --connect tls/robot.local:7448 "
+                             "(default: $WHLEAPER_CERTS)")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the config's)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to listen on (repeatable; replaces the config's)")
 
 
-def make_config(path: Path = DEFAULT_CONFIG, connect: list[str] | None = None, listen: list[str] | None = None,
-                mode: str | None = None) -> zenoh.Config:
+def _host(endpoint: str) -> str:
+    """``tcp/127.0.0.1:7447`` → ``127.0.0.1``; ``tcp/[::1]:7447`` → ``::1``."""
+    address = endpoint.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
+    host = address.rsplit(":", 1)[0]
+    return host.strip("[]")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether a zenoh endpoint (``tcp/127.0.0.1:7447``) or a bare host (``::1``) is this machine only."""
+    host = _host(endpoint) if "/" in endpoint else endpoint.strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def make_config(path: Path | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
+                mode: str | None = None, certs: Path | None = None) -> zenoh.Config:
+    """The zenoh configuration of ``path`` (default: local.json5, network.json5 with ``certs``)
+    with these endpoints, and ``certs``' files as this side's TLS identity."""
+    if path is None:
+        path = NETWORK_CONFIG if certs is not None else DEFAULT_CONFIG
     config = zenoh.Config.from_file(str(path))
+    if certs is not None:
+        from whleaper.net.security import Bundle, tls_settings
+        for name, value in tls_settings(Bundle(Path(certs)), listen=False).items():
+            config.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
     if mode is not None:
         config.insert_json5("mode", json.dumps(mode))
     if connect is not None:
@@ -65,7 +100,7 @@ def make_config(path: Path = DEFAULT_CONFIG, connect: list[str] | None = None, l
 
 
 def open_session(args: argparse.Namespace, mode: str | None = None) -> zenoh.Session:
-    return zenoh.open(make_config(args.config, args.connect, args.listen, mode))
+    return zenoh.open(make_config(args.config, args.connect, args.listen, mode, getattr(args, "certs", None)))
 
 
 class Service:

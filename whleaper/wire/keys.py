@@ -43,6 +43,10 @@ class Keys:
         return f"{self.prefix}/teleop"
 
     @property
+    def estop(self) -> str:  # any client → controller: an emergency stop, always obeyed (JSON)
+        return f"{self.prefix}/estop"
+
+    @property
     def telemetry(self) -> str:  # controller → observers, 100 Hz, binary
         return f"{self.prefix}/telemetry"
 

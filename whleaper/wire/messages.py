@@ -206,7 +206,9 @@ TELEOP = Layout(MessageKind.TELEOP, "teleop", "bit 0 emergency stop, bit 1 clear
     Field("lateral_speed_m_s", 1, "m/s", "lateral speed, positive left (walking)"),
 ], [(Field("client_id", 1, "1", "sender's id, non-zero"), "I"),
     (Field("mode_request", 1, "1", "0 none, 1 DAMP, 2 STAND, 3 SLIDE, 4 WALK, 5 JUMP"), "B")],
-                t_doc="the sender's own clock, informative: the controller does not read it (nor seq)")
+                t_doc="the sender's UNIX time (seconds since 1970 UTC, `time.time()`), from a clock synchronised with "
+                      "the robot's: a message further than TELEOP_CLOCK_BOUND_S from the controller's clock is dropped; "
+                      "`seq` must advance per client id")
 
 TELEMETRY_FLOATS = [
     Field("roll_rad", 1, "rad", "base roll"),
@@ -278,7 +280,7 @@ class Command:
 class Teleop:
     client_id: int
     seq: int = 0
-    t_s: float = 0.0  # sender's clock, informative
+    t_s: float = 0.0  # the sender's UNIX time (StackClient.send_teleop stamps it)
     speed_m_s: float = 0.0
     yaw_rate_rad_s: float = 0.0
     height_m: float = 0.52
@@ -322,6 +324,10 @@ TELEOP_LIMITS: dict[str, Limit] = {
 }
 #: [s] of robot time without a message from the control holder before its speeds ramp to zero.
 TELEOP_TIMEOUT_S = 0.5
+#: [s] how far a teleop message's ``t_s`` (the sender's UNIX time) may be from the controller's UNIX
+#: time: further, it is dropped as stale (a recording played back, a clock not synchronised). One
+#: teleop timeout: a message older than that would already have timed out.
+TELEOP_CLOCK_BOUND_S = TELEOP_TIMEOUT_S
 
 
 def encode_state(seq: int, t_s: float, quat_wxyz, gyro, accel, q, dq, tau, temperature=None,
@@ -443,8 +449,9 @@ def _markers(name: str) -> tuple[str, str]:
 
 def generated_sections() -> dict[str, str]:
     """Every generated section of ``docs/protocol.md``, by marker name."""
-    from whleaper.wire import schema  # the JSON side (it imports this module)
-    return {"layouts": protocol_tables(), "teleop limits": teleop_limits_table(), **schema.sections()}
+    from whleaper.wire import rights, schema  # the JSON side (it imports this module)
+    return {"layouts": protocol_tables(), "teleop limits": teleop_limits_table(), "rights": rights.rights_table(),
+            **schema.sections()}
 
 
 def render_protocol_doc(text: str) -> str:

@@ -215,6 +215,9 @@ MODE_RPC = Rpc("rpc/mode", by_op=False, operations=(Operation(
         _m("dropped_states", "integer", "", "states superseded by a newer one before the loop took them"),
         _m("teleop_holder", "integer", "", "client_id holding teleop control, 0 none"),
         _m("teleop_timed_out", "boolean", "", "the holder has sent nothing for 0.5 s of robot time"),
+        _obj("teleop_dropped", "teleop messages dropped before use, since start (an emergency stop is never dropped)",
+             _m("replayed", "integer", "", "its `seq` did not advance past the client's last"),
+             _m("stale", "integer", "", "its `t_s` was further than TELEOP_CLOCK_BOUND_S from the controller's clock")),
         _m("t_s", "number|null", "s", "robot time of the last state (null before the first)"),
         _m("rpc_served", "integer", "", "kinematics queries answered since start (error replies included)"),
         _ZENOH,
@@ -457,6 +460,12 @@ KINEMATICS_RPC = Rpc("rpc/kinematics/<query>", by_op=False, operations=(
 ))
 
 RPCS: tuple[Rpc, ...] = (MODE_RPC, SIM_RPC, BRIDGE_RPC, KINEMATICS_RPC)
+
+#: The emergency stop message (key ``estop``, JSON): any sample on that key latches the stop, and
+#: one that is not this object is counted as an error and obeyed all the same.
+ESTOP_MESSAGE: tuple[Member, ...] = (
+    _opt("source", "string", "", "who or what stops the robot (it goes into the `estop` event)"),
+)
 assert tuple(o.op for o in KINEMATICS_RPC.operations) == KINEMATICS_QUERIES
 
 
@@ -480,6 +489,9 @@ EVENTS: tuple[Event, ...] = (
     Event("controller", "mode_refused", "a teleop `mode_request` refused (`message` says why)", stamped=True),
     Event("controller", "estop", "an emergency stop latched", stamped=True),
     Event("controller", "estop_cleared", "it was cleared (the controller stays in DAMP)", stamped=True),
+    Event("controller", "teleop_dropped", "teleop messages were dropped as stale (told at the 1st, 2nd, 4th, 8th … "
+                                          "one): `message` gives the latest one's clock offset",
+          (_m("stale", "integer", "", "stale messages so far"), _m("replayed", "integer", "", "replayed ones so far")), True),
     Event("controller", "lock", "the legs' plan changed", (_strings("locked", "the joint kinds locked now"),), True),
     Event("controller", "slope", "the slope balanced for changed", (_m("slope_deg", "number", "°", "the slope"),), True),
     Event("controller", "manoeuvre", "a manoeuvre started (with `duration_s`), finished (with `finished`: true) or was "
