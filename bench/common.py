@@ -37,14 +37,14 @@ def progress(message: str) -> None:
 
 
 @contextmanager
-def balancing_stack(timing: str, settle_s: float, with_stack: bool = False, control_cpus=None):
+def balancing_stack(timing: str, settle_s: float, with_stack: bool = False, control_cpus=None, **stack_kwargs):
     """A stack (simulator and controller processes) with the robot balancing for ``settle_s`` of
     robot time, and the simulator's latency statistics cleared: yields a telemetry client (and
     first the :class:`~whleaper.net.processes.Stack`, ``with_stack``). ``control_cpus``: see
-    :class:`~whleaper.net.processes.Stack`."""
+    :class:`~whleaper.net.processes.Stack`, as the other ``stack_kwargs``."""
     from whleaper.net.client import StackClient
     from whleaper.net.processes import Stack
-    with Stack(timing=timing, control_cpus=control_cpus) as stack:
+    with Stack(timing=timing, control_cpus=control_cpus, **stack_kwargs) as stack:
         with StackClient(stack.robot_id, [stack.connect], telemetry=True) as client:
             client.start_balancing()
             client.wait_robot_time(settle_s)

@@ -12,16 +12,27 @@ Prints one JSON line:
 - ``compute_us``: the controller's compute per tick, decode to publish (target p99 <= 250);
 - ``inprocess_latency_us``: sensors read → command ready with both in one process (message
   encode/decode included, no transport); ``network_over_inprocess_p50``: the ratio of the p50s.
+
+``--tls``: then the same loop again, for as long, on a stack whose router also takes stations over
+mutual TLS with the rights per role (docs/security.md), with an operator's station connected over
+TLS watching the telemetry and holding teleop at 50 Hz: ``tls`` has its figures, and
+``tls_over_tcp`` the ratios of its latency p50 and p99 and on-time ratio to the plain run's. The
+1 kHz path stays on loopback TCP in both, so the ratios should be 1 within the machine's noise.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from common import balancing_stack, control_cpus, percentiles, progress
+
+from whleaper.net.processes import free_port
 
 
 def inprocess(ticks: int) -> list[float]:
@@ -59,38 +70,75 @@ def inprocess(ticks: int) -> list[float]:
     return latencies
 
 
+def run_loop(seconds: float, control, tls: bool = False) -> dict:
+    """The loop's figures over ``seconds`` of real time; ``tls``: on a secured stack, with an
+    operator's station connected over mutual TLS."""
+    with contextlib.ExitStack() as exits:
+        kwargs, station = {}, None
+        if tls:
+            from whleaper.net.security import make_certificates
+            tmp = Path(exits.enter_context(tempfile.TemporaryDirectory(prefix="whleaper-bench-certs-")))
+            make_certificates(tmp, operators=["bench"])
+            endpoint = f"tls/127.0.0.1:{free_port()}"
+            kwargs = {"certs": tmp / "robot", "tls_listen": [endpoint]}
+        stack, client = exits.enter_context(balancing_stack("realtime", 1.0, with_stack=True, control_cpus=control, **kwargs))
+        if tls:
+            from whleaper.net.client import StackClient
+            from whleaper.wire.messages import Teleop
+            station = exits.enter_context(StackClient(stack.robot_id, [endpoint.replace("127.0.0.1", "localhost")],
+                                                      certs=tmp / "operator-bench", telemetry=True))
+            station.wait_telemetry(lambda t: True, 10.0)
+            station.send_teleop(Teleop(client_id=777, take_control=True))
+        client.mode(stats=True, clear=True)
+        client.sim("stats", clear=True)
+        t0 = last = time.monotonic()
+        while (now := time.monotonic()) - t0 < seconds:
+            if station is not None:
+                station.send_teleop(Teleop(client_id=777))  # the operator holds control at 50 Hz
+                time.sleep(0.02)
+            else:
+                time.sleep(min(0.5, seconds - (now - t0)))
+            if now - last >= 5.0:
+                progress(f"  {now - t0:5.1f} s")
+                last = now
+        sim = client.sim("stats")
+        ctl = client.mode(stats=True)
+        out = {"ticks": sim["ticks"], "answered": sim["answered"], "on_time_ratio": round(sim["on_time_ratio"], 5),
+               "latency_us": {k: round(v, 1) for k, v in sim["latency_us"].items()},
+               "compute_us": {k: round(ctl["compute_us"][k], 1) for k in ("p50", "p99", "max")},
+               "controller_mode_at_end": ctl["mode"], "fell": ctl["mode"] != "SLIDE"}
+        if station is not None:
+            out["station_telemetry"] = len(station.telemetry)
+            out["teleop_holder_is_station"] = ctl["teleop_holder"] == 777
+        return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--control-cpus", metavar="LIST|none",
                         help="pin router, simulator and controller to these CPUs (as whleaper up --control-cpus; "
                              "default: the first one, with two or more CPUs; none: unpinned)")
+    parser.add_argument("--tls", action="store_true", help="then the same loop on a stack taking a station over mutual "
+                        "TLS, with the ratios")
     args = parser.parse_args()
     control = control_cpus(args.control_cpus)
     progress(f"starting the stack (real time) for {args.seconds:g} s of balancing"
              f"{f' on CPUs {sorted(control)}' if control else ''} ...")
-    with balancing_stack("realtime", 1.0, control_cpus=control) as client:
-        client.mode(stats=True, clear=True)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < args.seconds:
-            time.sleep(min(5.0, args.seconds - (time.monotonic() - t0)) if args.seconds > 0 else 0)
-            progress(f"  {time.monotonic() - t0:5.1f} s")
-        sim = client.sim("stats")
-        ctl = client.mode(stats=True)
-        fell = ctl["mode"] != "SLIDE"
+    plain = run_loop(args.seconds, control)
     progress("in-process loop ...")
     local = inprocess(10_000)
-    lat = sim["latency_us"]
     result = {
-        "seconds": args.seconds, "control_cpus": sorted(control) if control else None, "ticks": sim["ticks"], "answered": sim["answered"],
-        "on_time_ratio": round(sim["on_time_ratio"], 5),
-        "latency_us": {k: round(v, 1) for k, v in lat.items()},
-        "compute_us": {k: round(ctl["compute_us"][k], 1) for k in ("p50", "p99", "max")},
+        "seconds": args.seconds, "control_cpus": sorted(control) if control else None, **plain,
         "inprocess_latency_us": percentiles(local),
-        "network_over_inprocess_p50": round(lat["p50"] / float(np.percentile(local, 50)), 2),
-        "controller_mode_at_end": ctl["mode"], "fell": fell,
+        "network_over_inprocess_p50": round(plain["latency_us"]["p50"] / float(np.percentile(local, 50)), 2),
         "targets": {"on_time_ratio": ">= 0.999", "latency_us.p99": "<= 1000", "compute_us.p99": "<= 250"},
     }
+    if args.tls:
+        progress(f"the same loop with an operator's station over mutual TLS, {args.seconds:g} s ...")
+        tls = result["tls"] = run_loop(args.seconds, control, tls=True)
+        result["tls_over_tcp"] = {**{k: round(tls["latency_us"][k] / plain["latency_us"][k], 2) for k in ("p50", "p99")},
+                                  "on_time_ratio": round(tls["on_time_ratio"] / max(plain["on_time_ratio"], 1e-9), 4)}
     print(json.dumps(result))
     return 0
 

@@ -21,12 +21,24 @@ from collections import Counter, deque
 from pathlib import Path
 
 from whleaper.errors import InvalidInputError
+from whleaper.net.security import Bundle
 from whleaper.net.transport import Service, add_common_arguments, log
+from whleaper.wire.keys import Keys
 from whleaper.wire.recording import RecordingWriter, topic_of
+from whleaper.wire.rights import RIGHTS
 
 NAME = "recorder"
 #: Receive buffer: ~8 s of the stack's traffic at 6000 messages/s (about 2300/s when balancing).
 DEFAULT_BUFFER = 50_000
+
+
+def recorded_keys(keys: Keys, certs: Path | None) -> list[str]:
+    """Every key of the robot (``whleaper/<id>/**``); on a station (``certs``), the keys its role
+    may watch, named one by one: the robot's router matches no wildcard to narrower rights."""
+    if certs is None:
+        return [f"{keys.prefix}/**"]
+    role = Bundle(Path(certs)).check().common_name()
+    return [f"{keys.prefix}/{key}" for right in RIGHTS.get(role, ()) if right.action == "subscribe" for key in right.keys]
 
 
 class Recorder(Service):
@@ -43,7 +55,8 @@ class Recorder(Service):
         self.high_water = 0  # the most messages waiting at once
         self.duration_s = 0.0
         self.write_errors: Counter[str] = Counter()
-        self.sub = self.session.declare_subscriber(f"{self.keys.prefix}/**", self._on_sample)
+        self.keys_recorded = recorded_keys(self.keys, args.certs)
+        self.subs = [self.session.declare_subscriber(key, self._on_sample) for key in self.keys_recorded]
         self._closing = threading.Event()  # no more samples come: drain the buffer and end
         self._drained = threading.Event()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
@@ -93,7 +106,8 @@ class Recorder(Service):
 
     def finish(self) -> dict:
         """Stops receiving, writes what is buffered, finishes the file; returns the counters."""
-        self.sub.undeclare()
+        for sub in self.subs:
+            sub.undeclare()
         self._closing.set()
         self._drained.wait()
         dropped = {topic_of(k, self.keys.robot_id) or k: n for k, n in self.dropped.items()}
@@ -143,7 +157,7 @@ def main(argv=None) -> int:
         writer.finish({"error": "the recorder did not start"})
         raise
     try:
-        log(NAME, f"recording whleaper/{args.robot_id}/** into {args.out}")
+        log(NAME, f"recording {', '.join(recorder.keys_recorded)} into {args.out}")
         recorder.run(args.seconds, args.report_every)
         counters = recorder.finish()
     finally:

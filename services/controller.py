@@ -82,7 +82,9 @@ class ControllerService(Service):
         self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(1024))
         self.teleop_gate = TeleopGate()
         self._stale_reported = 0  # stale teleop messages already reported in an event
-        self.estop_sub = self.session.declare_subscriber(k.estop, zenoh.handlers.RingChannel(64))
+        # Rare: zenoh's thread appends the payload (no channel to poll in every spin of the loop).
+        self._estops: deque[bytes] = deque(maxlen=64)
+        self.estop_sub = self.session.declare_subscriber(k.estop, lambda s: self._estops.append(s.payload.to_bytes()))
         self.mode_rpc = self.session.declare_queryable(k.mode, zenoh.handlers.FifoChannel(64))
         self.kinematics_rpc = self.session.declare_queryable(k.kinematics("*"), zenoh.handlers.FifoChannel(256))
         self.worker = threading.Thread(target=self._serve_kinematics, name="kinematics-rpc", daemon=True)
@@ -169,12 +171,10 @@ class ControllerService(Service):
             self._after_tick()
 
     def _drain_teleop(self) -> None:
-        while True:
-            sample = self.estop_sub.try_recv()
-            if sample is None:
-                break
+        while self._estops:
+            payload = self._estops.popleft()
             try:
-                body = decode_json(sample.payload.to_bytes(), "emergency stop")
+                body = decode_json(payload, "emergency stop")
                 check_members(ESTOP_MESSAGE, body, "emergency stop")
                 source = body.get("source", "")
             except InvalidInputError as exc:  # counted, and obeyed all the same: stopping is always safe

@@ -36,16 +36,23 @@ def _bench(name: str, *args: str) -> dict:
 
 @pytest.mark.slow
 def test_stack_benches_print_their_figures_as_one_json_line():
-    rpc = _bench("rpc.py", "--queries", "60")
+    rpc = _bench("rpc.py", "--queries", "60", "--tls")
     assert 0.0 < rpc["latency_us"]["p50"] <= rpc["latency_us"]["p99"] and rpc["queries_per_s"] > 0
     assert set(rpc["per_query_p50_us"]) == {"pendulum", "fk", "com", "limits", "gains", "ik"}
+    for station in ("tcp_client", "tls_client"):  # the same queries through the router, plain and over mutual TLS
+        assert set(rpc[station]["per_query_p50_us"]) == set(rpc["per_query_p50_us"]) and rpc[station]["queries_per_s"] > 0
+    assert rpc["tls_over_tcp_client"]["p50"] == pytest.approx(rpc["tls_client"]["latency_us"]["p50"]
+                                                               / rpc["tcp_client"]["latency_us"]["p50"], abs=0.01)
     assert 0.0 < rpc["ik_new_pose_us"]["p50"] <= rpc["ik_new_pose_us"]["p99"]
     lock = _bench("lockstep.py", "--seconds", "2")
     assert lock["realtime_factor"] > 0.1 and lock["controller_mode_at_end"] == "SLIDE"
-    loop = _bench("loop.py", "--seconds", "2")
+    loop = _bench("loop.py", "--seconds", "2", "--tls")
     # Ticks of a 1 kHz clock for 2 s: 2000 alone, fewer on this shared 2-core machine loaded
     # (how many is the benches' figure, not the test's).
     assert loop["ticks"] > 300 and 0.0 <= loop["on_time_ratio"] <= 1.0 and not loop["fell"]
+    # the same loop with an operator's station over mutual TLS: it watched and held teleop
+    assert loop["tls"]["ticks"] > 300 and not loop["tls"]["fell"] and loop["tls"]["teleop_holder_is_station"]
+    assert loop["tls"]["station_telemetry"] > 20 and loop["tls_over_tcp"]["p50"] > 0
     assert loop["latency_us"]["p50"] > 0 and loop["inprocess_latency_us"]["p50"] > 0
     bridge = _bench("bridge.py", "--seconds", "2")
     assert bridge["ticks"] > 300 and 0.0 <= bridge["on_time_ratio"] <= 1.0

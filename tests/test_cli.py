@@ -25,3 +25,14 @@ def test_urdf_command_regenerates_an_identical_urdf(tmp_path):
     out = tmp_path / "whleaper.urdf"
     assert main(["urdf", "--out", str(out)]) == 0
     assert out.read_text() == DEFAULT_URDF_FILE.read_text()
+
+
+def test_certs_command_makes_the_bundles_and_refuses_a_bad_name(tmp_path, capsys):
+    assert main(["certs", str(tmp_path), "--host", "robot.local", "--operator", "alice", "--observer", "bob"]) == 0
+    out = capsys.readouterr().out
+    for name in ("robot", "operator-alice", "observer-bob"):
+        assert {p.name for p in (tmp_path / name).iterdir()} == {"ca.pem", "cert.pem", "key.pem"}
+        assert str(tmp_path / name) in out
+    assert (tmp_path / "ca" / "ca.key").is_file()
+    assert main(["certs", str(tmp_path), "--operator", "a b"]) == 2
+    assert "name 'a b'" in capsys.readouterr().err

@@ -250,6 +250,17 @@ def test_up_refuses_a_cpu_list_it_cannot_use():
         assert out.returncode == 2 and "--control-cpus" in out.stderr, (cpus, out.stderr)
 
 
+def test_up_refuses_a_network_endpoint_without_tls_and_tls_without_certificates():
+    """Plain TCP off loopback would let anyone on the network drive the robot: the router refuses
+    it (the launcher then exits non-zero); a TLS endpoint needs the robot's certificates."""
+    out = subprocess.run([sys.executable, "-m", "whleaper.cli", "up", "--tls-listen", "tls/127.0.0.1:7448", "--quiet"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--certs" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "services.router", "--listen", "tcp/0.0.0.0:7447"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "tls/" in out.stderr and "docs/security.md" in out.stderr
+
+
 def test_the_browser_cpu_keeper_puts_back_a_thread_that_widened_its_own_cpu_set():
     """A child pinned to one CPU starts a thread that sets itself on every CPU (as SwiftShader's
     workers do in a Chromium under ``taskset``): the keeper puts that thread back."""
