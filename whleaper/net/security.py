@@ -21,6 +21,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,7 +72,7 @@ def router_access_control(robot_id: str) -> dict:
 def _loopback_interface() -> str:
     """The loopback interface's name (``lo`` on Linux, ``lo0`` on macOS)."""
     try:
-        names = {name for _, name in __import__("socket").if_nameindex()}
+        names = {name for _, name in socket.if_nameindex()}
     except OSError:
         names = set()
     return "lo0" if "lo0" in names and "lo" not in names else "lo"
