@@ -81,7 +81,6 @@ class ControllerService(Service):
         self.state_sub = self.session.declare_subscriber(k.state, zenoh.handlers.RingChannel(256))
         self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(1024))
         self.teleop_gate = TeleopGate()
-        self._stale_reported = 0  # stale teleop messages already reported in an event
         # Rare: zenoh's thread appends the payload (no channel to poll in every spin of the loop).
         self._estops: deque[bytes] = deque(maxlen=64)
         self.estop_sub = self.session.declare_subscriber(k.estop, lambda s: self._estops.append(s.payload.to_bytes()))
@@ -193,8 +192,7 @@ class ControllerService(Service):
                 continue
             if gate.admit(msg, time.time()):
                 self.ctl.on_teleop(msg)
-        if gate.stale > self._stale_reported and (self._stale_reported == 0 or gate.stale >= 2 * self._stale_reported):
-            self._stale_reported = gate.stale  # the 1st, 2nd, 4th, 8th …: a clock off by seconds is told, not flooded
+        if gate.stale_report_due():
             self.ctl.report_stale_teleop(gate.stale, gate.replayed, gate.last_offset_s, gate.bound_s)
 
     def _after_tick(self) -> None:

@@ -105,6 +105,7 @@ def test_the_teleop_gate_drops_replays_and_stale_messages_and_always_passes_an_e
     assert not gate.admit(Teleop(client_id=3, seq=3, t_s=math.nan), now)
     assert gate.admit(Teleop(client_id=3, seq=4, t_s=now + 0.4), now)  # within the bound
     assert gate.counters() == {"replayed": 2, "stale": 3}
+    assert gate.stale_report_due() and not gate.stale_report_due()  # told once for these three
     assert gate.last_offset_s is not None and math.isnan(gate.last_offset_s)
     # An emergency stop passes, replayed or stale, and is not counted as dropped.
     assert gate.admit(Teleop(client_id=1, seq=1, t_s=now, estop=True), now + 0.05)

@@ -131,6 +131,7 @@ class TeleopGate:
         self.replayed = 0
         self.stale = 0
         self.last_offset_s: float | None = None  # t_s - now_s of the latest stale message
+        self._stale_reported = 0  # the stale count at the last report
 
     def admit(self, msg: Teleop, now_s: float) -> bool:
         """Whether ``msg``, arriving at controller time ``now_s`` (UNIX seconds), may be used. An
@@ -149,6 +150,14 @@ class TeleopGate:
         if len(self._last) > self.max_clients:
             del self._last[next(iter(self._last))]
         return True
+
+    def stale_report_due(self) -> bool:
+        """Whether the stale messages so far should be told now: at the 1st, 2nd, 4th, 8th …, so
+        a clock off by seconds is told, not flooded."""
+        if self.stale > self._stale_reported and (self._stale_reported == 0 or self.stale >= 2 * self._stale_reported):
+            self._stale_reported = self.stale
+            return True
+        return False
 
     def counters(self) -> dict:
         return {"replayed": self.replayed, "stale": self.stale}
