@@ -6,10 +6,15 @@ the first CPU where there are two or more, as ``whleaper up --control-cpus 0`` r
 pairs pinned was on time more often: 0.997-0.9999 against 0.991-0.998).
 
 Prints one JSON line:
-- ``on_time_ratio``: share of ticks whose command arrived within the period (target >= 0.999);
+- ``on_time_ratio``: share of ticks whose command arrived within the period (target >= 0.999, or
+  within 0.001 of the floor);
 - ``latency_us``: state published → answering command received, at the simulator (one clock;
   target p99 <= 1000);
 - ``compute_us``: the controller's compute per tick, decode to publish (target p99 <= 250);
+- ``cpu_share``: each process's CPU time over the run's wall time (1.0: a whole core; targets:
+  the controller <= 0.30, and no process near 1.0 while it waits);
+- ``floor``: the on-time share this host leaves a loop, measured first in the same run
+  (``bench/stalls.py``'s :func:`on_time_floor`), and ``on_time_minus_floor``;
 - ``inprocess_latency_us``: sensors read → command ready with both in one process (message
   encode/decode included, no transport); ``network_over_inprocess_p50``: the ratio of the p50s.
 
@@ -31,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 from common import balancing_stack, control_cpus, percentiles, progress
+from stalls import on_time_floor
 
-from whleaper.net.processes import free_port
+from whleaper.net.processes import CpuMeter, free_port
 
 
 def inprocess(ticks: int) -> list[float]:
@@ -91,6 +97,7 @@ def run_loop(seconds: float, control, tls: bool = False) -> dict:
             station.send_teleop(Teleop(client_id=777, take_control=True))
         client.mode(stats=True, clear=True)
         client.sim("stats", clear=True)
+        meter = CpuMeter(stack.children)
         t0 = last = time.monotonic()
         while (now := time.monotonic()) - t0 < seconds:
             if station is not None:
@@ -101,9 +108,12 @@ def run_loop(seconds: float, control, tls: bool = False) -> dict:
             if now - last >= 5.0:
                 progress(f"  {now - t0:5.1f} s")
                 last = now
+        cpu = meter.shares()
         sim = client.sim("stats")
         ctl = client.mode(stats=True)
-        out = {"ticks": sim["ticks"], "answered": sim["answered"], "on_time_ratio": round(sim["on_time_ratio"], 5),
+        held = stack.cpu_latency.us if stack.cpu_latency.held else None
+        out = {"cpu_share": cpu, "cpu_latency_held_us": held,
+               "ticks": sim["ticks"], "answered": sim["answered"], "on_time_ratio": round(sim["on_time_ratio"], 5),
                "latency_us": {k: round(v, 1) for k, v in sim["latency_us"].items()},
                "compute_us": {k: round(ctl["compute_us"][k], 1) for k in ("p50", "p99", "max")},
                "controller_mode_at_end": ctl["mode"], "fell": ctl["mode"] != "SLIDE"}
@@ -119,10 +129,16 @@ def main() -> int:
     parser.add_argument("--control-cpus", metavar="LIST|none",
                         help="pin router, simulator and controller to these CPUs (as whleaper up --control-cpus; "
                              "default: the first one, with two or more CPUs; none: unpinned)")
+    parser.add_argument("--floor-seconds", type=float, default=10.0, help="first, this long measuring the on-time "
+                        "floor this host leaves (bench/stalls.py; 0: skip)")
     parser.add_argument("--tls", action="store_true", help="then the same loop on a stack taking a station over mutual "
                         "TLS, with the ratios")
     args = parser.parse_args()
     control = control_cpus(args.control_cpus)
+    floor = None
+    if args.floor_seconds > 0:
+        progress(f"the on-time floor this host leaves, {args.floor_seconds:g} s ...")
+        floor = on_time_floor(args.floor_seconds)
     progress(f"starting the stack (real time) for {args.seconds:g} s of balancing"
              f"{f' on CPUs {sorted(control)}' if control else ''} ...")
     plain = run_loop(args.seconds, control)
@@ -132,7 +148,10 @@ def main() -> int:
         "seconds": args.seconds, "control_cpus": sorted(control) if control else None, **plain,
         "inprocess_latency_us": percentiles(local),
         "network_over_inprocess_p50": round(plain["latency_us"]["p50"] / float(np.percentile(local, 50)), 2),
-        "targets": {"on_time_ratio": ">= 0.999", "latency_us.p99": "<= 1000", "compute_us.p99": "<= 250"},
+        "floor": floor,
+        "on_time_minus_floor": round(plain["on_time_ratio"] - floor["on_time_floor"], 5) if floor else None,
+        "targets": {"on_time_ratio": ">= 0.999 or on_time_minus_floor >= -0.001", "latency_us.p99": "<= 1000",
+                    "compute_us.p99": "<= 250", "cpu_share.controller": "<= 0.30"},
     }
     if args.tls:
         progress(f"the same loop with an operator's station over mutual TLS, {args.seconds:g} s ...")

@@ -66,10 +66,10 @@ def _interrupts(cpu: int) -> int:
     return total
 
 
-def measure(seconds: float, cpu: int) -> dict:
-    """The gaps of a clock-reading loop on ``cpu`` over ``seconds``."""
+def measure(seconds: float, cpu: int, gaps: list | None = None) -> dict:
+    """The gaps of a clock-reading loop on ``cpu`` over ``seconds`` (each gap appended to ``gaps``)."""
     irq0, sw0 = _interrupts(cpu), _switches()
-    gaps = []
+    gaps = [] if gaps is None else gaps
     clock = time.perf_counter
     last = clock()
     end = last + seconds
@@ -82,6 +82,25 @@ def measure(seconds: float, cpu: int) -> dict:
             "over_1ms": sum(g > 1e-3 for g in gaps), "max_us": round(1e6 * max(gaps, default=0.0)),
             "stalled_ms": round(1e3 * sum(gaps), 1), "involuntary_switches": _switches() - sw0,
             "interrupts": _interrupts(cpu) - irq0}
+
+
+def on_time_floor(seconds: float, period_s: float = 1e-3) -> dict:
+    """The share of ``period_s`` ticks that this host lets a loop hold, measured now: a thread on
+    the first CPU this process may use reads the clock for ``seconds``, and every gap over half a
+    period (the CPU taken away for longer than a tick's slack) costs the ticks it spans, at least
+    one. What a loop on this host cannot beat; the benches quote their on-time share against it."""
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})
+    gaps: list[float] = []
+    try:
+        stalls = measure(seconds, cpu, gaps)
+    finally:
+        os.sched_setaffinity(0, allowed)
+    lost = sum(max(1, round(g / period_s)) for g in gaps if g > period_s / 2)
+    ticks = seconds / period_s
+    return {"on_time_floor": round(max(0.0, 1.0 - lost / ticks), 5), "seconds": seconds,
+            "gaps_over_half_period": sum(g > period_s / 2 for g in gaps), "max_gap_us": stalls["max_us"]}
 
 
 @contextmanager

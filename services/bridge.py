@@ -42,7 +42,7 @@ import zenoh
 from services.hardware.imu import MipImu
 from services.hardware.motors import CanMotorBus
 from whleaper.devices import mit_can
-from whleaper.devices.hardware_config import HARDWARE_FILE, load_hardware_config
+from whleaper.devices.hardware_config import HARDWARE_FILE, check_bus_budget, load_hardware_config
 from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.model.robot import load_whleaper
 from whleaper.modes.motors import CommandLimits
@@ -51,6 +51,7 @@ from whleaper.net.transport import (
     CommandIntake,
     LatencyStats,
     Service,
+    Waker,
     add_common_arguments,
     freeze_heap,
     log,
@@ -68,26 +69,35 @@ from whleaper.wire.messages import (
 )
 from whleaper.wire.schema import BRIDGE_RPC, check_op_request
 
+#: Late motor replies over this share of the commands of a second raise a ``bus_late`` event.
+LATE_SHARE_TOLD = 0.01
 #: The emulate op's longest wait for the motor frames in flight to be counted (below the controller's 0.5 s "robot side lost").
 STATS_LANDING_S = 0.3
 
 
 class Bridge(Service):
     def __init__(self, args: argparse.Namespace):
-        super().__init__("bridge", args)
+        # The configuration first, its buses checked against the loop's rate: a layout that
+        # cannot work is refused before a session or a device is opened.
         self.robot = load_whleaper()
         self.hw = load_hardware_config(self.robot.joint_names, args.config_file)
         if args.transport is not None:
             self.hw = dataclasses.replace(self.hw, transport=args.transport)
         if args.imu_timeout is not None:
             self.hw = dataclasses.replace(self.hw, imu_timeout_s=args.imu_timeout)
+        if args.rate_hz is not None:
+            self.hw = dataclasses.replace(self.hw, rate_hz=args.rate_hz)
+        # The configured buses must carry their motors' frames at the loop's rate (else: refused here).
+        self.budget = {row.pop("name"): row for row in check_bus_budget(self.hw.bus_layout(), self.hw.rate_hz,
+                                                                       self.hw.max_bus_load)}
+        super().__init__("bridge", args)
         self.limits = CommandLimits.for_robot(self.robot)
-        self.dt = args.dt
+        self.dt = self.hw.dt
         self.emulators = None
-        imu_port, channel, interface = self.hw.imu_port, self.hw.can_channel, self.hw.can_interface
+        imu_port, interface = self.hw.imu_port, self.hw.can_interface
         ethercat = self.hw.transport == "ethercat"
         reply_timeout = args.reply_timeout if args.reply_timeout is not None else self.hw.reply_timeout_s
-        can_bus, self.fake_master = None, None
+        can_buses, self.fake_master = None, None
         if args.emulate:
             # Each emulator is a process of its own, speaking the real bytes: the IMU on a
             # pseudo-terminal, the motors on a CAN wire over loopback UDP (SocketCAN frames). Over
@@ -97,17 +107,22 @@ class Bridge(Service):
             motor_emu = None
             if ethercat:
                 from services.emulators.ethercat import fake_ring
-                self.fake_master = fake_ring(self.hw, self.hw.ethercat_interface)
-            else:
+                self.fake_master = fake_ring(self.hw, self.hw.ethercat_interface, wire_time=not args.no_wire_time)
+            else:  # one UDP wire a channel, each holding the frames for their time on the bus
                 from services.hardware.canbus import UdpCanBus
-                can_bus = UdpCanBus("emulated-can", 0, 0)
+                can_buses = {c.channel: UdpCanBus(c.channel, 0, 0, fd=c.bus.fd) for c in self.hw.can_buses}
                 motor_emu = ChildProcess("motor-emulator", "services.emulators.motors",
-                                         ["--config-file", str(args.config_file), "--peer", str(can_bus.port)], stdin=True)
+                                         ["--config-file", str(args.config_file),
+                                          "--peers", ",".join(str(b.port) for b in can_buses.values())]
+                                         + (["--no-wire-time"] if args.no_wire_time else []), stdin=True)
             imu_port = imu_emu.wait_ready(30.0).split()[-1]
             if motor_emu is not None:
-                can_bus._peer = ("127.0.0.1", int(motor_emu.wait_ready(30.0).split()[-1]))
+                ports = motor_emu.wait_ready(30.0).split()[-1].split(",")
+                for b, port in zip(can_buses.values(), ports):
+                    b._peer = ("127.0.0.1", int(port))
             self.emulators = (imu_emu, motor_emu)
-            where = "a fake EtherCAT master" if ethercat else f"UDP CAN port {can_bus._peer[1]}"
+            where = "a fake EtherCAT master" if ethercat else \
+                f"UDP CAN wires {', '.join(f'{n} :{b._peer[1]}' for n, b in can_buses.items())}"
             log(self.name, f"emulated devices: IMU on {imu_port}, motors on {where}")
         self.imu = MipImu(imu_port, self.hw.imu_baudrate)
         self.imu.configure()
@@ -117,8 +132,14 @@ class Bridge(Service):
                                         [list(j) for j in self.hw.ethercat_slaves], reply_timeout,
                                         master=self.fake_master, **self.hw.ethercat_options)
         else:
-            self.bus = CanMotorBus(self.hw.motors(), channel, interface, reply_timeout, bus=can_bus)
-        log(self.name, f"motors over {self.hw.transport}")
+            self.bus = CanMotorBus(self.hw.motors(), interface=interface, reply_timeout_s=reply_timeout,
+                                   channels={c.channel: list(c.joints) for c in self.hw.can_buses}, buses=can_buses,
+                                   fd=frozenset(c.channel for c in self.hw.can_buses if c.bus.fd))
+        log(self.name, f"motors over {self.hw.transport} at {self.hw.rate_hz:g} Hz; buses: " + ", ".join(
+            f"{name} {len(b.joints)} motors {100 * b.load(self.hw.rate_hz):.0f} %" for name, b in
+            ((b.name, b) for b in self.hw.bus_layout())))
+        self._bus_rows = {b.name: [self.hw.joint_names.index(j) for j in b.joints] for b in self.hw.bus_layout()}
+        self._reported = {"late": 0, "errors": 0, "sent": 0, "t": 0.0}
         self.joints = self.hw.joint_names
         self._zeros = np.zeros(len(self.joints))
         self.enabled = False
@@ -128,9 +149,13 @@ class Bridge(Service):
         self.stats = LatencyStats(self.dt)
         self.work_us: deque[float] = deque(maxlen=STATS_WINDOW)  # devices read + state out + motors sent, per tick
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
-        # A ring of the newest 4096 payloads: a flood of junk is decoded and counted, not dropped unseen.
-        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(4096))
-        self.intake = CommandIntake(self.cmd_sub, self.limits, self.stats, self.hw.watchdog_ticks, self.count_error)
+        # The newest 4096 payloads, waking the loop blocked between them: a flood of junk is decoded
+        # and counted, not dropped unseen.
+        self.waker = Waker()
+        self.cmd_inbox = self.waker.inbox(4096)
+        self.cmd_sub = self.session.declare_subscriber(self.keys.command, self.cmd_inbox)
+        self.intake = CommandIntake(self.cmd_inbox, self.waker, self.limits, self.stats, self.hw.watchdog_ticks,
+                                    self.count_error)
         self.rpc = self.session.declare_queryable(self.keys.bridge, zenoh.handlers.FifoChannel(64))
 
     # --- safety -------------------------------------------------------------------------------
@@ -220,6 +245,7 @@ class Bridge(Service):
             self.intake.wait(next_tick)
             if time.perf_counter() - next_tick > 0.1:
                 next_tick = time.perf_counter()
+            self._report_bus()
             if time.monotonic() - last_report > args.report_every > 0:
                 last_report = time.monotonic()
                 s = self.stats.summary()
@@ -277,13 +303,49 @@ class Bridge(Service):
         st = self.bus.status
         return {"enabled": self.enabled, "damping": self.damping, "estop": self.estop, "faults": dict(self.faults),
                 "seq": self.seq, **self.intake.counters(), "can_frames_sent": self.bus.sent,
-                "transport": self.hw.transport, **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
+                "transport": self.hw.transport, "rate_hz": self.hw.rate_hz,
+                "late_replies": int(self.bus.late_replies.sum()), "buses": self._buses(),
+                **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
                 "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6), "timeout_s": self.hw.imu_timeout_s},
                 "errors": dict(self.errors),
                 "motors": {j: {"position_rad": st[j].position_rad,
                                "temperature_c": st[j].temperature_c if math.isfinite(st[j].temperature_c) else None,
                                "faults": st[j].faults, "replies": st[j].replies} for j in self.joints},
                 "emulated": self.emulators is not None}
+
+    def _buses(self) -> dict:
+        channels = self.bus.channel_counters() if hasattr(self.bus, "channel_counters") else {}
+        out = {}
+        for name, budget in self.budget.items():
+            rows = self._bus_rows[name]
+            ch = channels.get(name, {})
+            out[name] = {"motors": budget["motors"], "load": budget["load"], "max_rate_hz": budget["max_rate_hz"],
+                         "late_replies": int(self.bus.late_replies[rows].sum()),
+                         "error_frames": ch.get("error_frames", 0), "bus_off": ch.get("bus_off", False)}
+        return out
+
+    def _report_bus(self) -> None:
+        """Late replies and error frames are always counted (``status``); an event tells them when,
+        over a second, the late replies pass 1 % of the commands sent (sustained lateness, not one
+        stalled tick) or any error frame came: at most one event a second each."""
+        now = time.monotonic()
+        if now - self._reported["t"] < 1.0:
+            return
+        late = int(self.bus.late_replies.sum())
+        errors = sum(getattr(self.bus, "error_frames", {}).values())
+        sent = self.bus.sent
+        new_late, new_errors = late - self._reported["late"], errors - self._reported["errors"]
+        if new_late > LATE_SHARE_TOLD * (sent - self._reported["sent"]) or new_errors:
+            buses = self._buses()
+            if new_late > LATE_SHARE_TOLD * (sent - self._reported["sent"]):
+                names = [n for n, b in buses.items() if b["late_replies"]]
+                self.event("bus_late", f"{new_late} motor replies later than a period ({', '.join(names)})",
+                           late_replies=new_late, buses=names)
+            if new_errors:
+                names = [n for n, b in buses.items() if b["error_frames"]]
+                self.event("bus_errors", f"{new_errors} CAN error frames ({', '.join(names)})",
+                           error_frames=new_errors, buses=names)
+        self._reported.update(late=late, errors=errors, sent=sent, t=now)
 
     def _emulate(self, request: dict) -> dict:
         """Fault injection into the emulated devices (``--emulate`` only)."""
@@ -301,6 +363,15 @@ class Bridge(Service):
                 if joint not in by_joint:
                     raise InvalidInputError(f"emulate: unknown joint {joint!r}")
                 self._motor_emulator(command(by_joint[joint], value))
+        channels = {c.channel for c in self.hw.can_buses}
+        for field, command in (("bus_off", lambda c, v: f"busoff {c} {int(bool(v))}"),
+                               ("bus_errors", lambda c, v: f"errors {c} {int(v)}"),
+                               ("bus_foreign_frames", lambda c, v: f"load {c} {int(v)}")):
+            for channel, value in (request.get(field) or {}).items():
+                if self.fake_master is not None or channel not in channels:
+                    raise InvalidInputError(f"emulate: {field}: unknown CAN channel {channel!r} "
+                                            f"(the CAN transport's: {sorted(channels)})")
+                self._motor_emulator(command(channel, value))
         if request.get("stats"):  # what the motor emulator received
             # This loop is held while a request is served, so nothing more is sent: the frames in
             # flight land, and the count is exact against the status's ``can_frames_sent``.
@@ -350,7 +421,10 @@ def main(argv=None) -> int:
     parser.add_argument("--config-file", type=Path, default=HARDWARE_FILE, help="devices and joints (TOML)")
     parser.add_argument("--transport", choices=("can", "ethercat"), help="the motors' transport (default: the configuration's)")
     parser.add_argument("--emulate", action="store_true", help="emulated IMU and motors (processes, real protocols)")
-    parser.add_argument("--dt", type=float, default=1e-3)
+    parser.add_argument("--rate-hz", type=float, help="the loop's rate (default: the configuration's rate_hz); the "
+                        "buses must carry it")
+    parser.add_argument("--no-wire-time", action="store_true", help="--emulate: the emulated CAN wires hand frames "
+                        "over at once (default: each frame held for its time on the bus)")
     parser.add_argument("--send-margin", type=float, default=2e-4, help="time kept at the end of a period to send [s]")
     parser.add_argument("--reply-timeout", type=float, help="a motor silent this long is a fault [s] "
                         "(default: the configuration's can.reply_timeout_s)")

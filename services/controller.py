@@ -37,7 +37,16 @@ from whleaper.model.robot import load_whleaper
 from whleaper.modes.controller import Controller, ControllerSettings
 from whleaper.modes.manoeuvres import make_manoeuvre
 from whleaper.modes.teleop import TeleopGate, parse_mode
-from whleaper.net.transport import STATS_WINDOW, Service, add_common_arguments, freeze_heap, log, reply_error, reply_json
+from whleaper.net.transport import (
+    STATS_WINDOW,
+    Service,
+    Waker,
+    add_common_arguments,
+    freeze_heap,
+    log,
+    reply_error,
+    reply_json,
+)
 from whleaper.resources import POLICIES_DIR
 from whleaper.walking.policy import load_walk_policies
 from whleaper.walking.walker import WALK_WHEELS, WALK_WHEELS_DEFAULT, WalkSettings, walk_settings
@@ -45,6 +54,8 @@ from whleaper.wire.messages import DecodeError, Mode, decode_json, decode_state,
 from whleaper.wire.rpc import KinematicsService
 from whleaper.wire.schema import ESTOP_MESSAGE, MODE_RPC, check_members, check_request
 
+WALK_RATE_HZ = 1000.0  # the rate the walking policies were trained at (their decimation counts its ticks)
+IDLE_CHECK_S = 0.05  # with no state coming, the loop checks for a lost robot side this often
 RPC_SPIN_S = 0.002  # kinematics worker: poll this long after a reply before blocking again
 
 
@@ -56,12 +67,18 @@ class ControllerService(Service):
         sys.setswitchinterval(2e-4)
         t0 = time.perf_counter()
         robot = load_whleaper()
-        schedule = GainSchedule.for_robot(robot)
-        settings = ControllerSettings(walk=walk_settings(args.walk_wheels))
+        # The robot side's rate: the LQR gains are discretised at its period, each state answered.
+        dt = 1.0 / args.rate_hz
+        schedule = GainSchedule.for_robot(robot, dt=dt)
+        settings = ControllerSettings(dt=dt, walk=walk_settings(args.walk_wheels))
+        walking = args.rate_hz == WALK_RATE_HZ  # the policies step every POLICY_DECIMATION ticks of 1 ms
         self.ctl = Controller(robot, settings, schedule=schedule,
                               walk_policies=load_walk_policies(args.walk_policy, args.policy_dir,
-                                                                 skipped=lambda msg: log("controller", msg)))
-        if self.ctl.walk_policies:
+                                                                 skipped=lambda msg: log("controller", msg))
+                              if walking else {})
+        if not walking:
+            log(self.name, f"at {args.rate_hz:g} Hz: the walking policies run on {WALK_RATE_HZ:g} Hz ticks, WALK refused")
+        elif self.ctl.walk_policies:
             log(self.name, "walking policies: " + ", ".join(f"{k} ({p.meta.get('steps', '?')} training steps)"
                                                            for k, p in sorted(self.ctl.walk_policies.items())))
         else:
@@ -77,14 +94,18 @@ class ControllerService(Service):
         k = self.keys
         self.cmd_pub = self.session.declare_publisher(k.command, express=True)
         self.telemetry_pub = self.session.declare_publisher(k.telemetry)
-        # Channels, not callbacks: zenoh's threads fill them without the GIL; the loop polls them.
-        self.state_sub = self.session.declare_subscriber(k.state, zenoh.handlers.RingChannel(256))
-        self.teleop_sub = self.session.declare_subscriber(k.teleop, zenoh.handlers.RingChannel(1024))
+        # Inboxes on one waker: the loop sleeps blocked until a state, a teleop message, an
+        # emergency stop or a mode request comes (no CPU while it waits, docs/design.md §2).
+        self.waker = Waker()
+        self.state_sub = self.waker.inbox(256)
+        self.teleop_sub = self.waker.inbox(1024)
+        self.estop_sub = self.waker.inbox(64)
+        self.mode_rpc = self.waker.inbox(64)
+        self._subscribers = [self.session.declare_subscriber(k.state, self.state_sub),
+                             self.session.declare_subscriber(k.teleop, self.teleop_sub),
+                             self.session.declare_subscriber(k.estop, self.estop_sub),
+                             self.session.declare_queryable(k.mode, self.mode_rpc)]
         self.teleop_gate = TeleopGate()
-        # Rare: zenoh's thread appends the payload (no channel to poll in every spin of the loop).
-        self._estops: deque[bytes] = deque(maxlen=64)
-        self.estop_sub = self.session.declare_subscriber(k.estop, lambda s: self._estops.append(s.payload.to_bytes()))
-        self.mode_rpc = self.session.declare_queryable(k.mode, zenoh.handlers.FifoChannel(64))
         self.kinematics_rpc = self.session.declare_queryable(k.kinematics("*"), zenoh.handlers.FifoChannel(256))
         self.worker = threading.Thread(target=self._serve_kinematics, name="kinematics-rpc", daemon=True)
 
@@ -147,10 +168,8 @@ class ControllerService(Service):
                 idle = time.monotonic() - last_state
                 if idle > 0.5 and ctl.mode != Mode.DAMP:
                     ctl.damp("no state for 0.5 s: robot side lost")
-                if idle > 0.02:
-                    time.sleep(0.001)  # nobody is sending states: do not spin
-                else:
-                    os.sched_yield()  # a state is due: a yielding spin answers ~3x sooner than a wake-up
+                # Blocked until a message comes; at the latest every IDLE_CHECK_S (the loss check).
+                self.waker.wait(time.perf_counter() + IDLE_CHECK_S)
                 continue
             t0 = time.perf_counter()
             last_state = time.monotonic()
@@ -170,8 +189,8 @@ class ControllerService(Service):
             self._after_tick()
 
     def _drain_teleop(self) -> None:
-        while self._estops:
-            payload = self._estops.popleft()
+        while (sample := self.estop_sub.try_recv()) is not None:
+            payload = sample.payload.to_bytes()
             try:
                 body = decode_json(payload, "emergency stop")
                 check_members(ESTOP_MESSAGE, body, "emergency stop")
@@ -298,7 +317,11 @@ def main(argv=None) -> int:
                              "slower than asked, stopped after walking they roll back against its drift ('assist', "
                              "the default); 'steer' does not roll them forward; 'braked' leaves them braked, as in "
                              "training")
+    parser.add_argument("--rate-hz", type=float, default=1000.0, help="the robot side's loop rate (the hardware "
+                        "configuration's rate_hz; default 1000): the LQR gains are discretised at its period")
     args = parser.parse_args(argv)
+    if not (math.isfinite(args.rate_hz) and 50.0 <= args.rate_hz <= 4000.0):
+        parser.error(f"--rate-hz {args.rate_hz:g}: expected 50 to 4000 Hz")
     service = ControllerService(args)
     try:
         service.run()

@@ -89,6 +89,10 @@ def main(argv=None) -> int:
     parser.add_argument("--control-cpus", metavar="LIST", help="pin the router, simulator or bridge and controller to "
                         "these CPUs (e.g. 0, or 2-3) and every other process to the rest, so a dashboard or browser "
                         "cannot take the control loop's core (default: no pinning)")
+    parser.add_argument("--cpu-latency-us", default="0", metavar="US|none",
+                        help="while the stack runs, keep the CPUs out of idle states slower than this to leave "
+                             "(Linux PM QoS, as root; the loop's processes sleep between messages; default 0: idle "
+                             "CPUs poll, the fastest wake-up; none: leave the power management alone, as on battery)")
     parser.add_argument("--keep", action="store_true", help="keep the stack running after the script ends")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's output")
     parser.add_argument("--csv", type=Path, help="scenario: write its recorded ground truth to this CSV")
@@ -123,14 +127,33 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"[up] --control-cpus: {exc}", file=sys.stderr)
         return 2
+    try:
+        cpu_latency = None if args.cpu_latency_us == "none" else int(args.cpu_latency_us)
+        if cpu_latency is not None and cpu_latency < 0:
+            raise ValueError(args.cpu_latency_us)
+    except ValueError:
+        print(f"[up] --cpu-latency-us {args.cpu_latency_us}: expected microseconds (0 or more) or none", file=sys.stderr)
+        return 2
     sim_args = ["--report-every", "5"] + (["--gui"] if args.gui else [])
     hardware = args.robot != "simulator"
+    controller_args = ["--policy-dir", str(args.policy_dir)] if args.policy_dir else []
+    if hardware:  # the controller runs at the robot side's rate (the hardware configuration's rate_hz)
+        from whleaper.devices.hardware_config import HARDWARE_FILE, load_hardware_config
+        from whleaper.errors import WhleaperError
+        from whleaper.model.robot import load_whleaper
+        try:
+            rate_hz = load_hardware_config(load_whleaper().joint_names, args.hardware_config or HARDWARE_FILE).rate_hz
+        except WhleaperError as exc:
+            print(f"[up] {exc}", file=sys.stderr)
+            return 2
+        controller_args += ["--rate-hz", f"{rate_hz:g}"]
     if hardware and not (args.gamepad or args.keyboard or args.no_teleop):
         args.no_teleop, args.keep = True, True  # the scripts drive the simulator (its support, its terrain)
     stack = Stack(timing=args.timing, robot_id=args.robot_id, port=args.port, sim_args=sim_args, echo=not args.quiet,
-                  controller_args=["--policy-dir", str(args.policy_dir)] if args.policy_dir else [],
+                  controller_args=controller_args,
                   config=args.config, router_listen=args.router_listen, certs=args.certs, tls_listen=args.tls_listen,
-                  robot_side=args.robot, control_cpus=control_cpus, native_build="background", bridge_args=["--report-every", "5"] + (
+                  robot_side=args.robot, control_cpus=control_cpus, native_build="background", cpu_latency_us=cpu_latency,
+                  bridge_args=["--report-every", "5"] + (
                       ["--config-file", str(args.hardware_config)] if args.hardware_config else []))
     interrupt_on_sigint()
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
@@ -145,6 +168,9 @@ def main(argv=None) -> int:
               f"robot id {args.robot_id!r}", flush=True)
         stack.__enter__()
         print(f"[up] stack live in {time.monotonic() - t0:.1f} s", flush=True)
+        if stack.cpu_latency is not None and not stack.cpu_latency.held:
+            print(f"[up] --cpu-latency-us {cpu_latency}: not permitted here (root writes /dev/cpu_dma_latency): "
+                  "idle CPUs may take longer to wake for the loop", flush=True)
         if control_cpus is not None:
             rest = format_cpus(other_cpus(control_cpus))
             print(f"[up] control processes on CPUs {format_cpus(control_cpus)}, the others on {rest}"

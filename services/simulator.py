@@ -39,6 +39,7 @@ from whleaper.net.transport import (
     CommandIntake,
     LatencyStats,
     Service,
+    Waker,
     add_common_arguments,
     freeze_heap,
     log,
@@ -68,10 +69,13 @@ class Simulator(Service):
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
         self.truth_pub = self.session.declare_publisher(self.keys.truth)
         self._truth_wanted = False  # a subscriber of the ground truth exists (checked once a second)
-        # Channels, not callbacks: zenoh's threads fill them without the GIL and the main loop
-        # polls them (a yielding spin: ~3x lower latency than a blocking wake-up on this machine).
-        self.cmd_sub = self.session.declare_subscriber(self.keys.command, zenoh.handlers.RingChannel(256))
-        self.intake = CommandIntake(self.cmd_sub, self.world.limits, self.stats, args.watchdog_ticks, self.count_error)
+        # The commands wake the loop blocked between them (no CPU while it waits); the RPC is a
+        # channel polled once a tick.
+        self.waker = Waker()
+        self.cmd_inbox = self.waker.inbox(256)
+        self.cmd_sub = self.session.declare_subscriber(self.keys.command, self.cmd_inbox)
+        self.intake = CommandIntake(self.cmd_inbox, self.waker, self.world.limits, self.stats, args.watchdog_ticks,
+                                    self.count_error)
         self.rpc = self.session.declare_queryable(self.keys.sim, zenoh.handlers.FifoChannel(64))
 
     @property

@@ -198,3 +198,63 @@ def test_every_motor_frame_the_bridge_sends_reaches_the_emulated_motors(rig):
     ticks = then["seq"] - first["seq"]
     assert ticks > 100 and sent - first["can_frames_sent"] >= 10 * ticks, (ticks, sent - first["can_frames_sent"])
     assert first["emulator_frames"] == first["can_frames_sent"] and then["emulator_frames"] == sent  # none lost
+
+
+def test_each_bus_reports_its_budget_and_bus_faults_are_counted_reported_and_a_bus_off_damps(rig):
+    """Every wire's budget is on ``rpc/bridge`` (CAN: each leg's FD bus, 5 motors, 57 % at 1 kHz;
+    EtherCAT: each microcontroller's two CAN nodes, 3 and 2 motors, 81 % and 54 %). On the CAN
+    wires: another device's frames filling ``can1`` (20 more frames a cycle: 2.9 ms of wire) make
+    its motors answer later than a period, counted per bus and told in a ``bus_late`` event, before
+    any motor is silent; an error-frame burst on ``can0`` is counted (``bus_errors`` event); a
+    bus-off of ``can1`` latches ``busoff:can1`` and damps until the bus restarts and the faults are
+    cleared. (Over EtherCAT, a microcontroller's bus-off is tests/test_ethercat.py's.)"""
+    stack, client = rig
+    st = _cleared(client)
+    if st["transport"] == "ethercat":
+        nodes = st["buses"]
+        assert sorted((b["motors"], round(b["load"], 2)) for b in nodes.values()) == [(2, 0.54), (2, 0.54), (3, 0.81), (3, 0.81)]
+        assert all(b["late_replies"] == 0 for b in nodes.values()) or st["watchdog_trips"] > 0, nodes
+        return
+    assert {n: (b["motors"], round(b["load"], 2)) for n, b in st["buses"].items()} == {"can0": (5, 0.57), "can1": (5, 0.57)}
+    with StackClient(stack.robot_id, [stack.connect], events=True) as watcher:
+        time.sleep(0.3)  # the events subscription reaches the router
+        before = bridge(client, "status")["buses"]
+        bridge(client, "emulate", bus_foreign_frames={"can1": 20})
+        late = wait_until(lambda: (s := bridge(client, "status"))["buses"]["can1"]["late_replies"]
+                          - before["can1"]["late_replies"] > 100 and s, 10.0)
+        bridge(client, "emulate", bus_foreign_frames={"can1": 0})
+        assert late["late_replies"] >= late["buses"]["can1"]["late_replies"] > 100
+        assert not any(k.startswith("silent:") for k in late["faults"]), late["faults"]  # late, not silent
+        wait_until(lambda: any(e["kind"] == "bus_late" and "can1" in e["buses"] for e in watcher.events), 5.0)
+        bridge(client, "emulate", bus_errors={"can0": 25})
+        errors = wait_until(lambda: (s := bridge(client, "status"))["buses"]["can0"]["error_frames"]
+                            - before["can0"]["error_frames"] >= 25 and s, 5.0)
+        assert errors["buses"]["can1"]["error_frames"] == before["can1"]["error_frames"]
+        wait_until(lambda: any(e["kind"] == "bus_errors" and e["buses"] == ["can0"] for e in watcher.events), 5.0)
+    bridge(client, "emulate", bus_off={"can1": True})
+    off = wait_until(lambda: "busoff:can1" in (s := bridge(client, "status"))["faults"] and s, 5.0)
+    assert off["damping"] and off["buses"]["can1"]["bus_off"] and not off["buses"]["can0"]["bus_off"]
+    bridge(client, "clear_faults")
+    assert "busoff:can1" in bridge(client, "status")["faults"]  # still off: latched again at once
+    bridge(client, "emulate", bus_off={"can1": False})
+    wait_until(lambda: not bridge(client, "status")["buses"]["can1"]["bus_off"], 5.0)
+    _cleared(client)
+
+
+def test_a_layout_its_buses_cannot_carry_is_refused_at_start_naming_the_bus(tmp_path):
+    """All 10 motors on one classic 1 Mbit/s bus at 1 kHz: the bridge exits 2 before opening a
+    device, saying which bus, its load (270 %) and the highest rate it carries (315 Hz)."""
+    import subprocess
+    import sys
+
+    from whleaper.devices.hardware_config import HARDWARE_FILE
+    text = HARDWARE_FILE.read_text()
+    start, end = text.index("[[can.buses]]"), text.index("\n[ethercat]")
+    (tmp_path / "hardware.toml").write_text(text[:start] + 'channel = "can0"\n' + text[end:])
+    (tmp_path / "motors.toml").write_text((HARDWARE_FILE.parent / "motors.toml").read_text())
+    out = subprocess.run([sys.executable, "-m", "services.bridge", "--emulate", "--config-file", str(tmp_path / "hardware.toml"),
+                          "--robot-id", "test-budget", "--connect", "tcp/127.0.0.1:1"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert "CAN bus can0 (10 motors, classic CAN 1 Mbit/s) would be 270 % loaded at 1000 Hz" in out.stderr
+    assert "at most 315 Hz" in out.stderr and "emulated devices" not in out.stderr

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from services.emulators.ethercat import AL_SM_WATCHDOG, FIRMWARE_DAMPING, FakeMaster, FakeSlave, fake_ring
 from services.hardware import DeviceNotFoundError
@@ -162,7 +163,9 @@ def test_commands_at_1khz_all_reach_the_motors_and_the_replies_carry_their_state
     q = np.linspace(-0.4, 0.4, N)
     ticks = 500
     _cycle(bus, q, np.full(N, 30.0), np.full(N, 1.0), ticks)
-    bus.poll()
+    # The last replies cross their CAN node (0.81 ms for 3 motors, after any backlog a stalled
+    # host's catch-up left), each coming with an exchange.
+    wait_until(lambda: (bus.poll(), (bus.replies >= ticks).all())[1], 2.0)
     for row, can_id in enumerate(HW.can_ids):
         motor = motors[can_id]
         assert motor.commands == ticks  # every command crossed the process data and the leg's CAN bus
@@ -257,6 +260,6 @@ def test_the_configuration_puts_one_leg_on_each_slave_and_checks_the_transport(t
     with pytest.raises(InvalidInputError, match="transport 'udp'"):
         _variant(tmp_path, 'transport = "can"', 'transport = "udp"')
     with pytest.raises(InvalidInputError, match="every joint on one slot"):
-        _variant(tmp_path, '"right_knee", "right_wheel"]', '"right_knee"]')
+        _variant(tmp_path, '"right_knee", "right_wheel"],\n]', '"right_knee"],\n]')
     with pytest.raises(InvalidInputError, match="unknown key\\(s\\) \\['watchdog_s'\\]"):
         _variant(tmp_path, "watchdog_ms = 50", "watchdog_s = 0.05")

@@ -16,6 +16,7 @@ from services.hardware import DeviceNotFoundError
 from services.hardware.canbus import UdpCanBus
 from services.hardware.motors import CanMotorBus, MotorTimeoutError
 from whleaper.devices import mit_can
+from whleaper.devices.can_timing import CanBus, cycle_time_s
 
 MODELS = mit_can.load_motor_models()
 JOINTS = {"left_hip_pitch": (3, MODELS["hip_18nm"]), "left_knee": (4, MODELS["knee_50nm"]),
@@ -79,8 +80,9 @@ def _run(bus, commands, seconds, rate_hz=1000.0):
         bus.send(commands)
         bus.poll()
         t += period
-        while time.perf_counter() < t:
-            pass
+        # Sleep, not spin: the emulator is a thread of this process, and a spinning thread that
+        # keeps releasing the interpreter lock for its system calls starves it.
+        time.sleep(max(0.0, t - time.perf_counter()))
     time.sleep(0.02)
     bus.poll()
     return n
@@ -131,3 +133,121 @@ def test_enable_names_the_motors_that_do_not_answer(rig):
 def test_a_missing_can_interface_is_a_typed_error():
     with pytest.raises(DeviceNotFoundError):
         CanMotorBus(JOINTS, channel="no-such-can", interface="socketcan")
+
+
+# --- the wire's physics (the UDP wires of the bridge's --emulate) ----------------------------
+
+def _wired(timing, channel="w"):
+    """The driver and the emulated motors on a UDP wire that holds frames for their time on ``timing``."""
+    from services.emulators.motors import Wire
+    driver_end, motor_end = _udp_pair()
+    wire = Wire(motor_end, channel, timing)
+    emu = MotorEmulator(channel, {i: m for i, m in JOINTS.values()}, wires=[wire]).start()
+    bus = CanMotorBus(JOINTS, channel, bus=driver_end)
+    return emu, wire, bus
+
+
+def _round_trip_s(bus) -> float:
+    """Seconds from a command to every motor until all three replies are in."""
+    before = bus.replies.copy()
+    t0 = time.perf_counter()
+    bus.send_all([0.0] * 3, [0.0] * 3, [0.0] * 3, [1.0] * 3, [0.0] * 3)
+    while (bus.replies <= before).any():
+        assert time.perf_counter() - t0 < 2.0, "no replies"
+        bus.poll()
+    return time.perf_counter() - t0
+
+
+@pytest.mark.parametrize("timing", [CanBus(1_000_000), CanBus(1_000_000, 5_000_000)], ids=["classic", "fd-5m"])
+def test_the_emulated_wire_holds_the_replies_until_every_frame_has_crossed_it(timing):
+    """Three commands and three replies, 8 bytes each, on one wire: at worst-case stuffing 6 × 135
+    bits at 1 Mbit/s (0.81 ms) classic, 6 × 57 µs (0.34 ms) CAN FD at 1/5 Mbit/s; the replies are
+    handed over no sooner."""
+    emu, wire, bus = _wired(timing)
+    try:
+        bus.enable()
+        wire_s = cycle_time_s([8] * 6, timing)
+        assert wire_s == pytest.approx(0.81e-3 if not timing.fd else 0.341e-3, rel=0.01)
+        trips = sorted(_round_trip_s(bus) for _ in range(20))
+        assert trips[0] >= wire_s - 20e-6, (trips[0], wire_s)
+        assert wire.held >= 20
+    finally:
+        bus.close()
+        emu.close()
+
+
+def test_a_wire_over_its_load_makes_the_replies_late_and_each_is_counted():
+    """Another device's 6 frames a cycle on the classic wire (0.81 ms more, 1.62 ms in all) for 25
+    commands at 1 kHz: the replies fall behind, one every 1.62 ms for a command every 1 ms, so about
+    1 − 1/1.62 = 38 % of the commands go out with no reply since the one before: each counted late
+    per motor, and none silent (the backlog, under 15 ms, stays within the 50 ms reply timeout and
+    the sender's queue). With the wire's own traffic alone (0.81 ms) at 500 Hz, once the backlog has
+    drained: hardly any."""
+    emu, wire, bus = _wired(CanBus(1_000_000))
+    bus.reply_timeout_s = 0.05
+    try:
+        bus.enable()
+        wire.foreign_frames = 6
+        _run(bus, {j: (0.0, 0.0, 0.0, 1.0, 0.0) for j in JOINTS}, 0.025)
+        loaded = bus.late_replies.copy()
+        assert (loaded >= 6).all(), loaded  # of 25 commands each: about 9 at 1 kHz, fewer if this host ran it slower
+        assert bus.silent() == [] and wire.dropped_frames == 0  # late replies still come
+        wire.foreign_frames = 0
+        wait_until(lambda: wire.idle, 1.0)
+        time.sleep(0.01)
+        bus.poll()
+        before = bus.late_replies.copy()
+        _run(bus, {j: (0.0, 0.0, 0.0, 1.0, 0.0) for j in JOINTS}, 0.2, rate_hz=500.0)
+        assert ((bus.late_replies - before) <= 10).all(), bus.late_replies - before  # of 100 each (a stalled host)
+    finally:
+        bus.close()
+        emu.close()
+
+
+def test_error_frames_are_counted_and_a_bus_off_is_a_link_fault_until_the_bus_restarts():
+    """An error-frame burst of 7 on the wire: 7 counted, no fault. A bus-off: an error frame with
+    the bus-off class, the wire carries nothing (the motors fall silent), ``link_faults`` names the
+    channel; restarted, the fault goes and the replies come back."""
+    from services.emulators.motors import _command
+    emu, wire, bus = _wired(CanBus(1_000_000, 5_000_000), channel="can7")
+    bus.reply_timeout_s = 0.05
+    try:
+        bus.enable()
+        assert _command(emu, ["errors", "can7", "7"]) is None
+        wait_until(lambda: (bus.poll(), bus.error_frames["can7"])[1] >= 7, 2.0)
+        assert bus.error_frames["can7"] == 7 and bus.link_faults() == {}
+        _command(emu, ["busoff", "can7", "1"])
+        wait_until(lambda: (bus.poll(), bus.link_faults())[1], 2.0)
+        assert list(bus.link_faults()) == ["busoff:can7"] and bus.channel_counters()["can7"]["bus_off"]
+        replies = bus.replies.copy()
+        _run(bus, {j: (0.0, 0.0, 0.0, 1.0, 0.0) for j in JOINTS}, 0.1)
+        assert (bus.replies == replies).all() and sorted(bus.silent()) == sorted(JOINTS)
+        _command(emu, ["busoff", "can7", "0"])
+        wait_until(lambda: (bus.poll(), not bus.link_faults())[1], 2.0)
+        _run(bus, {j: (0.0, 0.0, 0.0, 1.0, 0.0) for j in JOINTS}, 0.05)
+        assert (bus.replies > replies).all() and bus.silent() == []
+        assert bus.error_frames["can7"] == 9  # the burst, the bus-off, the restart
+    finally:
+        bus.close()
+        emu.close()
+
+
+def test_the_fd_wire_carries_fd_records_and_the_mit_frames_in_them():
+    """On a CAN FD wire each frame is a 72-byte ``canfd_frame`` with the bit-rate-switch flag,
+    the 8 MIT bytes its data; python-can sees an FD message."""
+    a = UdpCanBus("fd-a", 0, 0, fd=True)
+    b = UdpCanBus("fd-b", 0, a.port, fd=True)
+    a._peer = ("127.0.0.1", b.port)
+    try:
+        a.send_frames([(3, b"\x01\x02\x03\x04\x05\x06\x07\x08")])
+        msg = b.recv(1.0)
+        assert msg.is_fd and msg.bitrate_switch and msg.arbitration_id == 3 and bytes(msg.data) == bytes(range(1, 9))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.bind(("127.0.0.1", 0))
+            a._peer = raw.getsockname()
+            a.send_frames([(0x1FF, b"\xaa" * 8)])
+            record = raw.recv(256)
+        assert len(record) == 72 and record[:8] == bytes.fromhex("ff010000" "08010000") and record[8:16] == b"\xaa" * 8
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -13,7 +13,9 @@ of ``docs/ethercat.md``:
   after one process-data exchange; refused with AL 0x0019 "no valid outputs" before one);
 - in OP, each exchange: the frames of the slots in ``send_mask`` go to the leg's CAN bus, where
   emulated motors (one :class:`~services.emulators.motors.MotorEmulator` for the ring) answer; their replies appear in
-  the next exchange's inputs with the slot's reply counter incremented (one cycle of CAN latency);
+  the next exchange's inputs with the slot's reply counter incremented (one cycle of CAN latency),
+  once the frames have crossed the slot's CAN node (each node's wire time, worst-case stuffing:
+  a node over its load delivers late);
 - the process-data watchdog: no exchange for ``watchdog_ms`` → SAFE-OP+ERROR, AL 0x001B, status
   bit, and the firmware's damping command to its motors until OP is requested again.
 
@@ -31,6 +33,8 @@ import can
 
 from services.emulators.motors import MotorEmulator, _command
 from whleaper.devices import ethercat_pdo as pdo
+from whleaper.devices.can_timing import CanBus, frame_time_s
+from whleaper.devices.hardware_config import CAN_NODES_SLOTS
 from whleaper.devices.mit_can import MotorRange
 
 INIT, PREOP, SAFEOP, OP, ERROR = 0x01, 0x02, 0x04, 0x08, 0x10
@@ -55,7 +59,11 @@ class _LegCan(can.BusABC):
 class FakeSlave:
     def __init__(self, name: str, motors: dict[int, MotorRange], vendor_id: int = 0x0000_0001,
                  product_code: int = 0x5748_4C01, output_bytes: int = pdo.OUTPUT_BYTES,
-                 input_bytes: int = pdo.INPUT_BYTES):
+                 input_bytes: int = pdo.INPUT_BYTES, can_timing: CanBus | None = None,
+                 slot_nodes: tuple[int, ...] = (0,) * pdo.MOTORS_PER_SLAVE):
+        """``can_timing``: the CAN nodes' bit rate, each exchange's frames then held for their time
+        on the node's wire (a reply is in the inputs only once it has crossed); ``slot_nodes``: the
+        CAN node of each slot."""
         self.name, self.man, self.id, self.rev = name, vendor_id, product_code, 1
         self._state = INIT  # the actual AL state; ``state =`` by the master is a request
         self._requested = INIT
@@ -76,7 +84,10 @@ class FakeSlave:
         self.frames_forwarded = 0
         self._counts = [0] * pdo.MOTORS_PER_SLAVE
         self._replies: list[bytes | None] = [None] * pdo.MOTORS_PER_SLAVE
-        self._pending: list[tuple[int, bytes]] = []
+        self._pending: list[tuple[int, bytes, float]] = []  # slot, reply, when it has crossed the wire
+        self.can_timing, self.slot_nodes = can_timing, tuple(slot_nodes)
+        self._node_free_at: dict[int, float] = {}  # each CAN node's wire idle again
+        self._ready_at = [0.0] * pdo.MOTORS_PER_SLAVE  # the current exchange's replies, per slot
         self._sequence = 0
         self._last_exchange: float | None = None
         self._exchanged_in_safeop = False
@@ -211,10 +222,14 @@ class FakeSlave:
             status |= pdo.STATUS_CAN_BUS_OFF
         if self.al_status == AL_SM_WATCHDOG:
             status |= pdo.STATUS_WATCHDOG
-        for k, reply in self._pending:  # the replies to the previous exchange's frames
+        later = []
+        for k, reply, ready in self._pending:  # the replies to earlier exchanges' frames that have crossed
+            if ready > now:
+                later.append((k, reply, ready))
+                continue
             self._counts[k] = (self._counts[k] + 1) & 0xFF
             self._replies[k] = reply
-        self._pending = []
+        self._pending = later
         self._input = pdo.pack_inputs(self._sequence, status, self.can_errors, self._counts, self._replies)
         if self._state != OP:
             self._exchanged_in_safeop = True
@@ -224,16 +239,25 @@ class FakeSlave:
             return 3, []
         self._sequence = outputs.sequence
         ids = self.can_ids
-        batch = [can.Message(arbitration_id=ids[k], data=outputs.frames[k], is_extended_id=False)
-                 for k in range(pdo.MOTORS_PER_SLAVE) if outputs.send_mask >> k & 1 and ids[k]]
+        slots = [k for k in range(pdo.MOTORS_PER_SLAVE) if outputs.send_mask >> k & 1 and ids[k]]
+        batch = [can.Message(arbitration_id=ids[k], data=outputs.frames[k], is_extended_id=False) for k in slots]
         self.frames_forwarded += len(batch)
+        if self.can_timing is not None:  # a command and its reply per slot, on the slot's node, after what is queued
+            frame = frame_time_s(8, self.can_timing)
+            for node in {self.slot_nodes[k] for k in slots}:
+                on = [k for k in slots if self.slot_nodes[k] == node]
+                done = max(now, self._node_free_at.get(node, 0.0)) + 2 * len(on) * frame
+                self._node_free_at[node] = done
+                for k in on:
+                    self._ready_at[k] = done
         return 3, batch
 
     def reply(self, data: bytes) -> None:
         """A reply from a motor on this leg's CAN bus: into its slot at the next exchange."""
         ids = self.can_ids
         if data[0] in ids:
-            self._pending.append((ids.index(data[0]), data))
+            k = ids.index(data[0])
+            self._pending.append((k, data, self._ready_at[k] if self.can_timing is not None else 0.0))
 
     # --- faults -------------------------------------------------------------------------------
 
@@ -341,11 +365,15 @@ class FakeMaster:
         return _command(self.emulator, words)
 
 
-def fake_ring(hw, interface: str = "fake0") -> FakeMaster:
-    """The robot's two legs as configured in a :class:`~whleaper.devices.hardware_config.HardwareConfig`."""
+def fake_ring(hw, interface: str = "fake0", wire_time: bool = True) -> FakeMaster:
+    """The robot's two legs as configured in a :class:`~whleaper.devices.hardware_config.HardwareConfig`;
+    ``wire_time``: each microcontroller's CAN nodes hold the frames for their time on the wire."""
     models = dict(zip(hw.joint_names, zip(hw.can_ids, hw.models)))
-    slaves = [FakeSlave(f"XMC4300 leg {i + 1}", {models[j][0]: models[j][1] for j in joints})
-              for i, joints in enumerate(hw.ethercat_slaves)]
+    timing = CanBus(int(hw.ethercat_options.get("can_bitrate", 1_000_000))) if wire_time else None
+    nodes = tuple(0 if k in CAN_NODES_SLOTS[0] else 1 for k in range(pdo.MOTORS_PER_SLAVE)) \
+        if hw.ethercat_can_nodes == 2 else (0,) * pdo.MOTORS_PER_SLAVE
+    slaves = [FakeSlave(f"XMC4300 leg {i + 1}", {models[j][0]: models[j][1] for j in joints}, can_timing=timing,
+                        slot_nodes=nodes) for i, joints in enumerate(hw.ethercat_slaves)]
     return FakeMaster(slaves, interface)
 
 

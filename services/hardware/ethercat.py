@@ -261,11 +261,16 @@ class EthercatMotorBus(MotorBus):
                 self.recoveries += 1
             self._counts[pos] = None  # its counters restart: a new baseline
 
+    receive_before_send = False  # the commands' own exchange brings the replies: no extra one before it
+
     def _flush(self) -> None:
         self._exchange()
 
     def _receive(self) -> list[bytes]:
         self._exchange()
+        return self._collected()
+
+    def _collected(self) -> list[bytes]:
         out, self._replies = self._replies, []
         return out
 

@@ -23,7 +23,7 @@ import can
 import numpy as np
 
 from services.hardware import DeviceNotFoundError
-from services.hardware.canbus import open_bus
+from services.hardware.canbus import CAN_ERR_BUSOFF, CAN_ERR_FLAG, CAN_ERR_RESTARTED, open_bus
 from whleaper.devices import mit_can
 from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import WhleaperError
@@ -69,6 +69,10 @@ class MotorBus(abc.ABC):
         self.last_sent_t = np.full(n, -np.inf)
         self._unanswered_since = np.full(n, np.inf)  # the first command sent after the last reply
         self.replies = np.zeros(n, dtype=np.int64)
+        #: commands sent to a motor that had not replied since the one before (the MIT replies carry
+        #: no sequence): its replies come later than a period, a bus over its load or a slow motor,
+        #: counted before it is silent
+        self.late_replies = np.zeros(n, dtype=np.int64)
         self.reply_timeout_s = reply_timeout_s
         self.sent = 0
         self.send_errors = 0
@@ -115,6 +119,8 @@ class MotorBus(abc.ABC):
         self.last_sent_t[row] = now
         if self._unanswered_since[row] == np.inf:
             self._unanswered_since[row] = now
+        else:
+            self.late_replies[row] += 1
 
     def special(self, frame: bytes, joints=None) -> None:
         now = time.monotonic()
@@ -146,30 +152,64 @@ class MotorBus(abc.ABC):
         self._flush()
 
     def send_all(self, q, dq, kp, kd, tau) -> None:
-        """One command per motor, arrays in the order the motors were given (one encoding call)."""
+        """One command per motor, arrays in the order the motors were given (one encoding call).
+        The replies that arrived meanwhile are taken first: a reply is late only if it has not come
+        when the next command goes."""
+        if self.receive_before_send:
+            self._take_arrivals()
+        frames = self.table.encode_commands(q, dq, kp, kd, tau)
         now = time.monotonic()
-        for row, frame in enumerate(self.table.encode_commands(q, dq, kp, kd, tau)):
-            self._send(row, frame, now)
-        self._flush()
+        accepted = self._transmit_all(frames)
+        self.sent += accepted
+        self.send_errors += len(frames) - accepted
+        if not self.receive_before_send:  # the exchange that carries the commands brings the replies
+            self._flush()
+            self._take_arrivals(self._collected())
+        self.last_sent_t[:] = now
+        waiting = self._unanswered_since != np.inf  # not replied since the command before: late
+        self.late_replies += waiting
+        self._unanswered_since[~waiting] = now
+        if self.receive_before_send:
+            self._flush()
 
-    def poll(self) -> int:
-        """Takes every reply that has arrived; returns how many."""
-        frames, rows = [], []
-        for data in self._receive():
+    def _transmit_all(self, frames: list[bytes]) -> int:
+        """Queues one frame per motor (in the motors' order); how many the transport took."""
+        return sum(self._transmit(row, frame) for row, frame in enumerate(frames))
+
+    _arrived: list | None = None  # replies taken by :meth:`_take_arrivals`, not decoded yet
+    receive_before_send = True  # a transport whose receiving costs an exchange of its own says False
+
+    def _collected(self) -> list[bytes]:
+        """Replies the transport already holds (taken in an exchange of its own), without new I/O."""
+        return []
+
+    def _take_arrivals(self, replies: list[bytes] | None = None) -> None:
+        """Takes the replies that arrived (``replies``, else :meth:`_receive`) and marks their
+        motors answered, decoding them later (:meth:`poll`): before a command goes, only whether
+        each motor replied matters."""
+        arrived = self._arrived if self._arrived is not None else []
+        now = time.monotonic()
+        for data in self._receive() if replies is None else replies:
             row = self._row_of_id.get(data[0]) if len(data) == 8 else None
             if row is None:
                 self.bad_replies += 1
                 continue
-            frames.append(data)
-            rows.append(row)
-        if not frames:
+            arrived.append((data, row))
+            self._unanswered_since[row] = np.inf
+            self.last_reply_t[row] = now
+        self._arrived = arrived
+
+    def poll(self) -> int:
+        """Takes every reply that has arrived; returns how many."""
+        self._take_arrivals()
+        arrived, self._arrived = self._arrived, None
+        if not arrived:
             return 0
+        frames, rows = [d for d, _ in arrived], [r for _, r in arrived]
         decoded = self.table.decode_replies(frames, rows)
         idx = np.asarray(rows)  # a motor replying twice: the later reply wins (assignment order)
         self.position[idx], self.velocity[idx], self.torque[idx] = decoded[:, 1], decoded[:, 2], decoded[:, 3]
         self.temperature[idx], self.faults[idx] = decoded[:, 4], decoded[:, 5].astype(np.int64)
-        self.last_reply_t[idx] = time.monotonic()
-        self._unanswered_since[idx] = np.inf
         np.add.at(self.replies, idx, 1)
         return len(frames)
 
@@ -181,32 +221,100 @@ class MotorBus(abc.ABC):
 
 
 class CanMotorBus(MotorBus):
-    """The motors on one CAN bus (python-can), each frame sent as it is given."""
+    """The motors on one or several CAN channels (python-can), classic or FD. A tick's frames go
+    out channel by channel, in one system call a channel where the bus takes a batch
+    (:meth:`~services.hardware.canbus.UdpCanBus.send_frames`), else one a frame. Error frames are
+    counted per channel (:attr:`error_frames`); a bus-off latches a link fault until the
+    controller reports it restarted."""
 
-    def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str, interface: str = "socketcan",
-                 reply_timeout_s: float = 0.01, bus=None):
+    def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str = "can0", interface: str = "socketcan",
+                 reply_timeout_s: float = 0.01, bus=None, *, channels: dict[str, list[str]] | None = None,
+                 buses: dict | None = None, fd: frozenset[str] = frozenset()):
         """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
-        in-process emulated motors (:mod:`services.hardware.canbus`); or an open ``bus``."""
+        in-process emulated motors (:mod:`services.hardware.canbus`); or an open ``bus``.
+        ``channels``: channel → its joints (default: every motor on ``channel``); ``buses``: the
+        open bus of each channel; ``fd``: the channels that carry CAN FD frames."""
+        channels = dict(channels) if channels is not None else {channel: list(motors)}
+        opened = dict(buses or ({channel: bus} if bus is not None else {}))
+        self.buses: dict[str, can.BusABC] = {}
         try:
-            self.bus = bus if bus is not None else open_bus(interface, channel)
+            for name in channels:
+                self.buses[name] = opened[name] if name in opened else open_bus(interface, name, fd=name in fd)
         except (can.CanError, OSError, ValueError) as exc:
-            raise DeviceNotFoundError(f"CAN {interface} {channel}: {exc}") from None
+            for b in self.buses.values():
+                b.shutdown()
+            raise DeviceNotFoundError(f"CAN {interface} {name}: {exc}") from None
         super().__init__(motors, reply_timeout_s)
+        self.fd = frozenset(fd)
+        self.bus = next(iter(self.buses.values()))  # the first channel's (one-channel callers)
+        self._channel_of_row = [""] * len(self.joints)
+        for name, joints in channels.items():
+            for joint in joints:
+                self._channel_of_row[self.joints.index(joint)] = name
+        self._rows_of = {name: [r for r, c in enumerate(self._channel_of_row) if c == name] for name in self.buses}
+        self._queued: dict[str, list] = {name: [] for name in self.buses}
+        self.error_frames = {name: 0 for name in self.buses}
+        self.bus_off: dict[str, bool] = {name: False for name in self.buses}
 
     def close(self) -> None:
-        self.bus.shutdown()
+        for bus in self.buses.values():
+            bus.shutdown()
 
     def _transmit(self, row: int, data: bytes) -> bool:
-        try:
-            self.bus.send(can.Message(arbitration_id=self._ids[row], data=data, is_extended_id=False))
-            return True
-        except can.CanError:
-            return False
+        self._queued[self._channel_of_row[row]].append((self._ids[row], data))
+        return True
+
+    def _transmit_all(self, frames: list[bytes]) -> int:
+        for name, rows in self._rows_of.items():
+            self._queued[name].extend((self._ids[r], frames[r]) for r in rows)
+        return len(frames)
+
+    def _flush(self) -> None:
+        for name, frames in self._queued.items():
+            if not frames:
+                continue
+            bus, fd = self.buses[name], name in self.fd
+            try:
+                if hasattr(bus, "send_frames"):
+                    bus.send_frames(frames)
+                else:
+                    for can_id, data in frames:
+                        bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd,
+                                             bitrate_switch=fd))
+            except can.CanError:
+                self.send_errors += len(frames)
+                self.sent -= len(frames)
+            frames.clear()
 
     def _receive(self) -> list[bytes]:
         out = []
-        while True:
-            msg = self.bus.recv(0.0)
-            if msg is None:
-                return out
-            out.append(bytes(msg.data))
+        for name, bus in self.buses.items():
+            if hasattr(bus, "recv_frames"):
+                frames = bus.recv_frames()
+            else:
+                frames = []
+                while (msg := bus.recv(0.0)) is not None:
+                    frames.append((msg.arbitration_id | (CAN_ERR_FLAG if msg.is_error_frame else 0), bytes(msg.data)))
+            for can_id, data in frames:
+                if can_id & CAN_ERR_FLAG:
+                    self._error_frame(name, can_id)
+                else:
+                    out.append(data)
+        return out
+
+    def _error_frame(self, channel: str, can_id: int) -> None:
+        self.error_frames[channel] += 1
+        if can_id & CAN_ERR_BUSOFF:
+            self.bus_off[channel] = True
+        elif can_id & CAN_ERR_RESTARTED:
+            self.bus_off[channel] = False
+
+    def link_faults(self) -> dict[str, str]:
+        return {f"busoff:{name}": f"CAN bus {name} off (its controller saw too many errors): its motors unreachable"
+                for name, off in self.bus_off.items() if off}
+
+    def channel_counters(self) -> dict[str, dict]:
+        """Per channel: its motors' late replies, the error frames seen, whether it is off."""
+        return {name: {"late_replies": int(self.late_replies[rows].sum()) if rows else 0,
+                       "error_frames": self.error_frames[name], "bus_off": self.bus_off[name], "fd": name in self.fd,
+                       "joints": [self.joints[r] for r in rows]} for name, rows in self._rows_of.items()}

@@ -28,6 +28,11 @@ from whleaper.errors import InvalidInputError
 
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
+#: The highest share of a wire a layout may take at worst-case stuffing (the bridge refuses more at
+#: start). Typical MIT frames stuff about 10 %, so at this bound the wire is about 70 % busy, the
+#: rest for error frames and their retransmissions.
+MAX_BUS_LOAD = 0.85
+
 
 @dataclass(frozen=True)
 class CanBus:
@@ -94,7 +99,7 @@ def bus_load(frame_lengths, rate_hz: float, bus: CanBus = CanBus(), worst_case: 
     return cycle_time_s(frame_lengths, bus, worst_case) * rate_hz
 
 
-def max_rate_hz(frame_lengths, bus: CanBus = CanBus(), max_load: float = 0.8, worst_case: bool = True) -> float:
+def max_rate_hz(frame_lengths, bus: CanBus = CanBus(), max_load: float = MAX_BUS_LOAD, worst_case: bool = True) -> float:
     """The highest cycle rate at which these frames keep the bus at or under ``max_load``."""
     return max_load / cycle_time_s(frame_lengths, bus, worst_case)
 
@@ -106,11 +111,13 @@ MOTOR_FRAMES = (8, 8)
 def budget_rows(rate_hz: float = 1000.0) -> list[tuple[str, int, CanBus]]:
     """The robot's layouts: (what, motors on the busiest bus, its bus)."""
     return [
-        ("one classic bus for all 10 motors (robots/hardware.toml, transport can)", 10, CanBus(1_000_000)),
-        ("an EtherCAT microcontroller's classic bus, 5 motors (transport ethercat)", 5, CanBus(1_000_000)),
+        ("one classic bus for all 10 motors", 10, CanBus(1_000_000)),
+        ("an EtherCAT microcontroller's one CAN node, 5 motors", 5, CanBus(1_000_000)),
+        ("an EtherCAT microcontroller's two CAN nodes, 3 motors on the busier (shipped, transport ethercat)", 3,
+         CanBus(1_000_000)),
         ("one classic bus per leg, 5 motors", 5, CanBus(1_000_000)),
         ("two classic buses per leg, 3 motors on the busier", 3, CanBus(1_000_000)),
-        ("one CAN FD bus per leg, 1 / 5 Mbit/s, 5 motors", 5, CanBus(1_000_000, 5_000_000)),
+        ("one CAN FD bus per leg, 1 / 5 Mbit/s, 5 motors (shipped, transport can)", 5, CanBus(1_000_000, 5_000_000)),
         ("one CAN FD bus per leg, 1 / 2 Mbit/s, 5 motors", 5, CanBus(1_000_000, 2_000_000)),
     ]
 
@@ -119,7 +126,7 @@ def budget_table(rate_hz: float = 1000.0) -> str:
     """The bus budget of each layout at ``rate_hz`` (Markdown): frames, bits and load of the
     busiest bus, without stuffing and at worst."""
     out = [f"| layout | frames a cycle | bits a frame (none / worst stuffing) | wire time a cycle | load at {rate_hz:g} Hz "
-           "| highest rate at 80 % load |", "| --- | --- | --- | --- | --- | --- |"]
+           f"| highest rate at {100 * MAX_BUS_LOAD:.0f} % load |", "| --- | --- | --- | --- | --- | --- |"]
     for what, motors, bus in budget_rows(rate_hz):
         frames = [n for _ in range(motors) for n in MOTOR_FRAMES]
         best, worst = (sum(frame_bits(8, bus, w)) for w in (False, True))

@@ -97,10 +97,69 @@ def _child_setup(cpus: frozenset[int] | None):
     return setup
 
 
+CPU_LATENCY_FILE = "/dev/cpu_dma_latency"
+
+
+class CpuLatencyHold:
+    """Keeps this machine's CPUs out of idle states slower to leave than ``us`` microseconds for
+    as long as it is held: Linux's PM QoS request (``/dev/cpu_dma_latency`` open, holding the value).
+
+    The loop's processes sleep between their messages (docs/design.md §2); a CPU that went into a
+    deep idle state meanwhile, or a virtual CPU the hypervisor descheduled on its halt, takes tens to
+    hundreds of microseconds to answer the next message. 0 keeps idle CPUs polling: the lowest
+    wake-up latency, at the price of the power an idle CPU would save (a robot on battery may
+    prefer a few tens of µs). Without the right to the file (not root), nothing is held, and
+    :attr:`held` says so."""
+
+    def __init__(self, us: int):
+        if us < 0:
+            raise ValueError(f"CPU latency {us} µs: expected 0 or more")
+        self.us, self._fd = us, None
+        try:
+            self._fd = os.open(CPU_LATENCY_FILE, os.O_WRONLY)
+            os.write(self._fd, int(us).to_bytes(4, sys.byteorder, signed=True))
+        except OSError:
+            self.close()
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # the request ends with the file
+            self._fd = None
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds process ``pid`` has used, user and system, from ``/proc/PID/stat`` (NaN where
+    there is none)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+class CpuMeter:
+    """Each child's share of one CPU over a window: ``meter = CpuMeter(stack.children)`` at its
+    start, ``meter.shares()`` at its end ({name: CPU seconds / wall seconds}; 1.0 is a whole core)."""
+
+    def __init__(self, children: dict):
+        self.children = dict(children)
+        self.t0 = time.monotonic()
+        self.cpu0 = {name: child.cpu_s() for name, child in self.children.items()}
+
+    def shares(self) -> dict[str, float]:
+        wall = max(time.monotonic() - self.t0, 1e-9)
+        return {name: round((child.cpu_s() - self.cpu0[name]) / wall, 3) for name, child in self.children.items()}
 
 
 class ChildProcess:
@@ -161,6 +220,11 @@ class ChildProcess:
     def alive(self) -> bool:
         return self.popen.poll() is None
 
+    def cpu_s(self) -> float:
+        """CPU seconds the child has used so far, all its threads, user and system (Linux; NaN
+        elsewhere or once it has exited)."""
+        return process_cpu_s(self.popen.pid)
+
     def stop(self, grace_s: float = 5.0) -> int:
         if self.popen.poll() is None:
             self.popen.send_signal(signal.SIGINT)
@@ -191,14 +255,18 @@ class Stack:
 
     ``certs`` (the robot's bundle) and ``tls_listen`` (e.g. ``tls/0.0.0.0:7448``): the router also
     takes operator stations over mutual TLS, with the rights per role (docs/security.md); the
-    stack's own processes stay on loopback TCP."""
+    stack's own processes stay on loopback TCP.
+
+    ``cpu_latency_us`` (default 0): while the stack runs, the CPUs are kept out of idle states
+    slower to leave than this (:class:`CpuLatencyHold`, where permitted); None leaves the power
+    management alone."""
 
     def __init__(self, timing: str = "lockstep", robot_id: str | None = None, port: int | None = None,
                  sim_args: list[str] = (), controller_args: list[str] = (), echo: bool = False,
                  controller: bool = True, simulator: bool = True, ready_timeout_s: float = 60.0, config: Path | None = None,
                  router_listen: list[str] | None = None, robot_side: str = "simulator", bridge_args: list[str] = (),
                  control_cpus: frozenset[int] | None = None, native_build: str = "wait",
-                 certs: Path | None = None, tls_listen: list[str] = ()):
+                 certs: Path | None = None, tls_listen: list[str] = (), cpu_latency_us: int | None = 0):
         if native_build not in ("wait", "background"):
             raise ValueError(f"native_build {native_build!r}: expected wait or background")
         self.native_build = native_build
@@ -217,6 +285,8 @@ class Stack:
         if self.tls_listen and certs is None:
             raise ValueError("tls_listen needs certs (the robot's bundle)")
         self.children: dict[str, ChildProcess] = {}
+        self.cpu_latency_us = cpu_latency_us
+        self.cpu_latency: CpuLatencyHold | None = None
         self.control_cpus = _usable(control_cpus, "control_cpus") if control_cpus is not None else None
 
     def common(self) -> list[str]:
@@ -242,6 +312,8 @@ class Stack:
         if self.with_controller:
             from whleaper.control import native
             native.load(background=self.native_build == "background")  # not inside the controller's start-up
+        if self.cpu_latency_us is not None:
+            self.cpu_latency = CpuLatencyHold(self.cpu_latency_us)
         try:
             router_args = [a for ep in self.router_listen + self.tls_listen for a in ("--listen", ep)]
             if self.certs is not None:
@@ -282,6 +354,8 @@ class Stack:
         codes = {}
         for name in [n for n in self.children if n != "router"] + (["router"] if "router" in self.children else []):
             codes[name] = self.children[name].stop()
+        if self.cpu_latency is not None:
+            self.cpu_latency.close()
         return codes
 
     def __exit__(self, *exc) -> None:

@@ -21,6 +21,7 @@ import gc
 import ipaddress
 import json
 import os
+import select
 import signal
 import sys
 import threading
@@ -172,6 +173,85 @@ def reply_error(query: zenoh.Query, exc: BaseException) -> None:
     query.reply_err(encode_json(error_reply(reportable(exc))))
 
 
+class Waker:
+    """What a loop sleeps on between its messages and its deadlines: an eventfd that the
+    :class:`Inbox` callbacks write when the loop is waiting for them, and that :meth:`wait` blocks
+    on with a timeout (no CPU while it waits, woken by the first message or at the deadline).
+
+    Only a loop that is about to block is signalled: a message arriving while the loop works costs
+    no system call, and the loop sees it by polling its inboxes before it waits."""
+
+    def __init__(self):
+        self._fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        self._inboxes: list[Inbox] = []
+        self.waiting = False
+        self.wakeups = 0
+
+    def inbox(self, maxlen: int) -> Inbox:
+        box = Inbox(self, maxlen)
+        self._inboxes.append(box)
+        return box
+
+    def signal(self) -> None:
+        if self.waiting:  # set before the loop checks its inboxes: no message falls between
+            self.waiting = False
+            try:
+                os.eventfd_write(self._fd, 1)
+            except OSError:  # closed at shutdown
+                pass
+
+    def wait(self, until: float) -> bool:
+        """Blocks until a message is in one of the inboxes or ``time.perf_counter()`` reaches
+        ``until``; True if a message is there."""
+        self.waiting = True
+        try:
+            while True:
+                if any(box.pending for box in self._inboxes):
+                    return True
+                timeout = until - time.perf_counter()
+                if timeout <= 0.0:
+                    return False
+                ready, _, _ = select.select([self._fd], [], [], timeout)
+                if ready:
+                    self.wakeups += 1
+                    try:
+                        os.eventfd_read(self._fd)
+                    except BlockingIOError:
+                        pass
+                self.waiting = True
+        finally:
+            self.waiting = False
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
+class Inbox:
+    """A subscriber's or queryable's handler for a loop that waits on a :class:`Waker`: zenoh's
+    thread appends each sample (or query) to a bounded deque (the oldest dropped past ``maxlen``,
+    as zenoh's ring channel) and wakes the loop if it waits. The loop takes them with
+    :meth:`try_recv`, as from a zenoh channel. The callback only appends and writes an eventfd:
+    it never blocks and never calls zenoh."""
+
+    def __init__(self, waker: Waker, maxlen: int):
+        self._queue: deque = deque(maxlen=maxlen)
+        self._waker = waker
+
+    def __call__(self, item) -> None:
+        self._queue.append(item)
+        self._waker.signal()
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._queue)
+
+    def try_recv(self):
+        try:
+            return self._queue.popleft()
+        except IndexError:
+            return None
+
+
 class LatencyStats:
     """State→command latency of the answers, as the simulator sees them (one clock).
 
@@ -227,8 +307,8 @@ class CommandIntake:
 
     HISTORY = 100  # a command answering a state older than this is stale
 
-    def __init__(self, sub, limits, stats: LatencyStats, watchdog_ticks: int, count_error):
-        self.sub, self.limits, self.stats = sub, limits, stats
+    def __init__(self, sub: Inbox, waker: Waker, limits, stats: LatencyStats, watchdog_ticks: int, count_error):
+        self.sub, self.waker, self.limits, self.stats = sub, waker, limits, stats
         self.watchdog_ticks, self._count_error = watchdog_ticks, count_error
         self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
         self.applied_seq = -1  # state_seq of the command in use
@@ -268,14 +348,15 @@ class CommandIntake:
             self.fresh = True
 
     def wait(self, until: float, for_answer: bool = False) -> None:
-        """Takes commands as they arrive (a yielding spin: a blocked thread's wake-up costs more
-        than the answer) until ``time.perf_counter()`` reaches ``until`` or, ``for_answer``, the
-        answer to the current state has come."""
+        """Takes commands as they arrive, blocked in between (:class:`Waker`: no CPU while
+        waiting), until ``time.perf_counter()`` reaches ``until`` or, ``for_answer``, the answer
+        to the current state has come. The waker is the commands' alone."""
         while True:
             self.poll()
             if (for_answer and self.answered) or time.perf_counter() >= until:
                 return
-            os.sched_yield()
+            if not self.waker.wait(until):
+                return
 
     def end_tick(self) -> bool:
         """Counts this tick for the watchdog; True on the tick it trips."""

@@ -326,11 +326,21 @@ _BRIDGE_STATUS = (
     _m("damping", "boolean", "", "the motors damp: no valid command, `enable` clear, emergency stop or a fault latched"),
     _m("estop", "boolean", "", "the bridge's emergency stop is latched"),
     _map("faults", "fault", "latched faults, key → description; keys `imu`, `silent:<joint>`, `flags:<joint>`, "
-         "`hot:<joint>`, `ethercat:<slave>`", _m("", "string")),
+         "`hot:<joint>`, `ethercat:<slave>`, `busoff:<channel>`", _m("", "string")),
     _m("seq", "integer", "", "seq of the last state sent"),
     *_INTAKE,
     _m("can_frames_sent", "integer", "", "motor frames sent since start (either transport)"),
     _m("transport", "string", "", "the motors' transport", choices=("can", "ethercat")),
+    _m("rate_hz", "number", "Hz", "the loop's rate (the configuration's `rate_hz`)"),
+    _m("late_replies", "integer", "", "commands sent to a motor whose reply to the one before had not come: a bus "
+                                      "over its load at run time, a slow motor (each also in `buses`)"),
+    _map("buses", "bus", "each CAN wire (a channel, or an EtherCAT slave's CAN node) with its budget",
+         _obj("", "", _m("motors", "integer", "", "motors on it"),
+              _m("load", "number", "", "share of the wire its frames take at `rate_hz`, worst-case stuffing"),
+              _m("max_rate_hz", "number", "Hz", "the highest rate it carries under the configured load limit"),
+              _m("late_replies", "integer", "", "its motors' late replies"),
+              _m("error_frames", "integer", "", "error frames received on it (CAN transport)"),
+              _m("bus_off", "boolean", "", "its controller is bus-off (CAN transport)"))),
     _obj("ethercat", "the EtherCAT master's counters", _m("exchanges", "integer", "", "process-data exchanges"),
          _m("lost_exchanges", "integer", "", "exchanges whose frame did not come back"),
          _m("recoveries", "integer", "", "slaves brought back to OP"),
@@ -375,6 +385,12 @@ BRIDGE_RPC = Rpc("rpc/bridge", by_op=True, operations=(
         _map("motor_temperature_c", "joint", "that motor reports this temperature [°C]", _m("", "number"), optional=True),
         _opt("stats", "boolean", "", "true: add what the motor emulator received (counted once the frames in flight "
                                      "have landed, the bridge's loop held 0.3 s at most)"),
+        _map("bus_off", "channel", "true: that CAN wire goes bus-off (an error frame says so); false: restarted",
+             _m("", "boolean"), optional=True),
+        _map("bus_errors", "channel", "an error-frame burst of this many frames on that CAN wire", _m("", "integer"),
+             optional=True),
+        _map("bus_foreign_frames", "channel", "another device's frames on that CAN wire each cycle (0: none): the bus "
+             "over its load", _m("", "integer"), optional=True),
     ), reply=(
         _opt("emulator_frames", "integer", "", "frames the motor emulator received; compares exactly with the same "
              "reply's `can_frames_sent`", when="the request has `\"stats\": true`"),
@@ -515,6 +531,13 @@ EVENTS: tuple[Event, ...] = (
     Event("bridge", "disabled", "the motors left motor mode"),
     Event("bridge", "estop", "the bridge's emergency stop latched"),
     Event("bridge", "watchdog", "no valid command for the watchdog's ticks: the motors damp"),
+    Event("bridge", "bus_late", "motors' replies came later than a period, over 1 % of the commands of a second (at most "
+                                "one event a second, with the count; every late reply is counted in `status`)",
+          (_m("late_replies", "integer", "", "late replies since the last such event"),
+           _strings("buses", "the buses they were on"))),
+    Event("bridge", "bus_errors", "error frames on a CAN wire (at most one event a second, with the count)",
+          (_m("error_frames", "integer", "", "error frames since the last such event"),
+           _strings("buses", "the buses they were on"))),
 )
 
 
