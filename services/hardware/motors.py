@@ -205,13 +205,14 @@ class MotorBus(abc.ABC):
         arrived, self._arrived = self._arrived, None
         if not arrived:
             return 0
-        frames, rows = [d for d, _ in arrived], [r for _, r in arrived]
-        decoded = self.table.decode_replies(frames, rows)
-        idx = np.asarray(rows)  # a motor replying twice: the later reply wins (assignment order)
-        self.position[idx], self.velocity[idx], self.torque[idx] = decoded[:, 1], decoded[:, 2], decoded[:, 3]
-        self.temperature[idx], self.faults[idx] = decoded[:, 4], decoded[:, 5].astype(np.int64)
-        np.add.at(self.replies, idx, 1)
-        return len(frames)
+        rows = [r for _, r in arrived]
+        position, velocity, torque, temperature, faults, replies = (self.position, self.velocity, self.torque,
+                                                                    self.temperature, self.faults, self.replies)
+        # a motor replying twice: the later reply wins (assignment order)
+        for (_, q, dq, tau, temp, flags), row in zip(self.table.decode_reply_rows([d for d, _ in arrived], rows), rows):
+            position[row], velocity[row], torque[row], temperature[row], faults[row] = q, dq, tau, temp, flags
+            replies[row] += 1
+        return len(rows)
 
     def silent(self) -> list[str]:
         """The joints whose motor has not answered what was sent to it more than

@@ -110,17 +110,24 @@ def decode_command(r: MotorRange, data: bytes) -> tuple[float, float, float, flo
 
 
 class RangeTable:
-    """The ranges of several motors side by side: encodes or decodes all their frames at once
-    with numpy (one call per tick for the whole robot instead of one per motor)."""
+    """The ranges of several motors side by side: encodes or decodes all their frames in one call
+    (one call per tick for the whole robot instead of one per motor): the commands with numpy,
+    the replies (:meth:`decode_reply_rows`) in plain Python over precomputed ranges, which for
+    ten 8-byte frames is about 4 times faster than numpy's per-call overhead."""
 
     _BITS = np.array((16, 12, 12, 12, 12))
+    _FIELDS = ("position", "velocity", "kp", "kd", "torque")
 
     def __init__(self, models):
         self.models = tuple(models)
-        spans = np.array([[m._span(f)[:2] for f in ("position", "velocity", "kp", "kd", "torque")] for m in self.models])
+        spans = np.array([[m._span(f)[:2] for f in self._FIELDS] for m in self.models])
         self.lo, self.hi = spans[:, :, 0], spans[:, :, 1]  # (n, 5)
         self.top = (1 << self._BITS) - 1  # (5,)
         self.scale = self.top / (self.hi - self.lo)
+        # per motor: (lo, step) of the reply's position, velocity and torque
+        self._spans = [[m._span(f) for f in self._FIELDS] for m in self.models]
+        self._reply_spans = [tuple((row[k][0], (row[k][1] - row[k][0]) / ((1 << row[k][2]) - 1)) for k in (0, 1, 4))
+                             for row in self._spans]
 
     def encode_commands(self, position, velocity, kp, kd, torque) -> list[bytes]:
         """One 8-byte command frame per motor (same clamps and rounding as :func:`encode_command`)."""
@@ -140,6 +147,18 @@ class RangeTable:
                       words & 0xFFF), axis=1).astype(float)
         rows = slice(None) if rows is None else np.asarray(rows, int)
         return self.lo[rows] + u / self.scale[rows]
+
+    def decode_reply_rows(self, frames, rows) -> list[tuple[int, float, float, float, float, int]]:
+        """8-byte reply frames, each decoded with motor ``rows[i]``'s ranges: per frame its motor
+        id, position, velocity, torque, temperature [°C], faults (the values of :func:`decode_reply`)."""
+        out = []
+        spans = self._reply_spans
+        for data, row in zip(frames, rows):
+            w = int.from_bytes(data, "big")
+            (lp, sp), (lv, sv), (lt, st) = spans[row]
+            out.append((w >> 56, lp + ((w >> 40) & 0xFFFF) * sp, lv + ((w >> 28) & 0xFFF) * sv,
+                        lt + ((w >> 16) & 0xFFF) * st, float(((w >> 8) & 0xFF) - TEMPERATURE_OFFSET_C), w & 0xFF))
+        return out
 
     def decode_replies(self, frames, rows) -> np.ndarray:
         """8-byte reply frames, each decoded with motor ``rows[i]``'s ranges: ``(n, 6)`` motor id,
