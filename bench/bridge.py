@@ -95,6 +95,7 @@ def main() -> int:
                         for n, b in status["buses"].items()},
               "floor": floor,
               "on_time_minus_floor": round(stats["on_time_ratio"] - floor["on_time_floor"], 5) if floor else None,
+              "on_time_over_floor": round(stats["on_time_ratio"] / max(floor["on_time_floor"], 1e-9), 5) if floor else None,
               "targets": {"on_time_ratio": ">= 0.999 or on_time_minus_floor >= -0.001", "frames_lost": "0",
                           "cpu_share.bridge": "<= 0.25", "cpu_share.controller": "<= 0.30"}}
     print(json.dumps(result))

@@ -150,6 +150,7 @@ def main() -> int:
         "network_over_inprocess_p50": round(plain["latency_us"]["p50"] / float(np.percentile(local, 50)), 2),
         "floor": floor,
         "on_time_minus_floor": round(plain["on_time_ratio"] - floor["on_time_floor"], 5) if floor else None,
+        "on_time_over_floor": round(plain["on_time_ratio"] / max(floor["on_time_floor"], 1e-9), 5) if floor else None,
         "targets": {"on_time_ratio": ">= 0.999 or on_time_minus_floor >= -0.001", "latency_us.p99": "<= 1000",
                     "compute_us.p99": "<= 250", "cpu_share.controller": "<= 0.30"},
     }

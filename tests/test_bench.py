@@ -46,7 +46,7 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert 0.0 < rpc["ik_new_pose_us"]["p50"] <= rpc["ik_new_pose_us"]["p99"]
     lock = _bench("lockstep.py", "--seconds", "2")
     assert lock["realtime_factor"] > 0.1 and lock["controller_mode_at_end"] == "SLIDE"
-    loop = _bench("loop.py", "--seconds", "2", "--tls")
+    loop = _bench("loop.py", "--seconds", "2", "--tls", "--floor-seconds", "1")
     # Ticks of a 1 kHz clock for 2 s: 2000 alone, fewer on this shared 2-core machine loaded
     # (how many is the benches' figure, not the test's).
     assert loop["ticks"] > 300 and 0.0 <= loop["on_time_ratio"] <= 1.0 and not loop["fell"]
@@ -54,12 +54,19 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert loop["tls"]["ticks"] > 300 and not loop["tls"]["fell"] and loop["tls"]["teleop_holder_is_station"]
     assert loop["tls"]["station_telemetry"] > 20 and loop["tls_over_tcp"]["p50"] > 0
     assert loop["latency_us"]["p50"] > 0 and loop["inprocess_latency_us"]["p50"] > 0
-    bridge = _bench("bridge.py", "--seconds", "2")
+    # each process's CPU share (a whole core is 1.0), and the host's on-time floor measured first
+    assert set(loop["cpu_share"]) == {"router", "simulator", "controller"} and 0.0 < loop["cpu_share"]["simulator"] < 2.0
+    assert 0.0 < loop["floor"]["on_time_floor"] <= 1.0
+    assert loop["on_time_minus_floor"] == pytest.approx(loop["on_time_ratio"] - loop["floor"]["on_time_floor"], abs=1e-4)
+    bridge = _bench("bridge.py", "--seconds", "2", "--floor-seconds", "1")
     assert bridge["ticks"] > 300 and 0.0 <= bridge["on_time_ratio"] <= 1.0
     # a frame to each of the 10 motors every tick (the count since start-up: the stand phase too)
     assert bridge["frames_lost"] == 0 and bridge["can_frames_sent"] >= 10 * bridge["ticks"]
     assert bridge["state_reflects_emulator"]["knee_error_rad"] < 0.01
-    ecat = _bench("bridge.py", "--seconds", "2", "--transport", "ethercat")
+    assert set(bridge["cpu_share"]) == {"router", "bridge", "controller"} and bridge["wire_time"]
+    assert {n: b["motors"] for n, b in bridge["buses"].items()} == {"can0": 5, "can1": 5}
+    assert 0.0 < bridge["floor"]["on_time_floor"] <= 1.0 and bridge["late_replies"] >= 0
+    ecat = _bench("bridge.py", "--seconds", "2", "--transport", "ethercat", "--floor-seconds", "0")
     assert ecat["transport"] == "ethercat" and ecat["frames_lost"] == 0 and ecat["can_frames_sent"] >= 10 * ecat["ticks"] > 3000
 
 
