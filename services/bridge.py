@@ -432,6 +432,8 @@ def main(argv=None) -> int:
                         "(default: the configuration's imu.timeout_s)")
     parser.add_argument("--report-every", type=float, default=0.0)
     args = parser.parse_args(argv)
+    if args.rate_hz is not None and not (math.isfinite(args.rate_hz) and 50.0 <= args.rate_hz <= 4000.0):
+        parser.error(f"--rate-hz {args.rate_hz:g}: expected 50 to 4000 Hz")
     for name in ("reply_timeout", "imu_timeout"):
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value > 0.0):

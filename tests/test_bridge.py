@@ -203,7 +203,7 @@ def test_every_motor_frame_the_bridge_sends_reaches_the_emulated_motors(rig):
 def test_each_bus_reports_its_budget_and_bus_faults_are_counted_reported_and_a_bus_off_damps(rig):
     """Every wire's budget is on ``rpc/bridge`` (CAN: each leg's FD bus, 5 motors, 57 % at 1 kHz;
     EtherCAT: each microcontroller's two CAN nodes, 3 and 2 motors, 81 % and 54 %). On the CAN
-    wires: another device's frames filling ``can1`` (20 more frames a cycle: 2.9 ms of wire) make
+    wires: another device's frames filling ``can1`` (20 more a cycle: 1.7 ms of wire a 1 ms cycle) make
     its motors answer later than a period, counted per bus and told in a ``bus_late`` event, before
     any motor is silent; an error-frame burst on ``can0`` is counted (``bus_errors`` event); a
     bus-off of ``can1`` latches ``busoff:can1`` and damps until the bus restarts and the faults are

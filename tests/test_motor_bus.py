@@ -177,20 +177,21 @@ def test_the_emulated_wire_holds_the_replies_until_every_frame_has_crossed_it(ti
 
 
 def test_a_wire_over_its_load_makes_the_replies_late_and_each_is_counted():
-    """Another device's 6 frames a cycle on the classic wire (0.81 ms more, 1.62 ms in all) for 25
-    commands at 1 kHz: the replies fall behind, one every 1.62 ms for a command every 1 ms, so about
-    1 − 1/1.62 = 38 % of the commands go out with no reply since the one before: each counted late
-    per motor, and none silent (the backlog, under 15 ms, stays within the 50 ms reply timeout and
-    the sender's queue). With the wire's own traffic alone (0.81 ms) at 500 Hz, once the backlog has
-    drained: hardly any."""
+    """Another device's 20 frames a cycle on the classic wire (2.7 ms more, 3.5 ms in all) for 25
+    commands at 1 kHz: the replies fall behind, one every 3.5 ms for a command every 1 ms (every
+    1.5 ms on a slow host), so over half the commands go out with no reply since the one before:
+    each counted late per motor, and none silent (the backlog, under 90 ms, stays within this test's
+    0.2 s reply timeout and sender's queue). With the wire's own traffic alone (0.81 ms) at 500 Hz,
+    once the backlog has drained: hardly any."""
     emu, wire, bus = _wired(CanBus(1_000_000))
-    bus.reply_timeout_s = 0.05
+    bus.reply_timeout_s = 0.2
+    wire.MAX_BACKLOG_S = 0.2
     try:
         bus.enable()
-        wire.foreign_frames = 6
+        wire.foreign_frames = 20
         _run(bus, {j: (0.0, 0.0, 0.0, 1.0, 0.0) for j in JOINTS}, 0.025)
         loaded = bus.late_replies.copy()
-        assert (loaded >= 6).all(), loaded  # of 25 commands each: about 9 at 1 kHz, fewer if this host ran it slower
+        assert (loaded >= 6).all(), loaded  # of 25 commands each: about 18 at 1 kHz
         assert bus.silent() == [] and wire.dropped_frames == 0  # late replies still come
         wire.foreign_frames = 0
         wait_until(lambda: wire.idle, 1.0)
