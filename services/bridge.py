@@ -304,6 +304,7 @@ class Bridge(Service):
         return {"enabled": self.enabled, "damping": self.damping, "estop": self.estop, "faults": dict(self.faults),
                 "seq": self.seq, **self.intake.counters(), "can_frames_sent": self.bus.sent,
                 "transport": self.hw.transport, "rate_hz": self.hw.rate_hz,
+                "compiled_codec": bool(getattr(self.bus, "compiled", False)),
                 "late_replies": int(self.bus.late_replies.sum()), "buses": self._buses(),
                 **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
                 "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6), "timeout_s": self.hw.imu_timeout_s},

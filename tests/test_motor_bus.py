@@ -30,16 +30,19 @@ def _udp_pair() -> tuple[UdpCanBus, UdpCanBus]:
     return a, b
 
 
-@pytest.fixture(params=["loopback", "virtual", "udp"])
+@pytest.fixture(params=["loopback", "virtual", "udp", "udp-python"])
 def rig(request):
     """The same driver on the in-process loopback bus, on python-can's virtual bus, and on the UDP
-    wire (the emulator answering each burst of frames in one datagram)."""
+    wire (the emulator answering each burst of frames in one datagram), there with the frames
+    coded by the compiled codec (records straight to the wire) and by the Python one."""
     channel = f"test-{uuid.uuid4().hex[:8]}"
     models = {i: m for i, m in JOINTS.values()}
-    if request.param == "udp":
+    if request.param.startswith("udp"):
         driver_end, motor_end = _udp_pair()
         emu = MotorEmulator(channel, models, bus=motor_end).start()
-        bus = CanMotorBus(JOINTS, channel, bus=driver_end)
+        compiled = request.param == "udp"
+        bus = CanMotorBus(JOINTS, channel, bus=driver_end, compiled=compiled)
+        assert bus.compiled == compiled
     else:
         emu = MotorEmulator(channel, models, interface=request.param).start()
         bus = CanMotorBus(JOINTS, channel, interface=request.param)

@@ -225,18 +225,22 @@ class MotorEmulator(EmulatorThread):
                 continue
             if motor.replying:
                 answering.append(motor)
+        codec = self.table.compiled()  # the same frames as the Python codec, without numpy's per-call cost
         if frames:
-            for values, row in zip(self.table.decode_commands(frames, rows).tolist(), rows):
+            decoded = codec.decode_commands(b"".join(frames), rows) if codec else self.table.decode_commands(frames, rows).tolist()
+            for values, row in zip(decoded, rows):
                 motor = self._order[row]
                 motor.last = tuple(values)
                 motor.commands += 1
         if not answering:
             return []
-        replies = self.table.encode_replies([m.motor_id for m in answering], [m.q for m in answering],
-                                            [m.dq for m in answering], [m.tau for m in answering],
-                                            [m.temperature_c for m in answering], [m.faults for m in answering],
-                                            [self._row[m.motor_id] for m in answering])
-        return [(MASTER_ID, data) for data in replies]
+        fields = ([m.motor_id for m in answering], [m.q for m in answering], [m.dq for m in answering],
+                  [m.tau for m in answering], [m.temperature_c for m in answering], [m.faults for m in answering],
+                  [self._row[m.motor_id] for m in answering])
+        if codec is None:
+            return [(MASTER_ID, data) for data in self.table.encode_replies(*fields)]
+        block = codec.encode_replies(*fields, 8, MASTER_ID)
+        return [(MASTER_ID, block[i:i + 8]) for i in range(0, len(block), 8)]
 
     def error_frames(self, wire: Wire, count: int, error_class: int = CAN_ERR_PROT) -> None:
         """``count`` error frames on ``wire`` (each also takes its time on the wire)."""

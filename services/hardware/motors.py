@@ -26,7 +26,7 @@ from services.hardware import DeviceNotFoundError
 from services.hardware.canbus import CAN_ERR_BUSOFF, CAN_ERR_FLAG, CAN_ERR_RESTARTED, open_bus
 from whleaper.devices import mit_can
 from whleaper.devices.mit_can import MotorRange
-from whleaper.errors import WhleaperError
+from whleaper.errors import NonFiniteInputError, WhleaperError
 
 
 class MotorTimeoutError(WhleaperError):
@@ -74,6 +74,11 @@ class MotorBus(abc.ABC):
         #: counted before it is silent
         self.late_replies = np.zeros(n, dtype=np.int64)
         self.reply_timeout_s = reply_timeout_s
+        #: the compiled codec (whleaper/control/native/mit_codec.hpp) where the module is built: a
+        #: tick's commands coded in one call (a transport may use it further, CanMotorBus does)
+        self._codec = self.table.compiled()
+        self._all_rows = np.arange(n, dtype=np.int64)
+        self._id_array = np.asarray(self._ids, np.int64)
         self.sent = 0
         self.send_errors = 0
         self.bad_replies = 0
@@ -157,11 +162,10 @@ class MotorBus(abc.ABC):
         when the next command goes."""
         if self.receive_before_send:
             self._take_arrivals()
-        frames = self.table.encode_commands(q, dq, kp, kd, tau)
+        count, accepted = self._encode_transmit(q, dq, kp, kd, tau)
         now = time.monotonic()
-        accepted = self._transmit_all(frames)
         self.sent += accepted
-        self.send_errors += len(frames) - accepted
+        self.send_errors += count - accepted
         if not self.receive_before_send:  # the exchange that carries the commands brings the replies
             self._flush()
             self._take_arrivals(self._collected())
@@ -171,6 +175,22 @@ class MotorBus(abc.ABC):
         self._unanswered_since[~waiting] = now
         if self.receive_before_send:
             self._flush()
+
+    def _encode_transmit(self, q, dq, kp, kd, tau) -> tuple[int, int]:
+        """Encodes one command per motor and queues them; (frames, how many the transport took)."""
+        if self._codec is None:
+            frames = self.table.encode_commands(q, dq, kp, kd, tau)
+        else:
+            block = self._codec.encode_commands(q, dq, kp, kd, tau, self._all_rows, self._id_array, 8)
+            if block is None:
+                raise NonFiniteInputError("CAN commands: a value is not finite")
+            frames = [block[i:i + 8] for i in range(0, len(block), 8)]
+        return len(frames), self._transmit_all(frames)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the frames are coded by the compiled codec."""
+        return self._codec is not None
 
     def _transmit_all(self, frames: list[bytes]) -> int:
         """Queues one frame per motor (in the motors' order); how many the transport took."""
@@ -230,11 +250,13 @@ class CanMotorBus(MotorBus):
 
     def __init__(self, motors: dict[str, tuple[int, MotorRange]], channel: str = "can0", interface: str = "socketcan",
                  reply_timeout_s: float = 0.01, bus=None, *, channels: dict[str, list[str]] | None = None,
-                 buses: dict | None = None, fd: frozenset[str] = frozenset()):
+                 buses: dict | None = None, fd: frozenset[str] = frozenset(), compiled: bool | None = None):
         """``interface``: a python-can interface (``socketcan`` on the robot), or ``loopback`` for
         in-process emulated motors (:mod:`services.hardware.canbus`); or an open ``bus``.
         ``channels``: channel → its joints (default: every motor on ``channel``); ``buses``: the
-        open bus of each channel; ``fd``: the channels that carry CAN FD frames."""
+        open bus of each channel; ``fd``: the channels that carry CAN FD frames; ``compiled``: the
+        frames coded by the compiled codec (None: where the buses and the module allow, see below;
+        False: in Python)."""
         channels = dict(channels) if channels is not None else {channel: list(motors)}
         opened = dict(buses or ({channel: bus} if bus is not None else {}))
         self.buses: dict[str, can.BusABC] = {}
@@ -256,6 +278,25 @@ class CanMotorBus(MotorBus):
         self._queued: dict[str, list] = {name: [] for name in self.buses}
         self.error_frames = {name: 0 for name in self.buses}
         self.bus_off: dict[str, bool] = {name: False for name in self.buses}
+        # The compiled path: where every bus takes frame records (UdpCanBus) and the compiled
+        # module is built, each channel's commands are coded straight into the records that go on
+        # its wire and its replies decoded from the records that came, one call each way
+        # (whleaper/control/native/mit_codec.hpp); else frame by frame in Python.
+        records = all(hasattr(b, "send_records") for b in self.buses.values())
+        if compiled is False:
+            self._codec = None
+        elif compiled and not (records and self._codec is not None):
+            raise RuntimeError("the compiled codec: " + ("not built" if records else "a bus takes no frame records"))
+        self._records = records and self._codec is not None
+        if self._records:
+            self._row_lut = np.full(256, -1, np.int64)
+            for row, can_id in enumerate(self._ids):
+                if 0 <= can_id < 256:
+                    self._row_lut[can_id] = row
+            self._plan = [(name, bus, bus.record_size, np.asarray(self._rows_of[name], np.int64))
+                          for name, bus in self.buses.items()]
+        self._blocks: dict[str, bytes] = {}
+        self._decoded = 0  # replies decoded since the last poll (compiled path)
 
     def close(self) -> None:
         for bus in self.buses.values():
@@ -270,7 +311,29 @@ class CanMotorBus(MotorBus):
             self._queued[name].extend((self._ids[r], frames[r]) for r in rows)
         return len(frames)
 
+    def _encode_transmit(self, q, dq, kp, kd, tau) -> tuple[int, int]:
+        if not self._records:
+            return super()._encode_transmit(q, dq, kp, kd, tau)
+        blocks = {}
+        for name, _bus, record, rows in self._plan:
+            block = self._codec.encode_commands(q, dq, kp, kd, tau, rows, self._id_array, record)
+            if block is None:
+                raise NonFiniteInputError("CAN commands: a value is not finite")
+            blocks[name] = block
+        self._blocks = blocks
+        n = len(self.joints)
+        return n, n
+
     def _flush(self) -> None:
+        blocks, self._blocks = self._blocks, {}
+        for name, block in blocks.items():
+            bus = self.buses[name]
+            try:
+                bus.send_records(block)
+            except can.CanError:
+                lost = len(block) // bus.record_size
+                self.send_errors += lost
+                self.sent -= lost
         for name, frames in self._queued.items():
             if not frames:
                 continue
@@ -302,6 +365,29 @@ class CanMotorBus(MotorBus):
                 else:
                     out.append(data)
         return out
+
+    def _take_arrivals(self, replies: list[bytes] | None = None) -> None:
+        if not self._records or replies is not None:
+            return super()._take_arrivals(replies)
+        now = time.monotonic()
+        for name, bus, record, _rows in self._plan:
+            block = bus.recv_records()
+            if not block:
+                continue
+            decoded, bad, errors = self._codec.decode_replies(
+                block, record, self._row_lut, self.position, self.velocity, self.torque, self.temperature, self.faults,
+                self.replies, self.last_reply_t, self._unanswered_since, now)
+            self._decoded += decoded
+            self.bad_replies += bad
+            for can_id in errors:
+                self._error_frame(name, can_id)
+
+    def poll(self) -> int:
+        if not self._records:
+            return super().poll()
+        self._take_arrivals()
+        decoded, self._decoded = self._decoded, 0
+        return decoded
 
     def _error_frame(self, channel: str, can_id: int) -> None:
         self.error_frames[channel] += 1

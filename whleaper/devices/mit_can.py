@@ -129,6 +129,19 @@ class RangeTable:
         self._reply_spans = [tuple((row[k][0], (row[k][1] - row[k][0]) / ((1 << row[k][2]) - 1)) for k in (0, 1, 4))
                              for row in self._spans]
 
+    _codec = False  # not looked for yet
+
+    def compiled(self):
+        """The compiled codec over these ranges (``MitCodec``, ``whleaper/control/native/mit_codec.hpp``:
+        several motors' frames, in the records that go on the wire, in one call), or None while the
+        compiled module is not built (it then builds in the background). This table's methods stay
+        the reference it is tested against."""
+        if self._codec is False:
+            from whleaper.control import native
+            module = native.load()
+            self._codec = module.MitCodec(self.lo, self.hi) if module is not None and hasattr(module, "MitCodec") else None
+        return self._codec
+
     def encode_commands(self, position, velocity, kp, kd, torque) -> list[bytes]:
         """One 8-byte command frame per motor (same clamps and rounding as :func:`encode_command`)."""
         x = np.stack((position, velocity, kp, kd, torque), axis=1).astype(float)

@@ -332,6 +332,8 @@ _BRIDGE_STATUS = (
     _m("can_frames_sent", "integer", "", "motor frames sent since start (either transport)"),
     _m("transport", "string", "", "the motors' transport", choices=("can", "ethercat")),
     _m("rate_hz", "number", "Hz", "the loop's rate (the configuration's `rate_hz`)"),
+    _m("compiled_codec", "boolean", "", "the motor frames are coded by the compiled module (else in Python: the "
+                                        "module not built yet, or a bus that takes no frame records)"),
     _m("late_replies", "integer", "", "commands sent to a motor whose reply to the one before had not come: a bus "
                                       "over its load at run time, a slow motor (each also in `buses`)"),
     _map("buses", "bus", "each CAN wire (a channel, or an EtherCAT slave's CAN node) with its budget",

@@ -1,5 +1,6 @@
-"""The compiled balance tick (``tick.cpp``): built against the Pinocchio and ProxSuite that the
-installed ``pin`` and ``proxsuite`` wheels ship, cached, and loaded.
+"""The compiled balance tick (``tick.cpp``, with the motor frames' codec ``mit_codec.hpp``): built
+against the Pinocchio and ProxSuite that the installed ``pin`` and ``proxsuite`` wheels ship, cached,
+and loaded.
 
 :func:`load` returns the extension module ``_whleaper_native``, or None when it is not there
 (yet) or cannot be built (no g++, no headers, a compile error: the reason is logged once and the
@@ -31,6 +32,7 @@ from pathlib import Path
 
 _log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("tick.cpp")
+HEADERS = (Path(__file__).with_name("mit_codec.hpp"),)  # included by tick.cpp: part of the build's key
 MODULE = "_whleaper_native"
 
 _DEFINES = (
@@ -73,6 +75,8 @@ def library_path(cache_dir: Path | None = None) -> Path:
     ``cache_dir``, default ``$WHLEAPER_NATIVE_CACHE`` or ``~/.cache/whleaper/``)."""
     key = hashlib.sha256()
     key.update(SOURCE.read_bytes())
+    for header in HEADERS:
+        key.update(header.read_bytes())
     key.update("\0".join(compile_command(Path("OUT"))).encode())
     key.update(importlib.metadata.version("pin").encode())
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"

@@ -20,6 +20,8 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include "mit_codec.hpp"
+
 #include <algorithm>
 #include <array>
 #include <cmath>
@@ -685,4 +687,5 @@ PYBIND11_MODULE(_whleaper_native, m) {
            py::arg("run_ik"), py::arg("ref_dt"))
       .def("layout", &NativeCore::layout)
       .def("model_info", &NativeCore::model_info);
+  mit::bind(m);  // the motor frames' codec (mit_codec.hpp)
 }
