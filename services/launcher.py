@@ -25,7 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-from whleaper.net.processes import ChildProcess, Stack, format_cpus, other_cpus, parse_cpus
+from whleaper.net.processes import Stack, format_cpus, other_cpus, parse_cpus
+from whleaper.net.supervision import Supervisor, next_recording
 from whleaper.net.transport import interrupt_on_sigint
 from whleaper.resources import SCENARIOS_DIR
 from whleaper.wire.keys import check_robot_id
@@ -52,6 +53,26 @@ def _summary(stack: Stack) -> None:
     print(f"[up] {stats['ticks']} ticks simulated ({status['t_s']:.1f} s), state→command latency p50 "
           f"{stats['latency_us']['p50']:.0f} µs p99 {stats['latency_us']['p99']:.0f} µs, controller compute p50 "
           f"{c['p50']:.0f} µs p99 {c['p99']:.0f} µs, decode errors {mode['counters']['decode_errors']}", flush=True)
+
+
+class _EventPublisher:
+    """The launcher's own events on ``events`` (source ``launcher``): a peer session linked, as the
+    stack's processes are, to each of them, so an event reaches them while the router is down."""
+
+    def __init__(self, stack: Stack):
+        import zenoh
+
+        from whleaper.net.transport import make_config
+        from whleaper.wire.keys import Keys
+        self.session = zenoh.open(make_config(stack.config, [stack.connect]))
+        self.pub = self.session.declare_publisher(Keys(stack.robot_id).events)
+
+    def event(self, kind: str, message: str, **fields) -> None:
+        from whleaper.wire.messages import encode_json
+        self.pub.put(encode_json({"source": "launcher", "kind": kind, "message": message, **fields}))
+
+    def close(self) -> None:
+        self.session.close()
 
 
 def _first_comment(path: Path) -> str:
@@ -159,7 +180,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM shuts down like Ctrl-C
     t0 = time.monotonic()
     code = 0
-    recorder: ChildProcess | None = None
+    events: _EventPublisher | None = None
     try:
         side = {"simulator": f"simulator ({args.timing})", "emulated-hardware": "hardware bridge (emulated devices)",
                 "hardware": "hardware bridge (the robot's devices)"}[args.robot]
@@ -188,34 +209,36 @@ def main(argv=None) -> int:
             url = page.wait_ready(stack.ready_timeout_s).split()[-1]
             print(f"[up] dashboard on {url}", flush=True)
         if args.record is not None:
-            recorder = stack.start_child("recorder", "clients.record", stack.common() + [str(args.record.resolve())])
-            recorder.wait_ready(stack.ready_timeout_s)
+            stack.start_child("recorder", "clients.record", stack.common() + [str(args.record.resolve())])
+            stack.children["recorder"].wait_ready(stack.ready_timeout_s)
             print(f"[up] recording every message into {args.record}", flush=True)
-        teleop: ChildProcess | None = None
+        teleop_done = False
         if not args.no_teleop:
             extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]
             if not (args.gamepad or args.keyboard):
                 extra += ["--csv", str(args.csv)] if args.csv is not None else []
                 extra += ["--lock", args.lock] if args.lock is not None else []
             interactive = args.gamepad or args.keyboard  # draws its own status line on this terminal
-            teleop = stack.start_child("teleop", "clients.teleop", stack.common() + extra, capture=not interactive)
-        page_dead = False
+            stack.start_child("teleop", "clients.teleop", stack.common() + extra, capture=not interactive)
+        events = _EventPublisher(stack)
+        record_path = args.record.resolve() if args.record is not None else None
+        supervisor = Supervisor(stack, events.event, interactive_teleop=bool(args.gamepad or args.keyboard),
+                                restart_args={"recorder": lambda n: stack.common() + [str(next_recording(record_path, n))]}
+                                if record_path is not None else {})
         while True:
-            dead = [n for n in stack.dead() if n not in ("teleop", "dashboard")]
-            if "dashboard" in stack.dead() and not page_dead:  # the page is not the robot: the stack goes on
-                page_dead = True
-                print(f"[up] the dashboard exited ({stack.children['dashboard'].popen.returncode}); the stack goes on", flush=True)
-            if dead:
-                print(f"[up] {', '.join(dead)} died: shutting down", flush=True)
-                code = 1
+            ended = supervisor.check()  # a dead process: restarted, reported or the run's end (POLICIES)
+            if ended is not None:
+                code = ended
                 break
-            if teleop is not None and not teleop.alive:
+            teleop = stack.children.get("teleop") if not args.no_teleop else None
+            if teleop is not None and teleop.popen.poll() is not None and teleop.popen.returncode >= 0 \
+                    and not teleop_done:
+                teleop_done = True
                 code = teleop.popen.returncode
                 print(f"[up] teleop finished ({'ok' if code == 0 else f'exit {code}'})", flush=True)
                 _summary(stack)
                 if not args.keep:
                     break
-                teleop = None
             time.sleep(0.1)
     except KeyboardInterrupt:
         print("\n[up] interrupted: shutting down", flush=True)
@@ -223,6 +246,9 @@ def main(argv=None) -> int:
         print(f"[up] {exc}", flush=True)
         code = 1
     finally:
+        if events is not None:
+            events.close()
+        recorder = stack.children.get("recorder")
         if recorder is not None:
             recorder.stop(grace_s=30.0)  # first (SIGINT): it writes what it holds and finishes the file
         codes = stack.close()

@@ -172,6 +172,8 @@ class ChildProcess:
         standard input (:meth:`send_line`). ``cpus``: the child and all its threads run on these
         CPUs only (Linux)."""
         self.name, self.echo = name, echo
+        self.module, self.args = module, list(args)
+        self._spawn = {"echo": echo, "env": env, "capture": capture, "stdin": stdin, "cpus": cpus}
         self.lines: deque[str] = deque(maxlen=5000)
         self.ready = threading.Event()
         self.ready_line = ""
@@ -199,6 +201,10 @@ class ChildProcess:
             self.lines.append(line)
             if self.echo:
                 print(line if line.startswith("[") else f"[{self.name}] {line}", flush=True)
+
+    def respawn(self, args: list[str] | None = None) -> ChildProcess:
+        """The same child started again (``args``: other arguments), as a new process."""
+        return ChildProcess(self.name, self.module, self.args if args is None else args, **self._spawn)
 
     def send_line(self, line: str) -> None:
         """One line to the child's standard input (started with ``stdin=True``)."""
@@ -346,6 +352,16 @@ class Stack:
         lines = [line for line in out.stdout.splitlines() if line.startswith('{"scenario"')]
         figures = json.loads(lines[-1])["figures"] if lines else None
         return out.returncode, figures, out.stdout + out.stderr
+
+    def restart(self, name: str, args: list[str] | None = None) -> ChildProcess:
+        """Starts the child ``name`` (dead) again, with the same arguments or ``args``, and waits
+        until it is ready."""
+        old = self.children[name]
+        if old.alive:
+            raise RuntimeError(f"{name} is running: it cannot be restarted")
+        child = self.children[name] = old.respawn(args)
+        child.wait_ready(self.ready_timeout_s)
+        return child
 
     def dead(self) -> list[str]:
         return [name for name, child in self.children.items() if not child.alive]

@@ -498,7 +498,7 @@ class Event:
     stamped: bool = False  # carries ``t_s``
 
 
-EVENT_COMMON = (_m("source", "string", "", "the service: `controller`, `simulator`, `bridge`"),
+EVENT_COMMON = (_m("source", "string", "", "the service: `controller`, `simulator`, `bridge`, `launcher`"),
                 _m("kind", "string", "", "as below"), _m("message", "string", "", "what happened, for people"))
 _T = "robot time of the last state, null before the first"
 EVENTS: tuple[Event, ...] = (
@@ -540,6 +540,17 @@ EVENTS: tuple[Event, ...] = (
     Event("bridge", "bus_errors", "error frames on a CAN wire (at most one event a second, with the count)",
           (_m("error_frames", "integer", "", "error frames since the last such event"),
            _strings("buses", "the buses they were on"))),
+    Event("launcher", "process_died", "a process of the stack died; `action` is what `whleaper up` does about it "
+                                      "(docs/operating.md, when a process dies)",
+          (_m("process", "string", "", "its name: `router`, `simulator`, `bridge`, `controller`, `teleop`, `dashboard`, "
+                                       "`recorder`"),
+           _m("exit_code", "integer|null", "", "its exit code (negative: the signal that ended it); null: it did not "
+                                              "come back from a restart"),
+           _m("action", "string", "", "", choices=("restart", "end", "report")))),
+    Event("launcher", "process_restarted", "a dead process is running again",
+          (_m("process", "string", "", "its name"), _m("pid", "integer", "", "the new process"),
+           _m("restarts", "integer", "", "its restarts within the last 60 s"),
+           _m("exit_code", "integer", "", "the exit code of the one that died"))),
 )
 
 
