@@ -9,11 +9,17 @@ time) to a bounded buffer and returns; when the buffer is full the message is dr
 (:class:`whleaper.wire.recording.RecordingWriter`: raw payloads, zstd chunks). Stops on Ctrl-C, SIGTERM
 or after ``--seconds``; then prints one line per channel (messages, seq gaps, buffer drops) and
 says whether anything was dropped. Exit 0, or 2 when the file cannot be written.
+
+A disk that fills up (or the process's file size limit) ends the recording early, the file
+finished with its summary before there is no room for it (``RecordingWriter``); the recorder says
+so in a ``recording_stopped`` event and its log, goes on counting what it no longer records, and
+exits 3 at the end. A file that cannot be opened is the same event, and exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
 import time
@@ -24,7 +30,7 @@ from whleaper.errors import InvalidInputError
 from whleaper.net.security import Bundle
 from whleaper.net.transport import Service, add_common_arguments, log
 from whleaper.wire.keys import Keys
-from whleaper.wire.recording import RecordingWriter, topic_of
+from whleaper.wire.recording import RecordingStopped, RecordingWriter, topic_of
 from whleaper.wire.rights import RIGHTS
 
 NAME = "recorder"
@@ -55,6 +61,8 @@ class Recorder(Service):
         self.high_water = 0  # the most messages waiting at once
         self.duration_s = 0.0
         self.write_errors: Counter[str] = Counter()
+        self.stopped: str | None = None  # the recording ended early (the writer thread sets it)
+        self._told_stopped = False
         self.keys_recorded = recorded_keys(self.keys, args.certs)
         self.subs = [self.session.declare_subscriber(key, self._on_sample) for key in self.keys_recorded]
         self._closing = threading.Event()  # no more samples come: drain the buffer and end
@@ -84,6 +92,9 @@ class Recorder(Service):
                 key, payload, t_ns = buf.popleft()
                 try:
                     writer.write(key, payload, t_ns)
+                except RecordingStopped as exc:  # told by the main thread (events are published there)
+                    self.write_errors[type(exc).__name__] += 1
+                    self.stopped = str(exc)
                 except Exception as exc:  # noqa: BLE001 - one bad write is counted, the recording goes on
                     self.write_errors[type(exc).__name__] += 1
         self._drained.set()
@@ -95,6 +106,11 @@ class Recorder(Service):
         last_count = 0
         while not self.stop.wait(0.05):
             now = time.monotonic()
+            if self.stopped is not None and not self._told_stopped:
+                self._told_stopped = True
+                log(NAME, f"RECORDING STOPPED: {self.stopped}; {self.writer.path} keeps what came before")
+                self.event("recording_stopped", f"the recording stopped: {self.stopped}", path=str(self.writer.path),
+                           reason=self.stopped)
             if seconds is not None and now - t0 >= seconds:
                 break
             if report_every > 0 and now - last >= report_every:
@@ -113,7 +129,8 @@ class Recorder(Service):
         dropped = {topic_of(k, self.keys.robot_id) or k: n for k, n in self.dropped.items()}
         counters = {"received": self.received, "dropped": dropped, "dropped_total": sum(dropped.values()),
                     "buffer_capacity": self.capacity, "buffer_high_water": self.high_water,
-                    "write_errors": dict(self.write_errors), "seconds": round(self.duration_s, 3)}
+                    "write_errors": dict(self.write_errors), "seconds": round(self.duration_s, 3),
+                    "not_recorded": self.writer.not_recorded, "stopped": self.stopped}
         self.writer.finish(counters)
         return counters
 
@@ -145,11 +162,13 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.buffer < 1:
         parser.error("--buffer: at least 1")
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # over the file size limit: an error to handle, not death
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         writer = RecordingWriter(args.out, args.robot_id, metadata={"started_at_ns": str(time.time_ns())})
     except (OSError, InvalidInputError) as exc:
         log(NAME, f"cannot record to {args.out}: {exc}")
+        _tell_not_started(args, f"cannot record to {args.out}: {exc}")
         return 2
     try:
         recorder = Recorder(args, writer)
@@ -164,7 +183,25 @@ def main(argv=None) -> int:
         recorder.close()
     for line in report(writer, counters, args.out):
         print(f"[{NAME}] {line}", flush=True)
+    if counters["stopped"] is not None:
+        print(f"[{NAME}] the recording stopped early: {counters['stopped']}; {counters['not_recorded']} messages "
+              "after it not recorded", flush=True)
+        return 3
     return 0
+
+
+def _tell_not_started(args: argparse.Namespace, reason: str) -> None:
+    """The ``recording_stopped`` event of a recording that could not start (best effort: the
+    robot's router may be unreachable too)."""
+    try:
+        service = Service(NAME, args)
+    except Exception:  # noqa: BLE001 - the log line has said it already
+        return
+    try:
+        service.event("recording_stopped", f"the recording did not start: {reason}", path=str(args.out), reason=reason)
+        time.sleep(0.2)  # delivered before the session closes
+    finally:
+        service.close()
 
 
 if __name__ == "__main__":

@@ -210,8 +210,11 @@ def main(argv=None) -> int:
             print(f"[up] dashboard on {url}", flush=True)
         if args.record is not None:
             stack.start_child("recorder", "clients.record", stack.common() + [str(args.record.resolve())])
-            stack.children["recorder"].wait_ready(stack.ready_timeout_s)
-            print(f"[up] recording every message into {args.record}", flush=True)
+            try:
+                stack.children["recorder"].wait_ready(stack.ready_timeout_s)
+                print(f"[up] recording every message into {args.record}", flush=True)
+            except RuntimeError as exc:  # the recorder is not the robot: said (and its event), the stack goes on
+                print(f"[up] the recorder did not start: {exc}", flush=True)
         teleop_done = False
         if not args.no_teleop:
             extra = ["--gamepad"] if args.gamepad else ["--keyboard"] if args.keyboard else ["--script", str(args.script)]

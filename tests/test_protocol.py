@@ -98,7 +98,8 @@ def test_every_error_the_decoders_and_rpc_handlers_raise_is_in_the_table():
 # --- events -----------------------------------------------------------------------------------
 
 _EMITTERS = {"controller": ("whleaper/modes/controller.py", "_event"), "simulator": ("services/simulator.py", "event"),
-             "bridge": ("services/bridge.py", "event"), "launcher": ("whleaper/net/supervision.py", "event")}
+             "bridge": ("services/bridge.py", "event"), "launcher": ("whleaper/net/supervision.py", "event"),
+             "recorder": ("clients/record.py", "event")}
 
 
 def _emitted() -> dict[tuple[str, str], set[str]]:

@@ -38,14 +38,18 @@ class _Child:
 
 
 class _Stack:
-    """A stand-in for Stack: children whose deaths the test decides, restarts that only count."""
+    """A stand-in for Stack: children whose deaths the test decides, restarts that only count
+    (``fail``: the names whose restart fails, as a child exiting before it is ready)."""
 
     def __init__(self, *names: str):
         self.children = {n: _Child(n, 100 + k) for k, n in enumerate(names)}
         self.restarted: list[tuple[str, list | None]] = []
+        self.fail: set[str] = set()
 
     def restart(self, name: str, args=None):
         self.restarted.append((name, args))
+        if name in self.fail:
+            raise RuntimeError(f"{name} exited with code 2 before it was ready")
         child = self.children[name] = _Child(name, 1000 + len(self.restarted))
         return child
 
@@ -95,6 +99,15 @@ def test_the_policy_restarts_reports_or_ends_as_its_table_says_and_gives_up_afte
     assert sup.check() is None and stack.restarted == [("teleop", None)]
     stack.children["simulator"].popen.returncode = -9
     assert sup.check() == 1 and events[-1] == ("process_died", {"process": "simulator", "exit_code": -9, "action": END})
+    # A restart that fails (the recorder's disk gone): reported, the stack goes on; the router's: the run ends.
+    stack = _Stack("router", "recorder")
+    stack.fail = {"router", "recorder"}
+    sup = Supervisor(stack, lambda kind, message, **f: events.append((kind, f)), log=lambda *_: None)
+    stack.children["recorder"].popen.returncode = 2
+    assert sup.check() is None and events[-1] == ("process_died", {"process": "recorder", "exit_code": None,
+                                                                   "action": REPORT})
+    stack.children["router"].popen.returncode = -9
+    assert sup.check() == 1 and events[-1] == ("process_died", {"process": "router", "exit_code": None, "action": END})
 
 
 def test_the_docs_give_the_policy_table_the_launcher_follows():

@@ -126,10 +126,14 @@ class Supervisor:
             try:
                 new = self.stack.restart(name, args_of(len(recent) + 1) if args_of else None)
             except (RuntimeError, TimeoutError) as exc:
+                action = END if policy.essential else REPORT
                 self.log(f"[up] {name} did not come back: {exc}")
-                self.event("process_died", f"{name} did not come back: {exc}", process=name, exit_code=None, action=END)
+                self.event("process_died", f"{name} did not come back: {exc}", process=name, exit_code=None,
+                           action=action)
                 self.given_up.add(name)
-                return 1
+                if action == END:
+                    return 1
+                continue
             self.log(f"[up] {name} restarted (pid {new.popen.pid}, ready in {self.clock() - t0:.1f} s)")
             self.event("process_restarted", f"{name} restarted", process=name, pid=new.popen.pid,
                        restarts=len(recent), exit_code=code)

@@ -24,6 +24,9 @@ value a JSON string).
 from __future__ import annotations
 
 import json
+import math
+import os
+import resource
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -64,6 +67,53 @@ SEQ_MODULO = 1 << 32
 
 class RecordingError(WhleaperError):
     """A file is not a recording this module can read (not MCAP, or truncated)."""
+
+
+class RecordingStopped(RecordingError):
+    """The recording ended early: no room left on the disk or under the file size limit (the file
+    finished, with its summary), or a write failed (the file cut back to its last whole record)."""
+
+
+#: Room kept for the summary: a recording whose next chunk and summary would not fit on the disk
+#: (or under the process's file size limit) ends before, finished, instead of failing half-written.
+SUMMARY_RESERVE_BYTES = 256 << 10
+#: The room left is checked every this many payload bytes.
+ROOM_CHECK_BYTES = 64 << 10
+
+
+class _RecordFile:
+    """The file under the MCAP writer, unbuffered: each write (a whole record group) lands whole
+    or not at all. On an error the file is cut back to where that write began, so it ends at a
+    whole record."""
+
+    def __init__(self, path: Path):
+        self._f = open(path, "wb", buffering=0)
+
+    def write(self, data) -> int:
+        start, view, done = self._f.tell(), memoryview(data), 0
+        try:
+            while done < len(view):
+                done += self._f.write(view[done:])
+        except OSError:
+            try:
+                self._f.truncate(start)
+                self._f.seek(start)
+            except OSError:
+                pass
+            raise
+        return done
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def flush(self) -> None:
+        pass
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def close(self) -> None:
+        self._f.close()
 
 
 def _json_schema(title: str, description: str, properties: dict[str, tuple[str, str]]) -> dict:
@@ -194,6 +244,12 @@ class RecordingWriter:
     """Writes received payloads into an MCAP file (zstd chunks): ``write(key, payload, t_ns)``
     per message, :meth:`finish` once (it adds the counters as metadata and writes the index).
 
+    Into a file of its own (``output`` a path) it keeps room for the summary: when the disk or the
+    process's file size limit (``RLIMIT_FSIZE``) would not hold the next chunk and the summary, the
+    recording ends there, finished (:meth:`write` raises :class:`RecordingStopped` once, then counts
+    the messages it no longer records in :attr:`not_recorded`). A write that fails anyway (an I/O
+    error) stops it too, the file cut back to its last whole record.
+
     Not thread-safe: one thread writes (the recorder's writer thread)."""
 
     def __init__(self, output: str | Path | IO[bytes], robot_id: str, chunk_size: int = 1 << 20,
@@ -203,7 +259,12 @@ class RecordingWriter:
         from whleaper.wire.keys import check_robot_id
         self.robot_id = check_robot_id(robot_id)
         self._own = not hasattr(output, "write")
-        self._file = open(output, "wb") if self._own else output
+        self._file = _RecordFile(Path(output)) if self._own else output
+        self.path = Path(output) if self._own else None
+        self.chunk_size = chunk_size
+        self.stopped: str | None = None  # why the recording ended early
+        self.not_recorded = 0  # messages that came after it ended
+        self._unchecked = ROOM_CHECK_BYTES  # the room is checked at the first message
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="whleaper")
         self._writer.add_metadata("whleaper", {"robot_id": robot_id, "protocol_version": str(VERSION),
@@ -246,8 +307,41 @@ class RecordingWriter:
         base = topic[:-len(INVALID_SUFFIX)] if topic.endswith(INVALID_SUFFIX) else None
         return base if base in BINARY_TOPICS else topic
 
+    def room_bytes(self) -> float:
+        """What this file may still grow by: the disk's free space for this user, and what the
+        process's file size limit leaves (infinite for a stream given by the caller)."""
+        if not self._own:
+            return math.inf
+        st = os.fstatvfs(self._file.fileno())
+        room = float(st.f_bavail * st.f_frsize)
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            room = min(room, float(limit - self._file.tell()))
+        return room
+
+    def _stop(self, reason: str, counters: dict | None = None) -> RecordingStopped:
+        self.stopped = reason
+        try:
+            self.finish({"stopped": reason, **(counters or {})})
+        except OSError as exc:  # no room even for the summary: the file ends at its last whole record
+            self.stopped = f"{reason}; the summary could not be written either ({exc})"
+            self._file.close()
+        return RecordingStopped(self.stopped)
+
     def write(self, key: str, payload: bytes, log_time_ns: int) -> str | None:
-        """Writes one received payload; returns its topic (None: not under this robot's prefix)."""
+        """Writes one received payload; returns its topic (None: not under this robot's prefix,
+        or the recording has stopped)."""
+        if self.stopped is not None:
+            self.not_recorded += 1
+            return None
+        self._unchecked += len(payload)
+        if self._unchecked >= ROOM_CHECK_BYTES:
+            self._unchecked = 0
+            room, needed = self.room_bytes(), 1.1 * self.chunk_size + ROOM_CHECK_BYTES + SUMMARY_RESERVE_BYTES
+            if room < needed:
+                self.not_recorded += 1
+                raise self._stop(f"{room / 1e6:.2f} MB left on the disk or under the file size limit "
+                                 f"(a chunk and the summary need {needed / 1e6:.2f} MB)")
         topic = topic_of(key, self.robot_id)
         if topic is None:
             self.outside += 1
@@ -271,7 +365,14 @@ class RecordingWriter:
             c.seq.add(sender, sequence)
         else:
             sequence = c.messages & 0xFFFFFFFF
-        self._writer.add_message(cid, log_time_ns, payload, log_time_ns, sequence)
+        try:
+            self._writer.add_message(cid, log_time_ns, payload, log_time_ns, sequence)
+        except OSError as exc:  # a chunk that did not land: the file ends at the record before it
+            self.stopped = f"a write failed: {exc}; the file ends at its last whole record, without a summary"
+            self.finished = True
+            if self._own:
+                self._file.close()
+            raise RecordingStopped(self.stopped) from exc
         return topic
 
     def summary(self) -> dict:

@@ -498,7 +498,7 @@ class Event:
     stamped: bool = False  # carries ``t_s``
 
 
-EVENT_COMMON = (_m("source", "string", "", "the service: `controller`, `simulator`, `bridge`, `launcher`"),
+EVENT_COMMON = (_m("source", "string", "", "the service: `controller`, `simulator`, `bridge`, `recorder`, `launcher`"),
                 _m("kind", "string", "", "as below"), _m("message", "string", "", "what happened, for people"))
 _T = "robot time of the last state, null before the first"
 EVENTS: tuple[Event, ...] = (
@@ -540,6 +540,10 @@ EVENTS: tuple[Event, ...] = (
     Event("bridge", "bus_errors", "error frames on a CAN wire (at most one event a second, with the count)",
           (_m("error_frames", "integer", "", "error frames since the last such event"),
            _strings("buses", "the buses they were on"))),
+    Event("recorder", "recording_stopped", "the recording ended early (the disk full or the file size limit near: the "
+                                           "file finished with its summary; a failed write: cut at its last whole record) or "
+                                           "did not start; the stack goes on",
+          (_m("path", "string", "", "the file"), _m("reason", "string", "", "why, for people"))),
     Event("launcher", "process_died", "a process of the stack died; `action` is what `whleaper up` does about it "
                                       "(docs/operating.md, when a process dies)",
           (_m("process", "string", "", "its name: `router`, `simulator`, `bridge`, `controller`, `teleop`, `dashboard`, "
