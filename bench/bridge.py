@@ -17,6 +17,11 @@ Prints one JSON line:
   landed (the bridge holds its loop meanwhile; ``frames_lost`` the difference, target 0);
 - ``cpu_share``: each process's CPU time over the run's wall time (1.0: a whole core; targets:
   the bridge <= 0.25, the controller <= 0.30);
+- ``messaging_floor``: the same exchange with nothing but the messaging, measured in the same run
+  (``bench/messaging.py``: a robot side putting a state each period and waiting for the answer, a
+  process answering each): its CPU share, round trip and share answered within the period, what
+  any Python process of this loop pays on this host; ``bridge_cpu_over_messaging`` and
+  ``on_time_minus_messaging`` the bridge's figures against it;
 - ``state_reflects_emulator``: the state's knee angles against the emulated motors' (|error| max).
 """
 
@@ -27,6 +32,7 @@ import json
 import time
 
 from common import percentiles, progress  # noqa: F401 (percentiles kept for symmetry with the others)
+from messaging import messaging_floor
 from stalls import on_time_floor
 
 
@@ -35,6 +41,8 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--floor-seconds", type=float, default=10.0, help="first, this long measuring the on-time "
                         "floor this host leaves (bench/stalls.py; 0: skip)")
+    parser.add_argument("--messaging-seconds", type=float, default=10.0, help="then this long measuring the "
+                        "messaging alone (bench/messaging.py; 0: skip)")
     parser.add_argument("--no-wire-time", action="store_true", help="the emulated CAN wires hand the frames over at "
                         "once (default: each held for its time on the bus)")
     parser.add_argument("--transport", choices=("can", "ethercat"), default="can",
@@ -51,6 +59,10 @@ def main() -> int:
     if args.floor_seconds > 0:
         progress(f"the on-time floor this host leaves, {args.floor_seconds:g} s ...")
         floor = on_time_floor(args.floor_seconds)
+    messaging = None
+    if args.messaging_seconds > 0:
+        progress(f"the messaging alone (bench/messaging.py), {args.messaging_seconds:g} s ...")
+        messaging = messaging_floor(args.messaging_seconds)
     progress(f"starting controller + bridge on emulated devices ({args.transport}) for {args.seconds:g} s ...")
     # The emulated motors answer from a process that this 2-core machine sometimes leaves waiting
     # for tens of milliseconds: their reply timeout here is 50 ms (the robot's is 10 ms).
@@ -96,6 +108,9 @@ def main() -> int:
               "floor": floor,
               "on_time_minus_floor": round(stats["on_time_ratio"] - floor["on_time_floor"], 5) if floor else None,
               "on_time_over_floor": round(stats["on_time_ratio"] / max(floor["on_time_floor"], 1e-9), 5) if floor else None,
+              "messaging_floor": messaging,
+              "bridge_cpu_over_messaging": round(cpu["bridge"] / max(messaging["robot_side_cpu"], 1e-9), 2) if messaging else None,
+              "on_time_minus_messaging": round(stats["on_time_ratio"] - messaging["answered"], 5) if messaging else None,
               "targets": {"on_time_ratio": ">= 0.999 or on_time_minus_floor >= -0.001", "frames_lost": "0",
                           "cpu_share.bridge": "<= 0.25", "cpu_share.controller": "<= 0.30"}}
     print(json.dumps(result))

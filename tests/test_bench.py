@@ -58,7 +58,7 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert set(loop["cpu_share"]) == {"router", "simulator", "controller"} and 0.0 < loop["cpu_share"]["simulator"] < 2.0
     assert 0.0 < loop["floor"]["on_time_floor"] <= 1.0
     assert loop["on_time_minus_floor"] == pytest.approx(loop["on_time_ratio"] - loop["floor"]["on_time_floor"], abs=1e-4)
-    bridge = _bench("bridge.py", "--seconds", "2", "--floor-seconds", "1")
+    bridge = _bench("bridge.py", "--seconds", "2", "--floor-seconds", "1", "--messaging-seconds", "1")
     assert bridge["ticks"] > 300 and 0.0 <= bridge["on_time_ratio"] <= 1.0
     # a frame to each of the 10 motors every tick (the count since start-up: the stand phase too)
     assert bridge["frames_lost"] == 0 and bridge["can_frames_sent"] >= 10 * bridge["ticks"]
@@ -66,7 +66,13 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     assert set(bridge["cpu_share"]) == {"router", "bridge", "controller"} and bridge["wire_time"]
     assert {n: b["motors"] for n, b in bridge["buses"].items()} == {"can0": 5, "can1": 5}
     assert 0.0 < bridge["floor"]["on_time_floor"] <= 1.0 and bridge["late_replies"] >= 0
-    ecat = _bench("bridge.py", "--seconds", "2", "--transport", "ethercat", "--floor-seconds", "0")
+    # the messaging alone in the same run: a period's state and answer of the wire's sizes, 1000 periods
+    m = bridge["messaging_floor"]
+    assert m["ticks"] == 1000 and (m["state_bytes"], m["command_bytes"]) == (436, 420) and 0.0 <= m["answered"] <= 1.0
+    assert 0.0 < m["robot_side_cpu"] < 2.0 and 0.0 < m["round_trip_us"]["p50"] <= m["round_trip_us"]["p99"]
+    assert bridge["bridge_cpu_over_messaging"] == pytest.approx(bridge["cpu_share"]["bridge"] / m["robot_side_cpu"], abs=0.01)
+    ecat = _bench("bridge.py", "--seconds", "2", "--transport", "ethercat", "--floor-seconds", "0",
+                  "--messaging-seconds", "0")
     assert ecat["transport"] == "ethercat" and ecat["frames_lost"] == 0 and ecat["can_frames_sent"] >= 10 * ecat["ticks"] > 3000
 
 

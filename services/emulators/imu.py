@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import select
 import sys
 import threading
 import time
@@ -97,19 +98,24 @@ class ImuEmulator(EmulatorThread):
                 self._write(mip.ack_packet(packet.descriptor_set, descriptor))
 
     def _packet(self, k: int) -> bytes:
-        g = np.asarray(self.gyro) + self.gyro_noise * self.rng.standard_normal(3)
-        a = np.asarray(self.accel) + self.accel_noise * self.rng.standard_normal(3)
-        return mip.sensor_packet(a.tolist(), g.tolist(), self.quat, k)
+        g, a = self.gyro, self.accel
+        if self.gyro_noise:
+            g = (np.asarray(g) + self.gyro_noise * self.rng.standard_normal(3)).tolist()
+        if self.accel_noise:
+            a = (np.asarray(a) + self.accel_noise * self.rng.standard_normal(3)).tolist()
+        return mip.sensor_packet(a, g, self.quat, k)
 
     def run(self) -> None:
         period = 1.0 / self.rate_hz
         next_t = time.perf_counter()
         k = 0
         while not self._stop.is_set():
-            self._serve_commands()
             now = time.perf_counter()
             if now < next_t:
-                time.sleep(min(next_t - now, 0.0005))
+                # Asleep until the next sample is due, woken early by a command from the client
+                # (the pty's other end stays open in this process: no hang-up to spin on).
+                if select.select([self.master], [], [], next_t - now)[0]:
+                    self._serve_commands()
                 continue
             next_t += period
             if now - next_t > 0.1:
