@@ -77,3 +77,58 @@ def wait_until(predicate, timeout_s: float = 10.0, poll_s: float = 0.01):
 
 
 Loop = InProcessLoop  # the simulator's world and the controller in one process
+
+
+class DrainedProcess:
+    """A process whose output (stdout and stderr) a thread collects into :attr:`lines`, so its
+    pipe never fills; ``stdin=True`` gives it a pipe to write lines to (:meth:`send`)."""
+
+    def __init__(self, argv: list[str], stdin: bool = False, **kwargs):
+        import threading
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                     stdin=subprocess.PIPE if stdin else None, **kwargs)
+        self.lines: list[str] = []
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    def printed(self, text: str) -> str | None:
+        return next((line for line in list(self.lines) if text in line), None)
+
+    def wait_printed(self, text: str, timeout_s: float) -> str:
+        """The first line holding ``text``, waited for (AssertionError, with the output, if the
+        process ends or the time runs out first)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            line = self.printed(text)
+            if line is not None:
+                return line
+            if self.proc.poll() is not None:
+                time.sleep(0.2)  # the last lines drained
+                line = self.printed(text)
+                if line is not None:
+                    return line
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{text!r} not printed (exit {self.proc.poll()}):\n{self.tail()}")
+
+    def send(self, line: str) -> None:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def tail(self, n: int = 30) -> str:
+        return "".join(list(self.lines)[-n:])
+
+    def stop(self, grace_s: float = 30.0) -> int:
+        """SIGINT, then SIGKILL after ``grace_s``; the exit code."""
+        import signal
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode

@@ -7,13 +7,12 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 import uuid
 
 import pytest
-from conftest import wait_until
+from conftest import DrainedProcess, wait_until
 
 from whleaper.net import supervision
 from whleaper.net.processes import free_port
@@ -136,21 +135,11 @@ say = "end"
 """
 
 
-class _Launcher:
-    """``whleaper up`` as a process, its output drained on a thread."""
+class _Launcher(DrainedProcess):
+    """``whleaper up`` as a process."""
 
     def __init__(self, *args: str):
-        self.proc = subprocess.Popen([sys.executable, "-m", "whleaper.cli", "up", *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
-        self.lines: list[str] = []
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line)
-
-    def printed(self, text: str) -> bool:
-        return any(text in line for line in self.lines)
+        super().__init__([sys.executable, "-m", "whleaper.cli", "up", *args])
 
     def child_pid(self, module: str) -> int:
         """The pid of the launcher's child running ``module``."""
@@ -163,7 +152,7 @@ class _Launcher:
                                 return int(pid)
                     except FileNotFoundError:
                         continue
-        raise AssertionError(f"no child runs {module}:\n{''.join(self.lines[-30:])}")
+        raise AssertionError(f"no child runs {module}:\n{self.tail()}")
 
 
 def _upright(client) -> bool:
@@ -190,7 +179,7 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
                    "--record", str(tmp_path / "run.mcap"), "--port", str(port), "--robot-id", robot_id)
     client = None
     try:
-        wait_until(lambda: up.printed("stack live") or up.proc.poll() is not None, 120, 0.1)
+        up.wait_printed("stack live", 120)
         client = StackClient(robot_id, connect, telemetry=True, events=True)
         wait_until(lambda: client.mode()["mode"] == "SLIDE" and client.robot_time() > 2.5, 60, 0.1)
         assert _upright(client)
@@ -228,17 +217,12 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
         event = killed("clients.teleop", "teleop")
         assert (event["kind"], event["action"], event["exit_code"]) == ("process_died", "end", -signal.SIGKILL)
         up.proc.wait(60)
-        assert up.proc.returncode == 1, "".join(up.lines[-30:])
+        assert up.proc.returncode == 1, up.tail()
     finally:
         if client is not None:
             client.close()
-        if up.proc.poll() is None:
-            up.proc.send_signal(signal.SIGINT)
-            try:
-                up.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                up.proc.kill()
+        up.stop()
     with open(tmp_path / "run.2.mcap", "rb") as f:  # finished at the end of the run: its summary is there
         assert make_reader(f).get_summary().statistics.message_count > 100
     out = subprocess.run(["pgrep", "-f", "--", f"--robot-id {robot_id}"], capture_output=True, text=True).stdout
-    assert out.split() == [], "".join(up.lines[-30:])
+    assert out.split() == [], up.tail()
