@@ -33,7 +33,6 @@ import dataclasses
 import math
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -47,9 +46,9 @@ from whleaper.errors import InvalidInputError, WhleaperError
 from whleaper.model.robot import load_whleaper
 from whleaper.modes.motors import CommandLimits
 from whleaper.net.transport import (
-    STATS_WINDOW,
     CommandIntake,
     LatencyStats,
+    SampleWindow,
     Service,
     Waker,
     add_common_arguments,
@@ -147,7 +146,7 @@ class Bridge(Service):
         self.faults: dict[str, str] = {}  # latched: what → description
         self.seq = 0
         self.stats = LatencyStats(self.dt)
-        self.work_us: deque[float] = deque(maxlen=STATS_WINDOW)  # devices read + state out + motors sent, per tick
+        self.work_us = SampleWindow()  # devices read + state out + motors sent, per tick
         self.state_pub = self.session.declare_publisher(self.keys.state, express=True)
         # The newest 4096 payloads, waking the loop blocked between them: a flood of junk is decoded
         # and counted, not dropped unseen.
@@ -290,7 +289,7 @@ class Bridge(Service):
             return self.status() | self._emulate(request)
         elif op == "stats":
             out = self.stats.summary()
-            work = np.array(self.work_us) if self.work_us else np.zeros(1)
+            work = self.work_us.values() if len(self.work_us) else np.zeros(1)
             out["work_us"] = {"p50": float(np.percentile(work, 50)), "p99": float(np.percentile(work, 99)),
                               "max": float(work.max())}
             if request.get("clear"):

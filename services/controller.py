@@ -25,7 +25,6 @@ import os
 import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,7 @@ from whleaper.modes.controller import Controller, ControllerSettings
 from whleaper.modes.manoeuvres import make_manoeuvre
 from whleaper.modes.teleop import TeleopGate, parse_mode
 from whleaper.net.transport import (
-    STATS_WINDOW,
+    SampleWindow,
     Service,
     Waker,
     add_common_arguments,
@@ -88,7 +87,7 @@ class ControllerService(Service):
         log(self.name, f"model and gain schedule ready in {time.perf_counter() - t0:.1f} s; balance tick "
                        + ("compiled" if self.ctl.core.compiled else "in Python (the compiled tick is not built)"))
         self.dropped_states = 0  # states superseded before the loop took them
-        self.compute_us: deque[float] = deque(maxlen=STATS_WINDOW)
+        self.compute_us = SampleWindow()
         self.command_seq = 0
         self.rpc_served = 0
         k = self.keys
@@ -268,7 +267,7 @@ class ControllerService(Service):
                    t_s=ctl.t_s, rpc_served=self.rpc_served,
                    zenoh=self.links())
         if request.get("stats"):
-            lat = np.array(self.compute_us) if self.compute_us else np.zeros(1)
+            lat = self.compute_us.values() if len(self.compute_us) else np.zeros(1)
             out["compute_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "max": float(lat.max()), "ticks": len(self.compute_us)}
             if request.get("clear"):

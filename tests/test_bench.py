@@ -77,6 +77,23 @@ def test_stack_benches_print_their_figures_as_one_json_line():
 
 
 @pytest.mark.slow
+def test_the_soak_bench_drives_the_course_on_a_loop_and_reports_memory_minutes_and_counters():
+    """bench/soak.py, 30 s in windows of 10 s: at least one course driven and none fallen, each
+    process's memory at the start and end (a process of 100-300 MB that grew by less than 5 MB
+    in 30 s), a window's ticks at 1 kHz, and the counters of both sides."""
+    soak = _bench("soak.py", "--seconds", "30", "--minute-s", "10", "--floor-seconds", "1")
+    assert soak["courses"] >= 1 and soak["falls"] == 0, soak["fall_logs"]
+    assert set(soak["memory_mb"]) == {"router", "simulator", "controller"}
+    for m in soak["memory_mb"].values():
+        assert 50.0 < m["start"] < 500.0 and m["growth"] == pytest.approx(m["end"] - m["start"], abs=0.11)  # rounded to 0.1
+        assert m["growth"] < 5.0, soak["memory_mb"]
+    assert len(soak["minutes"]) == 3 and all(5000 <= w["ticks"] <= 10_050 for w in soak["minutes"]), soak["minutes"]
+    assert soak["worst_minute_minus_floor"] == pytest.approx(
+        min(w["on_time_ratio"] for w in soak["minutes"]) - soak["floor"], abs=1e-4)
+    assert soak["counters"]["controller"]["decode_errors"] == 0 and soak["counters"]["simulator"]["decode_errors"] == 0
+
+
+@pytest.mark.slow
 def test_the_dashboard_bench_measures_the_loop_with_and_without_the_page_open():
     dash = _bench("dashboard.py", "--seconds", "3")
     assert dash["alone"]["latency_us"]["p50"] > 0 and dash["with_dashboard"]["latency_us"]["p50"] > 0

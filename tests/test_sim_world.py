@@ -183,4 +183,19 @@ def test_latency_stats_count_a_late_answer_as_late_and_a_missing_one_against_on_
     s = stats.summary()
     assert (s["ticks"], s["answered"], s["on_time"]) == (5, 3, 2)  # state 3 and the last one unanswered
     assert s["on_time_ratio"] == pytest.approx(2 / 5)
-    assert max(stats.latencies_us) == pytest.approx(2500.0)
+    assert stats.latencies_us.values().max() == pytest.approx(2500.0)
+
+
+def test_a_sample_window_holds_the_latest_samples_in_memory_taken_once():
+    """The statistics' ring: its buffer is allocated (and written) at start and never again, so a
+    service's memory does not grow with its samples; past its size it holds the latest ones."""
+    from whleaper.net.transport import SampleWindow
+    w = SampleWindow(1000)
+    buffer = w._buf
+    assert len(w) == 0
+    for k in range(2500):
+        w.append(float(k))
+    assert len(w) == 1000 and w.values().base is buffer
+    assert sorted(w.values()) == [float(k) for k in range(1500, 2500)]  # the latest 1000
+    w.clear()
+    assert len(w) == 0 and w.values().size == 0

@@ -252,6 +252,30 @@ class Inbox:
             return None
 
 
+class SampleWindow:
+    """The latest ``size`` timing samples, in a ring allocated and written once at start: its
+    memory is the same from the first sample to the billionth (a deque of Python floats grows by
+    32 bytes a sample until it is full, 19 MB over the 10 minutes of :data:`STATS_WINDOW`)."""
+
+    def __init__(self, size: int = STATS_WINDOW):
+        self._buf = np.full(size, np.nan)  # every page written now: resident from the start
+        self._size, self._n = size, 0
+
+    def append(self, value: float) -> None:
+        self._buf[self._n % self._size] = value
+        self._n += 1
+
+    def clear(self) -> None:
+        self._n = 0
+
+    def __len__(self) -> int:
+        return min(self._n, self._size)
+
+    def values(self) -> np.ndarray:
+        """The samples held (oldest overwritten first; unordered once the ring has wrapped)."""
+        return self._buf[:len(self)]
+
+
 class LatencyStats:
     """State→command latency of the answers, as the simulator sees them (one clock).
 
@@ -263,10 +287,11 @@ class LatencyStats:
 
     def __init__(self, period_s: float):
         self.period_s = period_s
+        self.latencies_us = SampleWindow()  # the latest answers
         self.clear()
 
     def clear(self):
-        self.latencies_us: deque[float] = deque(maxlen=STATS_WINDOW)  # the latest answers
+        self.latencies_us.clear()
         self.ticks = 0
         self.answered = 0
         self.on_time = 0
@@ -289,7 +314,7 @@ class LatencyStats:
             self.on_time += latency <= self.period_s
 
     def summary(self) -> dict:
-        lat = np.array(self.latencies_us) if self.latencies_us else np.zeros(1)
+        lat = self.latencies_us.values() if len(self.latencies_us) else np.zeros(1)
         return {"ticks": self.ticks, "answered": self.answered, "on_time": self.on_time,
                 "on_time_ratio": self.on_time / self.ticks if self.ticks else 0.0,
                 "latency_us": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
