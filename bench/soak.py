@@ -6,13 +6,18 @@ Prints one JSON line:
 - ``memory_mb``: each process's resident memory at the start (after the first course) and at
   the end, and the growth (target <= 5 MB each);
 - ``minutes``: per minute of the run, the ticks on time (``on_time_ratio``) and the state→command
-  latency p50 / p99, from the simulator's statistics cleared at each minute;
+  latency p50 / p99, from the simulator's statistics cleared at each minute, and each process's
+  resident memory at its end (the trend);
 - ``floor``: the on-time share this host leaves a loop (``bench/stalls.py``), measured first;
   ``worst_minute_minus_floor`` (target >= -0.001);
 - ``courses`` and ``falls`` (a course the teleop client ended non-zero: it reports a fall);
 - ``counters``: the controller's (decode errors, stale states, tick errors, overruns) and the
   simulator's (watchdog trips, stale commands, decode errors);
 - ``passed``: memory, falls and minutes all within their targets.
+
+``--kill-router-at S``: the router is SIGKILLed S seconds into the run, and restarted as ``whleaper
+up`` does (:class:`~whleaper.net.supervision.Supervisor`): ``router_restart`` has the time it took
+and the minute it fell in shows what the loop lost meanwhile.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=600.0)
     parser.add_argument("--minute-s", type=float, default=60.0, help="the statistics' window")
     parser.add_argument("--floor-seconds", type=float, default=10.0)
+    parser.add_argument("--kill-router-at", type=float, metavar="S", help="SIGKILL the router this far into the run "
+                        "(the launcher's policy restarts it)")
     args = parser.parse_args()
     from whleaper.net.client import StackClient
     from whleaper.net.processes import Stack
@@ -64,18 +71,38 @@ def main() -> int:
         driver = threading.Thread(target=drive, daemon=True)
         driver.start()
         first_done.wait(300)
-        pids = {name: child.popen.pid for name, child in stack.children.items()}
+        pids = {name: child.popen.pid for name, child in stack.children.items() if name != "router" or
+                args.kill_router_at is None}  # a restarted router is another process: its memory not compared
         start_mb = {name: rss_mb(pid) for name, pid in pids.items()}
         client.sim("stats", clear=True)
         minutes = []
+        from whleaper.net.supervision import Supervisor
+        restarts: list[dict] = []
+        supervisor = Supervisor(stack, lambda kind, message, **f: restarts.append({"kind": kind, **f}),
+                                log=progress)
         t0 = time.monotonic()
         next_minute = t0 + args.minute_s
+        kill_at = t0 + args.kill_router_at if args.kill_router_at is not None else None
+        router_restart = None
         while (now := time.monotonic()) < t0 + args.seconds:
-            time.sleep(max(0.0, min(next_minute, t0 + args.seconds) - now))
+            if kill_at is not None and now >= kill_at:
+                kill_at = None
+                t_kill = time.monotonic()
+                stack.children["router"].kill()
+                supervisor.check()  # restarted, waited for
+                router_restart = {"at_s": round(t_kill - t0, 1), "minute": int((t_kill - t0) // args.minute_s) + 1,
+                                  "restarted_in_s": round(time.monotonic() - t_kill, 2),
+                                  "events": [e["kind"] for e in restarts]}
+                continue
+            if supervisor.check() is not None:
+                raise RuntimeError(f"a process of the stack died: {restarts}")
+            wake = min(next_minute, t0 + args.seconds, kill_at if kill_at is not None else float("inf"))
+            time.sleep(max(0.0, min(wake - now, 0.5)))
             if time.monotonic() >= next_minute - 1e-3 or time.monotonic() >= t0 + args.seconds:
                 s = client.sim("stats", clear=True)
                 minutes.append({"minute": len(minutes) + 1, "ticks": s["ticks"], "on_time_ratio": round(s["on_time_ratio"], 5),
-                                "latency_us": {k: round(s["latency_us"][k], 1) for k in ("p50", "p99")}})
+                                "latency_us": {k: round(s["latency_us"][k], 1) for k in ("p50", "p99")},
+                                "memory_mb": {name: round(rss_mb(pid) or 0.0, 1) for name, pid in pids.items()}})
                 progress(f"  minute {len(minutes)}: on time {s['on_time_ratio']:.4f}, p99 {s['latency_us']['p99']:.0f} µs, "
                          f"courses {len(courses)}, falls {len(falls)}")
                 next_minute += args.minute_s
@@ -93,7 +120,7 @@ def main() -> int:
                               "decode_errors": sum(sim["decode_errors"].values())}}
     result = {"seconds": args.seconds, "memory_mb": memory, "minutes": minutes, "floor": floor,
               "worst_minute_minus_floor": round(worst - floor, 5) if worst is not None and floor is not None else None,
-              "courses": len(courses), "falls": len(falls), "fall_logs": falls[:3], "counters": counters,
+              "router_restart": router_restart, "courses": len(courses), "falls": len(falls), "fall_logs": falls[:3], "counters": counters,
               "targets": {"memory_mb.growth": f"<= {MEMORY_GROWTH_MB}", "falls": "0",
                           "worst_minute_minus_floor": ">= -0.001"}}
     result["passed"] = bool(memory and all(m["growth"] <= MEMORY_GROWTH_MB for m in memory.values()) and not falls

@@ -78,12 +78,17 @@ def test_stack_benches_print_their_figures_as_one_json_line():
 
 @pytest.mark.slow
 def test_the_soak_bench_drives_the_course_on_a_loop_and_reports_memory_minutes_and_counters():
-    """bench/soak.py, 30 s in windows of 10 s: at least one course driven and none fallen, each
-    process's memory at the start and end (a process of 100-300 MB that grew by less than 5 MB
-    in 30 s), a window's ticks at 1 kHz, and the counters of both sides."""
-    soak = _bench("soak.py", "--seconds", "30", "--minute-s", "10", "--floor-seconds", "1")
+    """bench/soak.py, 30 s in windows of 10 s, the router SIGKILLed 5 s in: it was restarted as
+    the launcher's policy says (a death and a restart), at least one course driven and none
+    fallen, each process's memory at the start and end (a process of 100-300 MB that grew by
+    less than 5 MB in 30 s; the router, restarted, not compared), a window's ticks at 1 kHz, and
+    the counters of both sides."""
+    soak = _bench("soak.py", "--seconds", "30", "--minute-s", "10", "--floor-seconds", "1", "--kill-router-at", "5")
+    restart = soak["router_restart"]
+    assert restart["events"] == ["process_died", "process_restarted"] and 0.0 < restart["restarted_in_s"] < 30.0
+    assert restart["minute"] == 1
     assert soak["courses"] >= 1 and soak["falls"] == 0, soak["fall_logs"]
-    assert set(soak["memory_mb"]) == {"router", "simulator", "controller"}
+    assert set(soak["memory_mb"]) == {"simulator", "controller"}
     for m in soak["memory_mb"].values():
         assert 50.0 < m["start"] < 500.0 and m["growth"] == pytest.approx(m["end"] - m["start"], abs=0.11)  # rounded to 0.1
         assert m["growth"] < 5.0, soak["memory_mb"]

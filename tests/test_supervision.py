@@ -2,6 +2,7 @@
 table in docs/operating.md): tried here by killing each process of a running stack, the robot
 balancing, its state read from the simulator's ground truth."""
 
+import contextlib
 import math
 import os
 import signal
@@ -178,6 +179,7 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
     up = _Launcher("--script", str(tmp_path / "hold.toml"), "--dashboard", "--dashboard-port", str(page_port),
                    "--record", str(tmp_path / "run.mcap"), "--port", str(port), "--robot-id", robot_id)
     client = None
+    stations = contextlib.ExitStack()
     try:
         up.wait_printed("stack live", 120)
         client = StackClient(robot_id, connect, telemetry=True, events=True)
@@ -192,6 +194,11 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
                                             and e.get("process") == name and (e["kind"] == "process_restarted"
                                                                               or e.get("action") != "restart")), None), 60, 0.05)
 
+        # A station in client mode (as a remote operator's): it reaches the robot only through the router.
+        station_config = tmp_path / "station.json5"
+        station_config.write_text('{ mode: "client", listen: { endpoints: [] }, scouting: { multicast: { enabled: false } } }')
+        station = stations.enter_context(StackClient(robot_id, connect, config=station_config))
+        assert station.mode()["mode"] == "SLIDE"
         ticks0, t0 = client.sim("stats")["ticks"], time.monotonic()
         event = killed("services.router", "router")
         ticks1, t1 = client.sim("stats")["ticks"], time.monotonic()
@@ -202,6 +209,13 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
         assert _upright(client)
         with StackClient(robot_id, connect) as newcomer:  # through the new router
             assert newcomer.mode()["mode"] == "SLIDE"
+
+        def station_answered():
+            try:
+                return station.call(station.keys.mode, {}, timeout_s=1.0)["mode"] == "SLIDE"
+            except (TimeoutError, RuntimeError):
+                return False
+        wait_until(station_answered, 30, 0.2)  # the station reconnected to the new router by itself
 
         assert killed("clients.dashboard", "dashboard")["kind"] == "process_restarted"
         with urllib.request.urlopen(f"http://127.0.0.1:{page_port}/", timeout=10) as page:
@@ -219,6 +233,7 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
         up.proc.wait(60)
         assert up.proc.returncode == 1, up.tail()
     finally:
+        stations.close()
         if client is not None:
             client.close()
         up.stop()
