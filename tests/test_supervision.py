@@ -241,3 +241,29 @@ def test_each_process_killed_in_turn_under_a_balancing_robot_gets_the_launchers_
         assert make_reader(f).get_summary().statistics.message_count > 100
     out = subprocess.run(["pgrep", "-f", "--", f"--robot-id {robot_id}"], capture_output=True, text=True).stdout
     assert out.split() == [], up.tail()
+
+
+@pytest.mark.process
+def test_a_killed_bridge_ends_the_run_with_exit_code_1_and_an_event():
+    """The robot side on emulated hardware: the bridge SIGKILLed, the launcher tells it as a
+    ``process_died`` event whose action is ``end``, stops every process and exits 1."""
+    from whleaper.net.client import StackClient
+    robot_id, port = f"sv-{uuid.uuid4().hex[:6]}", free_port()
+    up = _Launcher("--robot", "emulated-hardware", "--port", str(port), "--robot-id", robot_id)
+    client = None
+    try:
+        up.wait_printed("stack live", 120)
+        client = StackClient(robot_id, [f"tcp/127.0.0.1:{port}"], events=True)
+        assert client.call(client.keys.bridge, {"op": "status"})["emulated"]
+        os.kill(up.child_pid("services.bridge"), signal.SIGKILL)
+        event = wait_until(lambda: next((e for e in list(client.events) if e.get("source") == "launcher"), None), 30, 0.05)
+        assert (event["kind"], event["process"], event["action"], event["exit_code"]) == (
+            "process_died", "bridge", "end", -signal.SIGKILL)
+        up.proc.wait(60)
+        assert up.proc.returncode == 1 and up.printed("bridge died"), up.tail()
+    finally:
+        if client is not None:
+            client.close()
+        up.stop()
+    out = subprocess.run(["pgrep", "-f", "--", f"--robot-id {robot_id}"], capture_output=True, text=True).stdout
+    assert out.split() == [], up.tail()
