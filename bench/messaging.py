@@ -28,20 +28,28 @@ from common import percentiles, progress
 SETTLE_S = 1.5  # the link up and the subscriptions matched before the exchange
 
 
+def _side(session, sends: str, takes: str):
+    """One end of the exchange: a publisher on ``sends``, and the :class:`Waker` an inbox of
+    ``takes`` wakes, as the stack's services have them."""
+    from whleaper.net.transport import Waker
+    waker = Waker()
+    inbox = waker.inbox(4096)
+    pub = session.declare_publisher(f"bench/messaging/{sends}", express=True)
+    session.declare_subscriber(f"bench/messaging/{takes}", inbox)
+    return waker, inbox, pub
+
+
 def _robot_side(port: int, seconds: float, rate_hz: float) -> dict:
     import zenoh
 
-    from whleaper.net.transport import Waker, make_config
+    from whleaper.net.transport import make_config
     from whleaper.wire.messages import encode_state
     zeros = [0.0] * 10
     payload = encode_state(1, 0.0, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3, (0.0, 0.0, 9.81), zeros, zeros, zeros, zeros,
                            [0] * 10, 0)
     session = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"], connect=[], mode="peer"))
     try:
-        waker = Waker()
-        inbox = waker.inbox(4096)
-        pub = session.declare_publisher("bench/messaging/state", express=True)
-        session.declare_subscriber("bench/messaging/command", inbox)
+        waker, inbox, pub = _side(session, "state", "command")
         time.sleep(SETTLE_S)
         period = 1.0 / rate_hz
         round_trips, answered = [], 0
@@ -70,16 +78,13 @@ def _robot_side(port: int, seconds: float, rate_hz: float) -> dict:
 def _answerer(port: int, seconds: float) -> dict:
     import zenoh
 
-    from whleaper.net.transport import Waker, make_config
+    from whleaper.net.transport import make_config
     from whleaper.wire.messages import encode_command
     zeros = [0.0] * 10
     payload = encode_command(1, 1, 0.0, zeros, zeros, zeros, zeros, zeros)
     session = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"], listen=[], mode="peer"))
     try:
-        waker = Waker()
-        inbox = waker.inbox(4096)
-        pub = session.declare_publisher("bench/messaging/command", express=True)
-        session.declare_subscriber("bench/messaging/state", inbox)
+        waker, inbox, pub = _side(session, "command", "state")
         first = None
         end = time.perf_counter() + SETTLE_S + seconds + 5.0
         c0 = 0.0
