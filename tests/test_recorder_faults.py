@@ -66,11 +66,15 @@ def test_a_file_size_limit_ends_the_recording_finished_before_the_limit():
 def test_a_full_tmpfs_ends_the_recording_finished_before_the_disk_is_full(tmp_path):
     """A 4 MB tmpfs of its own (a mount namespace, root mapped in a user namespace: no privilege
     needed): the recording stops before the disk is full, finished and readable after."""
+    namespaces = ["unshare", "--user", "--map-root-user", "--mount"]
+    probe = subprocess.run([*namespaces, "true"], capture_output=True, text=True, timeout=30)
+    if probe.returncode != 0:  # the file size limit test above covers the behaviour without them
+        pytest.skip(f"this machine refuses user and mount namespaces ({probe.stderr.strip()})")
     mount = tmp_path / "small"
     mount.mkdir()
     script = f"mount -t tmpfs -o size=4m tmpfs {mount} && {sys.executable} -c '{_FILL}' {mount}/run.mcap " \
              f"&& cp {mount}/run.mcap {tmp_path}/copy.mcap && df -B1 --output=avail {mount} | tail -1"
-    out = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c", script],
+    out = subprocess.run([*namespaces, "sh", "-c", script],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     import json
