@@ -43,7 +43,9 @@ POLICIES: dict[str, Policy] = {
     "router": Policy(RESTART, "goes on: the loop's processes are linked peer to peer",
                      "restarted on the same endpoints; processes and clients reconnect by themselves", essential=True),
     "simulator": Policy(END, "the simulated robot is gone", "the run ends, exit code 1"),
-    "bridge": Policy(END, "the motors' own timeouts stop them (no command reaches them)", "the run ends, exit code 1"),
+    "bridge": Policy(END, "no command reaches the motors: over EtherCAT the microcontrollers' 50 ms watchdog damps "
+                     "them; on CAN they hold their last command unless their own CAN timeout is set (docs/hardware.md)",
+                     "the run ends, exit code 1"),
     "controller": Policy(RESTART, "damps: the robot side's watchdog, 20 ticks without a valid command",
                          "restarted; it comes up in DAMP", essential=True),
     "teleop": Policy(RESTART, "held: the controller's teleop timeout brings the commands to zero",
