@@ -198,6 +198,7 @@ def _tell_not_started(args: argparse.Namespace, reason: str) -> None:
     except Exception:  # noqa: BLE001 - the log line has said it already
         return
     try:
+        service.events_heard(2.0)  # a session just opened: the subscribers known first
         service.event("recording_stopped", f"the recording did not start: {reason}", path=str(args.out), reason=reason)
         time.sleep(0.2)  # delivered before the session closes
     finally:

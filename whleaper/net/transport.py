@@ -128,6 +128,17 @@ class Service:
         body = {"source": self.name, "kind": kind, "message": message, **extra}
         self._events_pub.put(encode_json(body))
 
+    def events_heard(self, timeout_s: float) -> bool:
+        """Waits until some subscriber of ``events`` is known to this session (a new session learns
+        the others' subscriptions a moment after it opens: a put before that goes nowhere), up to
+        ``timeout_s``; whether one is."""
+        end = time.monotonic() + timeout_s
+        while not self._events_pub.matching_status.matching:
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.01)
+        return True
+
     def links(self) -> dict:
         """This session's zenoh id and the peers and routers it is directly connected to."""
         info = self.session.info
