@@ -60,11 +60,11 @@ from whleaper.net.transport import (
 from whleaper.wire.messages import (
     FAULT_HOT,
     FAULT_SILENT,
+    STATE,
     STATE_DAMPING,
     STATE_ESTOP,
     STATE_IMU_VALID,
     decode_json,
-    encode_state,
 )
 from whleaper.wire.schema import BRIDGE_RPC, check_op_request
 
@@ -141,6 +141,10 @@ class Bridge(Service):
         self._reported = {"late": 0, "errors": 0, "sent": 0, "t": 0.0}
         self.joints = self.hw.joint_names
         self._zeros = np.zeros(len(self.joints))
+        # the state's floats (STATE's fields in order: IMU 10, then q, dq, tau, temperature a joint each)
+        n = len(self.joints)
+        self._floats = np.zeros(STATE.num_floats)
+        self._joint_views = tuple(self._floats[10 + k * n:10 + (k + 1) * n] for k in range(4))
         self.enabled = False
         self.estop = False
         self.faults: dict[str, str] = {}  # latched: what → description
@@ -176,7 +180,7 @@ class Bridge(Service):
         if self.imu.age_s() > self.hw.imu_timeout_s:
             self._fault("imu", f"IMU silent for {1e3 * min(self.imu.age_s(), 99.0):.0f} ms")
         hot = bus.temperature >= self.hw.over_temperature_c
-        if hot.any() or bits.any():
+        if np.count_nonzero(hot) or np.count_nonzero(bits):  # (ndarray.any is ten times slower on ten values)
             for k in np.flatnonzero(hot | (bits != 0)):
                 joint = self.joints[k]
                 if bits[k]:
@@ -203,17 +207,19 @@ class Bridge(Service):
         self.bus.send_all(q_m, dq_m, kp, kd, tau_m)
 
     def _state(self, fault_bits: np.ndarray) -> bytes:
-        bus = self.bus
-        q, dq, tau = self.hw.to_joint(bus.position, bus.velocity, bus.torque)
-        temperature = np.where(np.isnan(bus.temperature), 0.0, bus.temperature)
+        """The state message (``encode_state``'s bytes), its floats written into one buffer."""
+        bus, f = self.bus, self._floats
+        self.hw.to_joint_into(bus.position, bus.velocity, bus.torque, *self._joint_views[:3])
+        temperature = self._joint_views[3]
+        np.copyto(temperature, bus.temperature)
+        np.copyto(temperature, 0.0, where=np.isnan(temperature))
         s = self.imu.latest
         imu_ok = s is not None and self.imu.age_s() <= self.hw.imu_timeout_s and s.quat_wxyz is not None
-        quat = s.quat_wxyz if imu_ok else (1.0, 0.0, 0.0, 0.0)
-        gyro = s.gyro_rad_s if imu_ok and s.gyro_rad_s else (0.0, 0.0, 0.0)
-        accel = s.accel_m_s2 if imu_ok and s.accel_m_s2 else (0.0, 0.0, 0.0)
+        f[0:4] = s.quat_wxyz if imu_ok else (1.0, 0.0, 0.0, 0.0)
+        f[4:7] = s.gyro_rad_s if imu_ok and s.gyro_rad_s else (0.0, 0.0, 0.0)
+        f[7:10] = s.accel_m_s2 if imu_ok and s.accel_m_s2 else (0.0, 0.0, 0.0)
         flags = (STATE_IMU_VALID if imu_ok else 0) | (STATE_DAMPING if self.damping else 0) | (STATE_ESTOP if self.estop else 0)
-        return encode_state(self.seq, time.monotonic() - self._t0, quat, gyro, accel, q, dq, tau, temperature,
-                            fault_bits.tolist(), flags)
+        return STATE.pack(flags, self.seq, time.monotonic() - self._t0, f, fault_bits.tolist())
 
     def run(self) -> None:
         args = self.args

@@ -10,7 +10,7 @@ from whleaper.analysis.timeline import parse_timeline
 from whleaper.errors import InvalidInputError
 from whleaper.model.robot import nominal_joint_positions
 from whleaper.modes.controller import Controller
-from whleaper.modes.motors import CommandLimits, clamp_command, damping_torque, impedance_torque
+from whleaper.modes.motors import CommandLimits, clamp_command, clamp_packed, damping_torque, impedance_torque, packed_bounds
 from whleaper.modes.teleop import TeleopFilter, parse_mode
 from whleaper.wire.messages import Mode, State, Teleop, decode_telemetry
 
@@ -170,6 +170,9 @@ def test_robot_side_clamps_any_command_and_the_motor_law_respects_peak_torque_an
     lim = CommandLimits.for_robot(robot)
     junk = [rng.normal(0, 1e3, 10) for _ in range(5)]
     q_des, dq_des, kp, kd, tau = clamp_command(lim, *junk)
+    # the robot side clamps the wire's 50 floats at once: the same five arrays, to the bit
+    for a, b in zip(clamp_packed(packed_bounds(lim), np.concatenate(junk)), (q_des, dq_des, kp, kd, tau)):
+        assert np.array_equal(a, b)
     finite = np.isfinite(robot.upper_rad)
     assert np.all(q_des[finite] <= robot.upper_rad[finite]) and np.all(q_des[finite] >= robot.lower_rad[finite])
     assert np.all(kp >= 0) and np.all(kp <= 400) and np.all(np.abs(tau) <= robot.effort_nm)

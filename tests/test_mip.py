@@ -84,3 +84,22 @@ def test_filter_fields_and_commands():
     assert mip.enable_stream(0x80)[4:9] == bytes((5, 0x11, 0x01, 0x80, 0x01))
     (reply,) = mip.MipParser().feed(mip.ack_packet(0x01, 0x01))
     assert mip.ack(reply) == (0x01, 0)
+
+
+def test_the_checksum_is_the_manuals_fletcher_loop():
+    """``fletcher`` (sums at C speed) gives the manual's byte loop's two bytes on any data, from
+    empty to longer than a MIP packet."""
+    import random
+    rng = random.Random(7)
+
+    def manual(data):
+        a = b = 0
+        for byte in data:
+            a = (a + byte) & 0xFF
+            b = (b + a) & 0xFF
+        return bytes((a, b))
+    for n in (0, 1, 2, 61, 255, 300):
+        for _ in range(20):
+            data = bytes(rng.randrange(256) for _ in range(n))
+            assert mip.fletcher(data) == manual(data)
+    assert mip.fletcher(bytes([0xFF] * 300)) == manual(bytes([0xFF] * 300))

@@ -238,7 +238,7 @@ class MotorBus(abc.ABC):
         """The joints whose motor has not answered what was sent to it more than
         ``reply_timeout_s`` ago (a bus with nothing sent has no silent motor)."""
         late = time.monotonic() - self._unanswered_since > self.reply_timeout_s
-        return [self.joints[i] for i in np.flatnonzero(late)] if late.any() else []
+        return [self.joints[i] for i in np.flatnonzero(late)] if np.count_nonzero(late) else []
 
 
 class CanMotorBus(MotorBus):

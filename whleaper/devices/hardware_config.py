@@ -126,6 +126,15 @@ class HardwareConfig:
         d = self.direction
         return d * (np.asarray(q_motor) - self.zero_offset_rad), d * np.asarray(dq_motor), d * np.asarray(tau_motor)
 
+    def to_joint_into(self, q_motor, dq_motor, tau_motor, q, dq, tau) -> None:
+        """:meth:`to_joint` written into ``q``, ``dq``, ``tau`` (arrays of the joints' length:
+        the bridge's state buffer, no array allocated a tick)."""
+        d = self.direction
+        np.subtract(q_motor, self.zero_offset_rad, out=q)
+        q *= d
+        np.multiply(dq_motor, d, out=dq)
+        np.multiply(tau_motor, d, out=tau)
+
     def to_motor(self, q_des, dq_des, tau_ff):
         d = self.direction
         return self.zero_offset_rad + d * np.asarray(q_des), d * np.asarray(dq_des), d * np.asarray(tau_ff)

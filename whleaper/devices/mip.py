@@ -18,6 +18,7 @@ fields do not add up) without ever raising. :func:`imu_sample` decodes the senso
 
 from __future__ import annotations
 
+import itertools
 import struct
 from dataclasses import dataclass, field
 
@@ -48,11 +49,9 @@ class MipError(InvalidInputError):
 
 def fletcher(data: bytes) -> bytes:
     """The two checksum bytes (``a`` then ``b``) of ``data``."""
-    a = b = 0
-    for byte in data:
-        a = (a + byte) & 0xFF
-        b = (b + a) & 0xFF
-    return bytes((a, b))
+    # a = Σ bytes, b = Σ of the running a's, both mod 256 (mod commutes with the sums): the loop
+    # ``a = (a + byte) & 0xFF; b = (b + a) & 0xFF`` of the manual, run at C speed
+    return bytes((sum(data) & 0xFF, sum(itertools.accumulate(data)) & 0xFF))
 
 
 def build_packet(descriptor_set: int, fields: list[tuple[int, bytes]]) -> bytes:

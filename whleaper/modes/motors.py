@@ -42,6 +42,26 @@ class CommandLimits:
                    np.where(wheels, damping_kd_wheels, damping_kd_legs))
 
 
+def packed_bounds(limits: CommandLimits) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of :func:`clamp_command` laid out as a command's floats on the wire (q_des,
+    dq_des, kp, kd, tau_ff, one value a joint each): clamping the 50 floats at once is two array
+    operations, not ten."""
+    lo = np.concatenate((limits.lower_rad, -limits.velocity_rad_s, np.zeros_like(limits.kp_max),
+                         np.zeros_like(limits.kd_max), -limits.effort_nm))
+    hi = np.concatenate((limits.upper_rad, limits.velocity_rad_s, limits.kp_max, limits.kd_max, limits.effort_nm))
+    return lo, hi
+
+
+def clamp_packed(bounds: tuple[np.ndarray, np.ndarray], floats: np.ndarray):
+    """:func:`clamp_command` of a command's floats as they come off the wire (``floats``: q_des,
+    dq_des, kp, kd, tau_ff concatenated; ``bounds``: :func:`packed_bounds`): the same five arrays,
+    views of one."""
+    lo, hi = bounds
+    c = np.minimum(np.maximum(floats, lo), hi)
+    n = len(lo) // 5
+    return c[:n], c[n:2 * n], c[2 * n:3 * n], c[3 * n:4 * n], c[4 * n:]
+
+
 def clamp_command(limits: CommandLimits, q_des, dq_des, kp, kd, tau_ff):
     """The command clamped into the joints' limits (position into the range, velocity, gains
     non-negative and bounded, torque to the peak). Continuous joints (infinite range) keep q_des."""

@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from whleaper.modes.motors import clamp_command
+from whleaper.modes.motors import clamp_packed, packed_bounds
 from whleaper.resources import ZENOH_CONFIG_DIR
 from whleaper.wire.error_types import reportable
 from whleaper.wire.keys import Keys
-from whleaper.wire.messages import DecodeError, decode_command, encode_json, error_reply
+from whleaper.wire.messages import COMMAND, COMMAND_ENABLE, DecodeError, encode_json, error_reply
 
 CONFIG_DIR = ZENOH_CONFIG_DIR
 DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
@@ -345,6 +345,7 @@ class CommandIntake:
 
     def __init__(self, sub: Inbox, waker: Waker, limits, stats: LatencyStats, watchdog_ticks: int, count_error):
         self.sub, self.waker, self.limits, self.stats = sub, waker, limits, stats
+        self._bounds = packed_bounds(limits)
         self.watchdog_ticks, self._count_error = watchdog_ticks, count_error
         self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
         self.applied_seq = -1  # state_seq of the command in use
@@ -366,20 +367,18 @@ class CommandIntake:
             if sample is None:
                 return
             arrival = time.perf_counter()
-            try:
-                cmd = decode_command(sample.payload.to_bytes())
+            try:  # the wire's floats clamped as they come (whleaper.wire.messages.decode_command's fields)
+                flags, _seq, _t_s, floats, (seq,) = COMMAND.unpack(sample.payload.to_bytes())
             except DecodeError as exc:
                 self._count_error(exc)
                 continue
-            seq = cmd.state_seq
             self.stats.answer(seq, arrival)  # before the staleness check: a late answer is still an answer
             if seq <= self.applied_seq or self.seq - seq > self.HISTORY or seq > self.seq:
                 self.stale_commands += 1
                 continue
             if seq == self.seq:
                 self.answered = True
-            self.command = clamp_command(self.limits, cmd.q_des_rad, cmd.dq_des_rad_s, cmd.kp_nm_rad,
-                                         cmd.kd_nms_rad, cmd.tau_ff_nm) if cmd.enable else None
+            self.command = clamp_packed(self._bounds, floats) if flags & COMMAND_ENABLE else None
             self.applied_seq = seq
             self.fresh = True
 
