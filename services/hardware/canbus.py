@@ -116,34 +116,11 @@ class UdpCanBus(can.BusABC):
         """Several python-can messages in datagrams of :attr:`BURST_MAX` frames at most."""
         self.send_frames([(self._id_of(m), bytes(m.data)) for m in msgs])
 
-    @property
-    def record_size(self) -> int:
-        """Bytes of a frame record on this wire (16 classic, 72 FD)."""
-        return self._record.size
-
-    def send_records(self, block: bytes) -> None:
-        """Frame records already packed (:attr:`record_size` bytes each, e.g. by the compiled
-        codec) in as few datagrams as fit."""
-        step = self._record.size * self.BURST_MAX
-        for start in range(0, len(block), step):
-            self._sendto(block[start:start + step])
-
-    def recv_records(self, max_datagrams: int = 16) -> bytes:
-        """The frame records that have arrived, concatenated (non-blocking; ``max_datagrams`` as
-        :meth:`recv_frames`); a datagram that is no whole number of records is dropped and counted."""
-        size = self._record.size
-        parts = [self._pack(can_id, data) for can_id, data in self._pending]
-        self._pending.clear()
-        for _ in range(max_datagrams):
-            try:
-                data = self._sock.recv(size * self.BURST_MAX)
-            except (BlockingIOError, InterruptedError):
-                break
-            if not data or len(data) % size:
-                self.dropped_datagrams += 1
-                continue
-            parts.append(data)
-        return parts[0] if len(parts) == 1 else b"".join(parts)
+    def wire(self) -> tuple[int, int, int]:
+        """``(file descriptor, peer port, record size)``: what the compiled wires
+        (``CanWires``, whleaper/control/native/mit_codec.hpp) send and receive this wire's
+        records with, a burst of at most :attr:`BURST_MAX` a datagram."""
+        return self._sock.fileno(), self._peer[1], self._record.size
 
     def send_frames(self, frames) -> None:
         """``(id, data)`` frames (the id with SocketCAN's flags) in as few datagrams as fit."""

@@ -29,6 +29,13 @@ from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import NonFiniteInputError, WhleaperError
 
 
+def _can_wires():
+    """The compiled ``CanWires`` class (None while the compiled module is not built)."""
+    from whleaper.control import native
+    module = native.load()
+    return getattr(module, "CanWires", None) if module is not None else None
+
+
 class MotorTimeoutError(WhleaperError):
     """Motors did not reply in time."""
 
@@ -244,7 +251,8 @@ class MotorBus(abc.ABC):
 class CanMotorBus(MotorBus):
     """The motors on one or several CAN channels (python-can), classic or FD. A tick's frames go
     out channel by channel, in one system call a channel where the bus takes a batch
-    (:meth:`~services.hardware.canbus.UdpCanBus.send_frames`), else one a frame. Error frames are
+    (:meth:`~services.hardware.canbus.UdpCanBus.send_frames`), else one a frame; on datagram
+    wires with the compiled module built, the whole exchange is compiled (``CanWires``). Error frames are
     counted per channel (:attr:`error_frames`); a bus-off latches a link fault until the
     controller reports it restarted."""
 
@@ -278,24 +286,24 @@ class CanMotorBus(MotorBus):
         self._queued: dict[str, list] = {name: [] for name in self.buses}
         self.error_frames = {name: 0 for name in self.buses}
         self.bus_off: dict[str, bool] = {name: False for name in self.buses}
-        # The compiled path: where every bus takes frame records (UdpCanBus) and the compiled
-        # module is built, each channel's commands are coded straight into the records that go on
-        # its wire and its replies decoded from the records that came, one call each way
-        # (whleaper/control/native/mit_codec.hpp); else frame by frame in Python.
-        records = all(hasattr(b, "send_records") for b in self.buses.values())
+        # The compiled path: where every bus is a datagram wire (UdpCanBus) and the compiled module
+        # is built, a tick's commands are coded and sent, and each wire's replies received and
+        # decoded, in one call each (CanWires, whleaper/control/native/mit_codec.hpp): no Python
+        # object a frame, no system call from Python. Else frame by frame in Python.
+        wires = all(hasattr(b, "wire") for b in self.buses.values())
+        compiled_wires = wires and self._codec is not None and _can_wires() is not None
         if compiled is False:
             self._codec = None
-        elif compiled and not (records and self._codec is not None):
-            raise RuntimeError("the compiled codec: " + ("not built" if records else "a bus takes no frame records"))
-        self._records = records and self._codec is not None
+        elif compiled and not compiled_wires:
+            raise RuntimeError("the compiled codec: " + ("not built" if wires else "a bus is no datagram wire"))
+        self._records = compiled_wires and self._codec is not None
         if self._records:
             self._row_lut = np.full(256, -1, np.int64)
             for row, can_id in enumerate(self._ids):
                 if 0 <= can_id < 256:
                     self._row_lut[can_id] = row
-            self._plan = [(name, bus, bus.record_size, np.asarray(self._rows_of[name], np.int64))
-                          for name, bus in self.buses.items()]
-        self._blocks: dict[str, bytes] = {}
+        self._wire_names = list(self.buses)
+        self._wires = None  # the CanWires, made at the first exchange (the wires' peers known by then)
         self._decoded = 0  # replies decoded since the last poll (compiled path)
 
     def close(self) -> None:
@@ -311,29 +319,26 @@ class CanMotorBus(MotorBus):
             self._queued[name].extend((self._ids[r], frames[r]) for r in rows)
         return len(frames)
 
-    def _encode_transmit(self, q, dq, kp, kd, tau) -> tuple[int, int]:
+    def _wire_set(self):
+        """The compiled wires (made once, at the first exchange)."""
+        if self._wires is None:
+            self._wires = _can_wires()(self._codec, [(*self.buses[name].wire(), self._rows_of[name])
+                                                     for name in self._wire_names], self._row_lut, self._id_array)
+        return self._wires
+
+    def send_all(self, q, dq, kp, kd, tau) -> None:
         if not self._records:
-            return super()._encode_transmit(q, dq, kp, kd, tau)
-        blocks = {}
-        for name, _bus, record, rows in self._plan:
-            block = self._codec.encode_commands(q, dq, kp, kd, tau, rows, self._id_array, record)
-            if block is None:
-                raise NonFiniteInputError("CAN commands: a value is not finite")
-            blocks[name] = block
-        self._blocks = blocks
-        n = len(self.joints)
-        return n, n
+            return super().send_all(q, dq, kp, kd, tau)
+        wires = self._wire_set()
+        self._take_arrivals()  # a reply is late only if it has not come when the next command goes
+        out = wires.send(q, dq, kp, kd, tau, self.last_sent_t, self._unanswered_since, self.late_replies)
+        if out is None:
+            raise NonFiniteInputError("CAN commands: a value is not finite")
+        sent, lost = out
+        self.sent += sent
+        self.send_errors += lost
 
     def _flush(self) -> None:
-        blocks, self._blocks = self._blocks, {}
-        for name, block in blocks.items():
-            bus = self.buses[name]
-            try:
-                bus.send_records(block)
-            except can.CanError:
-                lost = len(block) // bus.record_size
-                self.send_errors += lost
-                self.sent -= lost
         for name, frames in self._queued.items():
             if not frames:
                 continue
@@ -369,18 +374,13 @@ class CanMotorBus(MotorBus):
     def _take_arrivals(self, replies: list[bytes] | None = None) -> None:
         if not self._records or replies is not None:
             return super()._take_arrivals(replies)
-        now = time.monotonic()
-        for name, bus, record, _rows in self._plan:
-            block = bus.recv_records()
-            if not block:
-                continue
-            decoded, bad, errors = self._codec.decode_replies(
-                block, record, self._row_lut, self.position, self.velocity, self.torque, self.temperature, self.faults,
-                self.replies, self.last_reply_t, self._unanswered_since, now)
-            self._decoded += decoded
-            self.bad_replies += bad
-            for can_id in errors:
-                self._error_frame(name, can_id)
+        decoded, bad, dropped, errors = self._wire_set().receive(
+            self.position, self.velocity, self.torque, self.temperature, self.faults, self.replies, self.last_reply_t,
+            self._unanswered_since)
+        self._decoded += decoded
+        self.bad_replies += bad + dropped  # a datagram that is no whole records: dropped, as a bad reply
+        for wire, can_id in errors:
+            self._error_frame(self._wire_names[wire], can_id)
 
     def poll(self) -> int:
         if not self._records:

@@ -8,6 +8,12 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+#include <time.h>
+
+#include <cerrno>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -81,23 +87,12 @@ class Codec {
     for (const In* a : arrays)
       if (a->size() < n_) throw std::invalid_argument("command arrays: expected one value per motor");
     const py::ssize_t k = rows.size();
+    for (py::ssize_t f = 0; f < k; ++f)
+      if (rows.data()[f] < 0 || rows.data()[f] >= n_) throw std::out_of_range("row " + std::to_string(rows.data()[f]));
+    if (ids.size() < n_) throw std::invalid_argument("ids: one CAN id a motor");
     std::string out(static_cast<size_t>(k * record), '\0');
-    auto* at = reinterpret_cast<uint8_t*>(&out[0]);
-    for (py::ssize_t f = 0; f < k; ++f, at += record) {
-      const int64_t r = rows.data()[f];
-      if (r < 0 || r >= n_) throw std::out_of_range("row " + std::to_string(r));
-      uint32_t u[kFields];
-      for (int j = 0; j < kFields; ++j) {
-        const double x = v[j][r];
-        if (!std::isfinite(x)) return py::none();
-        const int i = r * kFields + j;
-        const double c = std::fmin(std::fmax(x, lo_[i]), hi_[i]);
-        u[j] = static_cast<uint32_t>(std::nearbyint((c - lo_[i]) * scale_[i]));
-      }
-      uint8_t* d = record_header(at, record, static_cast<uint32_t>(ids.data()[r]));
-      d[0] = u[0] >> 8, d[1] = u[0] & 0xFF, d[2] = u[1] >> 4, d[3] = ((u[1] & 0xF) << 4) | (u[2] >> 8);
-      d[4] = u[2] & 0xFF, d[5] = u[3] >> 4, d[6] = ((u[3] & 0xF) << 4) | (u[4] >> 8), d[7] = u[4] & 0xFF;
-    }
+    if (!encode_into(reinterpret_cast<uint8_t*>(&out[0]), v, rows.data(), static_cast<size_t>(k), ids.data(), record))
+      return py::none();
     return py::bytes(out);
   }
 
@@ -170,28 +165,49 @@ class Codec {
                            py::array last_reply_t, py::array unanswered_since, double now) const {
     check_record(record);
     if (row_of_id.size() != 256) throw std::invalid_argument("row_of_id: expected 256 entries");
-    double* pos = writable<double>(position, "position", n_);
-    double* vel = writable<double>(velocity, "velocity", n_);
-    double* trq = writable<double>(torque, "torque", n_);
-    double* tmp = writable<double>(temperature, "temperature", n_);
-    int64_t* flt = writable<int64_t>(faults, "faults", n_);
-    int64_t* cnt = writable<int64_t>(replies, "replies", n_);
-    double* last = writable<double>(last_reply_t, "last_reply_t", n_);
-    double* since = writable<double>(unanswered_since, "unanswered_since", n_);
+    Replies out = replies_into(position, velocity, torque, temperature, faults, replies, last_reply_t, unanswered_since);
     char* buf;
     py::ssize_t len;
     PYBIND11_BYTES_AS_STRING_AND_SIZE(block.ptr(), &buf, &len);
     py::list errors;
-    int decoded = 0, bad = 0;
     if (len % record) return py::make_tuple(0, 1, errors);
-    for (py::ssize_t off = 0; off < len; off += record) {
-      const auto* at = reinterpret_cast<const uint8_t*>(buf + off);
+    std::vector<uint32_t> error_ids;
+    int bad = 0;
+    const int decoded = decode_block(reinterpret_cast<const uint8_t*>(buf), len, record, row_of_id.data(), out, now,
+                                     error_ids, bad);
+    for (uint32_t id : error_ids) errors.append(id);
+    return py::make_tuple(decoded, bad, errors);
+  }
+
+  // The bus arrays a reply is decoded into (checked writable, contiguous, the motors' length).
+  struct Replies {
+    double *pos, *vel, *trq, *tmp, *last, *since;
+    int64_t *flt, *cnt;
+  };
+
+  Replies replies_into(py::array& position, py::array& velocity, py::array& torque, py::array& temperature,
+                       py::array& faults, py::array& replies, py::array& last_reply_t,
+                       py::array& unanswered_since) const {
+    return Replies{writable<double>(position, "position", n_), writable<double>(velocity, "velocity", n_),
+                   writable<double>(torque, "torque", n_), writable<double>(temperature, "temperature", n_),
+                   writable<double>(last_reply_t, "last_reply_t", n_),
+                   writable<double>(unanswered_since, "unanswered_since", n_), writable<int64_t>(faults, "faults", n_),
+                   writable<int64_t>(replies, "replies", n_)};
+  }
+
+  // Decodes `len` bytes of whole records into `out` (see decode_replies); error frames' ids go to
+  // `errors`, records that are no reply of a known motor to `bad`. Returns the replies decoded.
+  int decode_block(const uint8_t* buf, py::ssize_t len, int record, const int64_t* row_of_id, const Replies& out,
+                   double now, std::vector<uint32_t>& errors, int& bad) const {
+    int decoded = 0;
+    for (py::ssize_t off = 0; off + record <= len; off += record) {
+      const uint8_t* at = buf + off;
       const uint8_t* d = at;
       if (record != 8) {
         uint32_t can_id;
         std::memcpy(&can_id, at, 4);
         if (can_id & kErrFlag) {
-          errors.append(can_id);
+          errors.push_back(can_id);
           continue;
         }
         if (at[4] != 8) {
@@ -200,29 +216,188 @@ class Codec {
         }
         d = at + 8;
       }
-      const int64_t r = row_of_id.data()[d[0]];
+      const int64_t r = row_of_id[d[0]];
       if (r < 0 || r >= n_) {
         ++bad;
         continue;
       }
       const double* lo = &lo_[r * kFields];
       const double* st = &step_[r * kFields];
-      pos[r] = lo[0] + ((d[1] << 8) | d[2]) * st[0];
-      vel[r] = lo[1] + ((d[3] << 4) | (d[4] >> 4)) * st[1];
-      trq[r] = lo[4] + (((d[4] & 0xF) << 8) | d[5]) * st[4];
-      tmp[r] = static_cast<double>(d[6]) - kTemperatureOffset;
-      flt[r] = d[7];
-      cnt[r] += 1;
-      last[r] = now;
-      since[r] = INFINITY;
+      out.pos[r] = lo[0] + ((d[1] << 8) | d[2]) * st[0];
+      out.vel[r] = lo[1] + ((d[3] << 4) | (d[4] >> 4)) * st[1];
+      out.trq[r] = lo[4] + (((d[4] & 0xF) << 8) | d[5]) * st[4];
+      out.tmp[r] = static_cast<double>(d[6]) - kTemperatureOffset;
+      out.flt[r] = d[7];
+      out.cnt[r] += 1;
+      out.last[r] = now;
+      out.since[r] = INFINITY;
       ++decoded;
     }
-    return py::make_tuple(decoded, bad, errors);
+    return decoded;
+  }
+
+  // One command per motor in `rows` coded as records (see encode_commands) into `at`; false if a
+  // value is not finite.
+  bool encode_into(uint8_t* at, const double* const v[kFields], const int64_t* rows, size_t k, const int64_t* ids,
+                   int record) const {
+    for (size_t f = 0; f < k; ++f, at += record) {
+      const int64_t r = rows[f];
+      uint32_t u[kFields];
+      for (int j = 0; j < kFields; ++j) {
+        const double x = v[j][r];
+        if (!std::isfinite(x)) return false;
+        const int i = r * kFields + j;
+        const double c = std::fmin(std::fmax(x, lo_[i]), hi_[i]);
+        u[j] = static_cast<uint32_t>(std::nearbyint((c - lo_[i]) * scale_[i]));
+      }
+      uint8_t* d = record_header(at, record, static_cast<uint32_t>(ids[r]));
+      d[0] = u[0] >> 8, d[1] = u[0] & 0xFF, d[2] = u[1] >> 4, d[3] = ((u[1] & 0xF) << 4) | (u[2] >> 8);
+      d[4] = u[2] & 0xFF, d[5] = u[3] >> 4, d[6] = ((u[3] & 0xF) << 4) | (u[4] >> 8), d[7] = u[4] & 0xFF;
+    }
+    return true;
   }
 
  private:
   int n_ = 0;
   std::vector<double> lo_, hi_, scale_, step_;
+};
+
+// The motors' CAN wires driven from here: a tick's commands coded and sent, a wire's arrivals
+// received and decoded, each in one call with no Python object a frame. A wire is a datagram
+// socket (the emulated wire, services/hardware/canbus.py UdpCanBus: SocketCAN records, a burst of
+// them a datagram) given as its file descriptor, the loopback port of its peer, its record size
+// (16 classic, 72 FD) and its motors' rows. The sockets stay owned (and closed) by Python.
+class CanWires {
+ public:
+  static constexpr int kBurst = 64;        // records in a datagram at most (UdpCanBus.BURST_MAX)
+  static constexpr int kMaxDatagrams = 16;  // a receive takes this many datagrams a wire at most
+
+  CanWires(const Codec& codec, const py::list& wires, Rows row_of_id, Rows ids) : codec_(codec) {
+    if (row_of_id.size() != 256) throw std::invalid_argument("row_of_id: expected 256 entries");
+    if (ids.size() != codec.size()) throw std::invalid_argument("ids: one CAN id a motor");
+    lut_.assign(row_of_id.data(), row_of_id.data() + 256);
+    ids_.assign(ids.data(), ids.data() + ids.size());
+    for (const auto& item : wires) {
+      auto t = item.cast<py::tuple>();
+      Wire w;
+      w.fd = t[0].cast<int>();
+      const int port = t[1].cast<int>();
+      w.record = t[2].cast<int>();
+      check_record(w.record);
+      if (w.record == 8) throw std::invalid_argument("a wire carries SocketCAN records (16 or 72 bytes)");
+      for (int64_t r : t[3].cast<std::vector<int64_t>>()) {
+        if (r < 0 || r >= codec.size()) throw std::out_of_range("row " + std::to_string(r));
+        w.rows.push_back(r);
+      }
+      std::memset(&w.peer, 0, sizeof w.peer);
+      w.peer.sin_family = AF_INET;
+      w.peer.sin_port = htons(static_cast<uint16_t>(port));
+      w.peer.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+      wires_.push_back(std::move(w));
+    }
+    buf_.resize(static_cast<size_t>(kBurst) * 72);
+  }
+
+  // Every record that has arrived on each wire (at most kMaxDatagrams datagrams a wire), decoded
+  // into the bus arrays as Codec.decode_replies. Returns (decoded, bad, dropped datagrams, error
+  // frames as (wire, id) pairs); a datagram that is no whole number of records is dropped.
+  py::tuple receive(py::array position, py::array velocity, py::array torque, py::array temperature,
+                    py::array faults, py::array replies, py::array last_reply_t, py::array unanswered_since) {
+    const Codec::Replies out =
+        codec_.replies_into(position, velocity, torque, temperature, faults, replies, last_reply_t, unanswered_since);
+    const double now = monotonic();
+    int decoded = 0, bad = 0, dropped = 0;
+    py::list errors;
+    for (size_t w = 0; w < wires_.size(); ++w) {
+      const Wire& wire = wires_[w];
+      for (int k = 0; k < kMaxDatagrams; ++k) {
+        const ssize_t got = ::recv(wire.fd, buf_.data(), buf_.size(), MSG_DONTWAIT);
+        if (got < 0) {
+          if (errno == EINTR) continue;
+          break;  // EAGAIN: nothing more (any other error: as nothing, the silence watch tells it)
+        }
+        if (got == 0 || got % wire.record) {
+          ++dropped;
+          continue;
+        }
+        error_ids_.clear();
+        decoded += codec_.decode_block(buf_.data(), got, wire.record, lut_.data(), out, now, error_ids_, bad);
+        for (uint32_t id : error_ids_) errors.append(py::make_tuple(w, id));
+      }
+    }
+    return py::make_tuple(decoded, bad, dropped, errors);
+  }
+
+  // One command per motor (arrays in the motors' order) coded and sent, each wire's records in one
+  // datagram, then the reply bookkeeping of MotorBus.send_all: every motor sent at `now`; one that
+  // has not replied since its last command counts a late reply, the others start waiting now.
+  // Returns (frames sent, frames lost: the socket refused them), or None if a value is not finite
+  // (nothing sent).
+  py::object send(In q, In dq, In kp, In kd, In tau, py::array last_sent_t, py::array unanswered_since,
+                  py::array late_replies) {
+    const int n = codec_.size();
+    const In* arrays[kFields] = {&q, &dq, &kp, &kd, &tau};
+    for (const In* a : arrays)
+      if (a->size() < n) throw std::invalid_argument("command arrays: expected one value per motor");
+    double* last = writable<double>(last_sent_t, "last_sent_t", n);
+    double* since = writable<double>(unanswered_since, "unanswered_since", n);
+    int64_t* late = writable<int64_t>(late_replies, "late_replies", n);
+    const double* v[kFields] = {q.data(), dq.data(), kp.data(), kd.data(), tau.data()};
+    blocks_.resize(wires_.size());
+    for (size_t w = 0; w < wires_.size(); ++w) {  // every wire coded before any frame goes
+      const Wire& wire = wires_[w];
+      blocks_[w].resize(wire.rows.size() * wire.record);
+      if (!codec_.encode_into(blocks_[w].data(), v, wire.rows.data(), wire.rows.size(), ids_.data(), wire.record))
+        return py::none();
+    }
+    int sent = 0, lost = 0;
+    for (size_t w = 0; w < wires_.size(); ++w) {
+      const Wire& wire = wires_[w];
+      const size_t step = static_cast<size_t>(kBurst) * wire.record;
+      for (size_t start = 0; start < blocks_[w].size(); start += step) {
+        const size_t len = std::min(step, blocks_[w].size() - start);
+        const int frames = static_cast<int>(len / wire.record);
+        ssize_t put;
+        do {
+          put = ::sendto(wire.fd, blocks_[w].data() + start, len, MSG_DONTWAIT,
+                         reinterpret_cast<const sockaddr*>(&wire.peer), sizeof wire.peer);
+        } while (put < 0 && errno == EINTR);
+        (put == static_cast<ssize_t>(len) ? sent : lost) += frames;
+      }
+    }
+    const double now = monotonic();
+    for (int r = 0; r < n; ++r) {
+      last[r] = now;
+      if (since[r] != INFINITY)
+        late[r] += 1;
+      else
+        since[r] = now;
+    }
+    return py::make_tuple(sent, lost);
+  }
+
+  int wires() const { return static_cast<int>(wires_.size()); }
+
+ private:
+  struct Wire {
+    int fd = -1;
+    sockaddr_in peer{};
+    int record = 16;
+    std::vector<int64_t> rows;
+  };
+
+  static double monotonic() {  // Python's time.monotonic()
+    timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+  }
+
+  Codec codec_;
+  std::vector<Wire> wires_;
+  std::vector<int64_t> lut_, ids_;
+  std::vector<uint8_t> buf_;
+  std::vector<std::vector<uint8_t>> blocks_;
+  std::vector<uint32_t> error_ids_;
 };
 
 inline void bind(py::module_& m) {
@@ -238,6 +413,15 @@ inline void bind(py::module_& m) {
       .def("decode_replies", &Codec::decode_replies, py::arg("block"), py::arg("record"), py::arg("row_of_id"),
            py::arg("position"), py::arg("velocity"), py::arg("torque"), py::arg("temperature"), py::arg("faults"),
            py::arg("replies"), py::arg("last_reply_t"), py::arg("unanswered_since"), py::arg("now"));
+  py::class_<CanWires>(m, "CanWires", "The motors' CAN wires: a tick's frames sent and received in one call each")
+      .def(py::init<const Codec&, const py::list&, Rows, Rows>(), py::arg("codec"), py::arg("wires"),
+           py::arg("row_of_id"), py::arg("ids"))
+      .def_property_readonly("wires", &CanWires::wires)
+      .def("receive", &CanWires::receive, py::arg("position"), py::arg("velocity"), py::arg("torque"),
+           py::arg("temperature"), py::arg("faults"), py::arg("replies"), py::arg("last_reply_t"),
+           py::arg("unanswered_since"))
+      .def("send", &CanWires::send, py::arg("q"), py::arg("dq"), py::arg("kp"), py::arg("kd"), py::arg("tau"),
+           py::arg("last_sent_t"), py::arg("unanswered_since"), py::arg("late_replies"));
 }
 
 }  // namespace mit
