@@ -1,6 +1,7 @@
 """The IMU driver against the emulator on a pseudo-terminal (real MIP bytes both ways): it
 configures the device, receives the 1 kHz stream, survives garbage, dropped packets and 1 MB of
-random bytes, notices a stall, and a missing port is a typed error."""
+random bytes, notices a stall, and a missing port is a typed error: each with the stream parsed by
+the compiled module and by the Python parser."""
 
 import time
 
@@ -11,6 +12,11 @@ from services.emulators.imu import ImuEmulator
 from services.hardware.imu import DeviceNotFoundError, MipImu
 
 
+@pytest.fixture(params=["compiled", "python"])
+def compiled(request):
+    return request.param == "compiled"
+
+
 def _poll_for(imu, seconds):
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -18,10 +24,11 @@ def _poll_for(imu, seconds):
         time.sleep(0.0005)
 
 
-def test_configures_and_receives_the_1khz_stream():
+def test_configures_and_receives_the_1khz_stream(compiled):
     with ImuEmulator(gyro_noise=0.0) as emu:
         emu.gyro, emu.accel = (0.1, -0.2, 0.3), (0.5, 0.0, 9.7)
-        imu = MipImu(emu.path)
+        imu = MipImu(emu.path, compiled=compiled)
+        assert imu.compiled == compiled
         try:
             imu.configure()
             assert emu.streaming and emu.commands == 4
@@ -41,9 +48,10 @@ def test_configures_and_receives_the_1khz_stream():
             imu.close()
 
 
-def test_garbage_drops_and_random_bytes_are_counted_and_the_stream_goes_on():
+def test_garbage_drops_and_random_bytes_are_counted_and_the_stream_goes_on(compiled):
     with ImuEmulator(garbage_probability=0.05, drop_probability=0.02, seed=4) as emu:
-        imu = MipImu(emu.path)
+        imu = MipImu(emu.path, compiled=compiled)
+        assert imu.compiled == compiled
         try:
             imu.configure()
             _poll_for(imu, 0.5)
@@ -61,9 +69,10 @@ def test_garbage_drops_and_random_bytes_are_counted_and_the_stream_goes_on():
             imu.close()
 
 
-def test_a_stall_shows_as_the_sample_age():
+def test_a_stall_shows_as_the_sample_age(compiled):
     with ImuEmulator() as emu:
-        imu = MipImu(emu.path)
+        imu = MipImu(emu.path, compiled=compiled)
+        assert imu.compiled == compiled
         try:
             imu.configure()
             _poll_for(imu, 0.2)

@@ -103,3 +103,89 @@ def test_the_checksum_is_the_manuals_fletcher_loop():
             data = bytes(rng.randrange(256) for _ in range(n))
             assert mip.fletcher(data) == manual(data)
     assert mip.fletcher(bytes([0xFF] * 300)) == manual(bytes([0xFF] * 300))
+
+
+class _PythonImu:
+    """MipImu.poll's handling of parsed packets, over the Python parser (the reference)."""
+
+    def __init__(self, max_buffer):
+        self.parser, self.latest, self.samples, self.field_errors, self.acks = mip.MipParser(max_buffer), None, 0, 0, []
+
+    def feed(self, data):
+        new = 0
+        for packet in self.parser.feed(data):
+            if packet.descriptor_set in (mip.SENSOR_DATA, mip.FILTER_DATA):
+                try:
+                    self.latest = mip.imu_sample(packet)
+                except mip.MipError:
+                    self.field_errors += 1
+                    continue
+                self.samples += 1
+                new += 1
+            elif (reply := mip.ack(packet)) is not None:
+                self.acks.append((packet.descriptor_set, *reply))
+        return new
+
+    def counters(self):
+        c = self.parser.counters
+        return (c.packets, c.garbage_bytes, c.checksum_errors, c.truncated, c.malformed, c.overflow_bytes,
+                self.field_errors)
+
+
+def _mixed_stream(rng, pieces):
+    """Good sensor and filter packets, acks, and every kind of bad: garbage with lone sync bytes,
+    a flipped byte, a packet cut short, fields that do not add up, a field of the wrong size."""
+    out = []
+    for k in range(pieces):
+        kind = int(rng.integers(0, 9))
+        if kind <= 2:
+            out.append(_sample_packet(k))
+        elif kind == 3:
+            out.append(mip.build_packet(mip.FILTER_DATA, [
+                (mip.FILTER_QUATERNION, struct.pack(">4fH", *rng.normal(size=4), int(rng.integers(0, 2)))),
+                (mip.FILTER_RATE, struct.pack(">3fH", *rng.normal(size=3), 1))]))
+        elif kind == 4:
+            out.append(mip.ack_packet(mip.DEVICE_3DM, int(rng.integers(0, 256)), int(rng.integers(0, 3))))
+        elif kind == 5:
+            out.append(bytes(rng.integers(0, 256, int(rng.integers(1, 30)), dtype=np.uint8)) + b"\x75")
+        elif kind == 6:
+            bad = bytearray(_sample_packet(k))
+            bad[int(rng.integers(4, len(bad)))] ^= 0x5A
+            out.append(bytes(bad))
+        elif kind == 7:
+            out.append(_sample_packet(k)[:int(rng.integers(3, 40))])
+        else:
+            head = bytes((mip.SYNC1, mip.SYNC2, mip.SENSOR_DATA, 7)) + bytes((9, mip.SENSOR_GYRO, 1, 2, 3, 4, 5))
+            wrong = mip.build_packet(mip.SENSOR_DATA, [(mip.SENSOR_GYRO, b"\x00" * 8)])
+            out.append((head + mip.fletcher(head)) if rng.random() < 0.5 else wrong)
+    return b"".join(out)
+
+
+def test_the_compiled_stream_gives_the_python_parsers_samples_acks_and_counters():
+    """MipStream (whleaper/control/native/mip_stream.hpp) against MipParser and imu_sample over a
+    random stream of good and bad packets, fed in random chunks (single bytes to kilobytes), and
+    through a parser holding only 300 bytes (the overflow drop): after every chunk the same number
+    of new samples, the same newest sample (bit for bit), the same acks and the same counters."""
+    from whleaper.control import native
+    module = native.load(raise_errors=True)
+    rng = np.random.default_rng(11)
+    for max_buffer in (64 * 1024, 300):
+        stream = _mixed_stream(rng, 3000)
+        ref, compiled = _PythonImu(max_buffer), module.MipStream(max_buffer)
+        acks, i, chunks = [], 0, 0
+        while i < len(stream):
+            n = int(rng.choice([1, 7, 40, 300, 2000]))
+            data = stream[i:i + n]
+            i += n
+            chunks += 1
+            new, got_acks, sample = compiled.feed(data)
+            assert new == ref.feed(data)
+            acks += got_acks
+            if new:
+                assert mip.ImuSample(*sample) == ref.latest
+            assert compiled.counters == ref.counters()
+        assert acks == ref.acks
+        c = ref.counters()
+        # every kind of packet and of bad was exercised (the small parser: its overflow drop too)
+        assert ref.samples > 200 and len(acks) > 50 and min(c[2], c[3], c[4], c[6]) > 10 and c[1] > 1000
+        assert (c[5] > 0) == (max_buffer == 300)

@@ -6,7 +6,9 @@
         imu.poll()                 # non-blocking: reads what arrived, keeps the newest sample
         imu.latest, imu.age_s()    # the newest sample and how long ago it came
 
-Bad bytes never raise: the parser skips and counts them (:attr:`counters`). A device that does not
+Bad bytes never raise: the parser skips and counts them (:attr:`counters`). Where the compiled
+module is built, the port is read and parsed in one call (``MipStream``, the same packets and
+counters as the Python parser, which stays the reference). A device that does not
 answer a configuration command raises :class:`ImuNotRespondingError`.
 """
 
@@ -29,8 +31,26 @@ class ImuNotRespondingError(WhleaperError):
     """The IMU did not acknowledge a command in time."""
 
 
+def _compiled_stream(compiled: bool | None):
+    """A compiled MIP stream (``MipStream``), or None (not asked for, or the module not built)."""
+    if compiled is False:
+        return None
+    from whleaper.control import native
+    module = native.load()
+    if module is None or not hasattr(module, "MipStream"):
+        if compiled:
+            raise RuntimeError("the compiled MIP stream: the module is not built")
+        return None
+    return module.MipStream()
+
+
 class MipImu:
-    def __init__(self, port: str, baudrate: int = 921600):
+    def __init__(self, port: str, baudrate: int = 921600, compiled: bool | None = None):
+        """``compiled``: the stream parsed by the compiled module (None: where it is built;
+        False: in Python, :class:`whleaper.devices.mip.MipParser`; True: required)."""
+        #: the compiled parser (whleaper/control/native/mip_stream.hpp: the same packets and
+        #: counters as ``parser``, the port read and parsed in one call) where the module is built
+        self._stream = _compiled_stream(compiled)
         try:
             self.serial = serial.Serial(port, baudrate, timeout=0)
         except (serial.SerialException, OSError) as exc:
@@ -46,16 +66,35 @@ class MipImu:
         self._acks: list[tuple[int, int, int]] = []
 
     @property
+    def compiled(self) -> bool:
+        """Whether the stream is parsed by the compiled module."""
+        return self._stream is not None
+
+    @property
     def counters(self) -> dict[str, int]:
-        c = self.parser.counters
-        return {"samples": self.samples, "garbage_bytes": c.garbage_bytes, "checksum_errors": c.checksum_errors,
-                "truncated": c.truncated, "malformed": c.malformed + self.field_errors, "overflow_bytes": c.overflow_bytes}
+        if self._stream is not None:
+            _packets, garbage, checksum, truncated, malformed, overflow, field_errors = self._stream.counters
+        else:
+            c, field_errors = self.parser.counters, self.field_errors
+            garbage, checksum, truncated, malformed, overflow = (c.garbage_bytes, c.checksum_errors, c.truncated,
+                                                                c.malformed, c.overflow_bytes)
+        return {"samples": self.samples, "garbage_bytes": garbage, "checksum_errors": checksum, "truncated": truncated,
+                "malformed": malformed + field_errors, "overflow_bytes": overflow}
 
     def close(self) -> None:
         self.serial.close()
 
     def poll(self) -> int:
         """Reads what has arrived; returns the number of new data samples."""
+        if self._stream is not None:
+            new, acks, sample = self._stream.read(self._fd)
+            if new:
+                self.latest = mip.ImuSample(*sample)
+                self.latest_t = time.monotonic()
+                self.samples += new
+            if acks:
+                self._acks.extend(acks)
+            return new
         try:  # the port's file descriptor, non-blocking: one system call (pyserial's read is several)
             data = os.read(self._fd, 65536)
         except BlockingIOError:

@@ -32,7 +32,8 @@ from pathlib import Path
 
 _log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("tick.cpp")
-HEADERS = (Path(__file__).with_name("mit_codec.hpp"),)  # included by tick.cpp: part of the build's key
+# included by tick.cpp: part of the build's key
+HEADERS = (Path(__file__).with_name("mit_codec.hpp"), Path(__file__).with_name("mip_stream.hpp"))
 MODULE = "_whleaper_native"
 
 _DEFINES = (

@@ -20,6 +20,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include "mip_stream.hpp"
 #include "mit_codec.hpp"
 
 #include <algorithm>
@@ -688,4 +689,5 @@ PYBIND11_MODULE(_whleaper_native, m) {
       .def("layout", &NativeCore::layout)
       .def("model_info", &NativeCore::model_info);
   mit::bind(m);  // the motor frames' codec (mit_codec.hpp)
+  mip::bind(m);  // the IMU's MIP stream (mip_stream.hpp)
 }
