@@ -64,6 +64,8 @@ from whleaper.wire.messages import (
     STATE_DAMPING,
     STATE_ESTOP,
     STATE_IMU_VALID,
+    VERSION,
+    MessageKind,
     decode_json,
 )
 from whleaper.wire.schema import BRIDGE_RPC, check_op_request
@@ -72,6 +74,17 @@ from whleaper.wire.schema import BRIDGE_RPC, check_op_request
 LATE_SHARE_TOLD = 0.01
 #: The emulate op's longest wait for the motor frames in flight to be counted (below the controller's 0.5 s "robot side lost").
 STATS_LANDING_S = 0.3
+
+
+def compiled_state(hw):
+    """The compiled fault bits and state message (``BridgeState``) for the configuration ``hw``,
+    or None while the compiled module is not built."""
+    from whleaper.control import native
+    module = native.load()
+    if module is None or not hasattr(module, "BridgeState"):
+        return None
+    return module.BridgeState(np.asarray(hw.direction, float), np.asarray(hw.zero_offset_rad, float), VERSION,
+                              int(MessageKind.STATE), FAULT_HOT, FAULT_SILENT)
 
 
 class Bridge(Service):
@@ -145,6 +158,10 @@ class Bridge(Service):
         n = len(self.joints)
         self._floats = np.zeros(STATE.num_floats)
         self._joint_views = tuple(self._floats[10 + k * n:10 + (k + 1) * n] for k in range(4))
+        self._zero_bits = np.zeros(n, np.int64)
+        #: the fault bits and the state message built by the compiled module (None: not built, or
+        #: ``--python-state``: the Python path above, the reference)
+        self._compiled_state = None if args.python_state else compiled_state(self.hw)
         self.enabled = False
         self.estop = False
         self.faults: dict[str, str] = {}  # latched: what → description
@@ -173,12 +190,18 @@ class Bridge(Service):
             log(self.name, f"FAULT {message}: damping")
             self.event("fault", message, fault=key)
 
-    def _check_faults(self) -> np.ndarray:
-        """Latches new faults; returns the per-joint fault bits for the state."""
-        bus = self.bus
-        bits = bus.faults.copy()
+    def _check_faults(self) -> np.ndarray | None:
+        """Latches new faults; returns the per-joint fault bits for the state (None: the compiled
+        state holds them, all clear)."""
+        bus, compiled = self.bus, self._compiled_state
         if self.imu.age_s() > self.hw.imu_timeout_s:
             self._fault("imu", f"IMU silent for {1e3 * min(self.imu.age_s(), 99.0):.0f} ms")
+        for key, message in bus.link_faults().items():  # an EtherCAT slave out of OP, a CAN bus-off
+            self._fault(key, message)
+        if compiled is not None and not compiled.fault_bits(bus.faults, bus.temperature, bus._unanswered_since,
+                                                             self.hw.over_temperature_c, bus.reply_timeout_s):
+            return None  # no joint flagged (the common tick): nothing to latch
+        bits = bus.faults.copy()
         hot = bus.temperature >= self.hw.over_temperature_c
         if np.count_nonzero(hot) or np.count_nonzero(bits):  # (ndarray.any is ten times slower on ten values)
             for k in np.flatnonzero(hot | (bits != 0)):
@@ -191,8 +214,8 @@ class Bridge(Service):
         for joint in bus.silent():
             bits[self.joints.index(joint)] |= FAULT_SILENT
             self._fault(f"silent:{joint}", f"motor {joint} not replying")
-        for key, message in bus.link_faults().items():  # an EtherCAT slave out of OP, a CAN bus-off
-            self._fault(key, message)
+        if compiled is not None:
+            compiled.set_bits(bits)
         return bits
 
     # --- the loop -----------------------------------------------------------------------------
@@ -206,20 +229,29 @@ class Bridge(Service):
         q_m, dq_m, tau_m = self.hw.to_motor(q_des, dq_des, tau)
         self.bus.send_all(q_m, dq_m, kp, kd, tau_m)
 
-    def _state(self, fault_bits: np.ndarray) -> bytes:
-        """The state message (``encode_state``'s bytes), its floats written into one buffer."""
-        bus, f = self.bus, self._floats
+    def _state(self, fault_bits: np.ndarray | None) -> bytes:
+        """The state message (``encode_state``'s bytes): built by the compiled module where it is
+        (``BridgeState``, whleaper/control/native/bridge_state.hpp, tested byte-equal to this
+        Python path), else its floats written into one buffer."""
+        bus = self.bus
+        s = self.imu.latest
+        imu_ok = s is not None and self.imu.age_s() <= self.hw.imu_timeout_s and s.quat_wxyz is not None
+        flags = (STATE_IMU_VALID if imu_ok else 0) | (STATE_DAMPING if self.damping else 0) | (STATE_ESTOP if self.estop else 0)
+        t_s = time.monotonic() - self._t0
+        gyro, accel = (s.gyro_rad_s or None, s.accel_m_s2 or None) if imu_ok else (None, None)
+        if self._compiled_state is not None:
+            return self._compiled_state.encode(flags, self.seq, t_s, s.quat_wxyz if imu_ok else None, gyro, accel,
+                                               bus.position, bus.velocity, bus.torque, bus.temperature)
+        f = self._floats
         self.hw.to_joint_into(bus.position, bus.velocity, bus.torque, *self._joint_views[:3])
         temperature = self._joint_views[3]
         np.copyto(temperature, bus.temperature)
         np.copyto(temperature, 0.0, where=np.isnan(temperature))
-        s = self.imu.latest
-        imu_ok = s is not None and self.imu.age_s() <= self.hw.imu_timeout_s and s.quat_wxyz is not None
         f[0:4] = s.quat_wxyz if imu_ok else (1.0, 0.0, 0.0, 0.0)
-        f[4:7] = s.gyro_rad_s if imu_ok and s.gyro_rad_s else (0.0, 0.0, 0.0)
-        f[7:10] = s.accel_m_s2 if imu_ok and s.accel_m_s2 else (0.0, 0.0, 0.0)
-        flags = (STATE_IMU_VALID if imu_ok else 0) | (STATE_DAMPING if self.damping else 0) | (STATE_ESTOP if self.estop else 0)
-        return STATE.pack(flags, self.seq, time.monotonic() - self._t0, f, fault_bits.tolist())
+        f[4:7] = gyro or (0.0, 0.0, 0.0)
+        f[7:10] = accel or (0.0, 0.0, 0.0)
+        bits = fault_bits if fault_bits is not None else self._zero_bits
+        return STATE.pack(flags, self.seq, t_s, f, bits.tolist())
 
     def run(self) -> None:
         args = self.args
@@ -437,6 +469,8 @@ def main(argv=None) -> int:
     parser.add_argument("--imu-timeout", type=float, help="the IMU silent this long is a fault [s] "
                         "(default: the configuration's imu.timeout_s)")
     parser.add_argument("--report-every", type=float, default=0.0)
+    parser.add_argument("--python-state", action="store_true", help="the state message built in Python (default: "
+                        "by the compiled module where it is built)")
     args = parser.parse_args(argv)
     if args.rate_hz is not None and not (math.isfinite(args.rate_hz) and 50.0 <= args.rate_hz <= 4000.0):
         parser.error(f"--rate-hz {args.rate_hz:g}: expected 50 to 4000 Hz")

@@ -33,7 +33,7 @@ from pathlib import Path
 _log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("tick.cpp")
 # included by tick.cpp: part of the build's key
-HEADERS = (Path(__file__).with_name("mit_codec.hpp"), Path(__file__).with_name("mip_stream.hpp"))
+HEADERS = tuple(Path(__file__).with_name(h) for h in ("mit_codec.hpp", "mip_stream.hpp", "bridge_state.hpp"))
 MODULE = "_whleaper_native"
 
 _DEFINES = (

@@ -20,6 +20,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include "bridge_state.hpp"
 #include "mip_stream.hpp"
 #include "mit_codec.hpp"
 
@@ -690,4 +691,5 @@ PYBIND11_MODULE(_whleaper_native, m) {
       .def("model_info", &NativeCore::model_info);
   mit::bind(m);  // the motor frames' codec (mit_codec.hpp)
   mip::bind(m);  // the IMU's MIP stream (mip_stream.hpp)
+  bridge::bind(m);  // the bridge's state message (bridge_state.hpp)
 }
