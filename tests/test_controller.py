@@ -245,3 +245,45 @@ def test_references_follow_the_estimate_while_the_robot_is_on_its_support(ctl, r
     assert ctl.accept(st)
     ctl.step(st)
     assert ctl.core.x_ref > ctl.last.state.x_m
+
+
+def test_the_compiled_command_intake_decodes_and_clamps_as_the_python_path(robot):
+    """CommandDecoder (whleaper/control/native/command_decoder.hpp), the robot side's decode and
+    clamp of a command in one call, against COMMAND.unpack then clamp_packed: over 300 random
+    commands (values far past every limit, signed zeros on the bounds, both enable flags) the same
+    flags, state_seq and floats to the bit; every payload that is no valid command (a byte short,
+    another version or kind, a NaN, an infinity, a value past 1e300) is left to the Python path,
+    which raises its typed error."""
+    from whleaper.control import native
+    from whleaper.net.transport import command_decoder
+    from whleaper.wire.messages import COMMAND, DecodeError, encode_command
+    native.load(raise_errors=True)
+    bounds = packed_bounds(CommandLimits.for_robot(robot))
+    decoder = command_decoder(bounds)
+    rng = np.random.default_rng(3)
+    for k in range(300):
+        parts = [rng.normal(0, 10.0 ** rng.integers(0, 4), 10) for _ in range(5)]
+        for part in parts:
+            part[rng.random(10) < 0.2] = -0.0
+            part[rng.random(10) < 0.1] = 0.0
+        payload = encode_command(k, 7 * k, 0.001 * k, *parts, enable=bool(k % 3))
+        flags, seq, clamped = decoder.decode(payload)
+        want_flags, _seq, _t, floats, (want_seq,) = COMMAND.unpack(payload)
+        assert (flags, seq) == (want_flags, want_seq)
+        want = np.concatenate(clamp_packed(bounds, floats))
+        assert clamped.tobytes() == want.tobytes(), f"command {k}"  # bit for bit, signed zeros included
+    good = bytearray(encode_command(1, 1, 0.0, *([np.zeros(10)] * 5)))
+    bad = [bytes(good[:-1]), bytes([2]) + bytes(good[1:]), bytes(good[:1]) + bytes([1]) + bytes(good[2:])]
+    for value in (np.nan, np.inf, 1e301):
+        parts = [np.zeros(10) for _ in range(5)]
+        parts[2][4] = value
+        bad.append(encode_command(1, 1, 0.0, *parts))
+    bad.append(encode_command(1, 1, math.nan, *([np.zeros(10)] * 5)))  # the header's time not finite
+    for payload in bad:
+        assert decoder.decode(payload) is None
+    for k, payload in enumerate(bad):
+        if k == 5:  # 1e301 is finite and so is the sum: the Python path takes it, clamped
+            continue
+        with pytest.raises(DecodeError):
+            COMMAND.unpack(payload)
+    assert np.concatenate(clamp_packed(bounds, COMMAND.unpack(bad[5])[3]))[24] == bounds[1][24]

@@ -57,9 +57,13 @@ def clamp_packed(bounds: tuple[np.ndarray, np.ndarray], floats: np.ndarray):
     dq_des, kp, kd, tau_ff concatenated; ``bounds``: :func:`packed_bounds`): the same five arrays,
     views of one."""
     lo, hi = bounds
-    c = np.minimum(np.maximum(floats, lo), hi)
-    n = len(lo) // 5
-    return c[:n], c[n:2 * n], c[2 * n:3 * n], c[3 * n:4 * n], c[4 * n:]
+    return packed_views(np.minimum(np.maximum(floats, lo), hi))
+
+
+def packed_views(floats: np.ndarray):
+    """A command's floats (q_des, dq_des, kp, kd, tau_ff concatenated) as the five arrays, views of one."""
+    n = len(floats) // 5
+    return floats[:n], floats[n:2 * n], floats[2 * n:3 * n], floats[3 * n:4 * n], floats[4 * n:]
 
 
 def clamp_command(limits: CommandLimits, q_des, dq_des, kp, kd, tau_ff):

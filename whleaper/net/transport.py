@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from whleaper.modes.motors import clamp_packed, packed_bounds
+from whleaper.modes.motors import clamp_packed, packed_bounds, packed_views
 from whleaper.resources import ZENOH_CONFIG_DIR
 from whleaper.wire.error_types import reportable
 from whleaper.wire.keys import Keys
-from whleaper.wire.messages import COMMAND, COMMAND_ENABLE, DecodeError, encode_json, error_reply
+from whleaper.wire.messages import COMMAND, COMMAND_ENABLE, VERSION, DecodeError, MessageKind, encode_json, error_reply
 
 CONFIG_DIR = ZENOH_CONFIG_DIR
 DEFAULT_CONFIG = CONFIG_DIR / "local.json5"
@@ -332,6 +332,16 @@ class LatencyStats:
                                "max": float(lat.max())}}
 
 
+def command_decoder(bounds):
+    """The compiled ``CommandDecoder`` for the packed ``bounds``, or None (the module not built)."""
+    from whleaper.control import native
+    module = native.load()
+    if module is None or not hasattr(module, "CommandDecoder"):
+        return None
+    return module.CommandDecoder(bounds[0], bounds[1], VERSION, int(MessageKind.COMMAND), COMMAND.size,
+                                 COMMAND.int_offset)
+
+
 class CommandIntake:
     """The robot side's command bookkeeping, one mechanism for the simulator and the hardware
     bridge: takes every command payload that arrived, counts decode errors and stale commands,
@@ -346,6 +356,9 @@ class CommandIntake:
     def __init__(self, sub: Inbox, waker: Waker, limits, stats: LatencyStats, watchdog_ticks: int, count_error):
         self.sub, self.waker, self.limits, self.stats = sub, waker, limits, stats
         self._bounds = packed_bounds(limits)
+        #: the compiled decode and clamp of a valid command (whleaper/control/native/command_decoder.hpp),
+        #: None while the module is not built; anything it does not take goes the Python way
+        self._decoder = command_decoder(self._bounds)
         self.watchdog_ticks, self._count_error = watchdog_ticks, count_error
         self.command = None  # clamped (q_des, dq_des, kp, kd, tau_ff), or None: damping
         self.applied_seq = -1  # state_seq of the command in use
@@ -367,18 +380,27 @@ class CommandIntake:
             if sample is None:
                 return
             arrival = time.perf_counter()
-            try:  # the wire's floats clamped as they come (whleaper.wire.messages.decode_command's fields)
-                flags, _seq, _t_s, floats, (seq,) = COMMAND.unpack(sample.payload.to_bytes())
-            except DecodeError as exc:
-                self._count_error(exc)
-                continue
+            payload = sample.payload.to_bytes()
+            decoded = self._decoder.decode(payload) if self._decoder is not None else None
+            if decoded is not None:  # a valid command, its floats clamped
+                flags, seq, clamped = decoded
+            else:  # the Python way (the reference): it raises the typed error of a payload that is no command
+                try:
+                    flags, _seq, _t_s, floats, (seq,) = COMMAND.unpack(payload)
+                except DecodeError as exc:
+                    self._count_error(exc)
+                    continue
+                clamped = None
             self.stats.answer(seq, arrival)  # before the staleness check: a late answer is still an answer
             if seq <= self.applied_seq or self.seq - seq > self.HISTORY or seq > self.seq:
                 self.stale_commands += 1
                 continue
             if seq == self.seq:
                 self.answered = True
-            self.command = clamp_packed(self._bounds, floats) if flags & COMMAND_ENABLE else None
+            if not flags & COMMAND_ENABLE:
+                self.command = None
+            else:  # the wire's floats clamped as they come (whleaper.wire.messages.decode_command's fields)
+                self.command = packed_views(clamped) if clamped is not None else clamp_packed(self._bounds, floats)
             self.applied_seq = seq
             self.fresh = True
 

@@ -33,7 +33,8 @@ from pathlib import Path
 _log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("tick.cpp")
 # included by tick.cpp: part of the build's key
-HEADERS = tuple(Path(__file__).with_name(h) for h in ("mit_codec.hpp", "mip_stream.hpp", "bridge_state.hpp"))
+HEADERS = tuple(Path(__file__).with_name(h) for h in ("mit_codec.hpp", "mip_stream.hpp", "bridge_state.hpp",
+                                                      "command_decoder.hpp"))
 MODULE = "_whleaper_native"
 
 _DEFINES = (

@@ -21,6 +21,7 @@
 #include <pybind11/stl.h>
 
 #include "bridge_state.hpp"
+#include "command_decoder.hpp"
 #include "mip_stream.hpp"
 #include "mit_codec.hpp"
 
@@ -692,4 +693,5 @@ PYBIND11_MODULE(_whleaper_native, m) {
   mit::bind(m);  // the motor frames' codec (mit_codec.hpp)
   mip::bind(m);  // the IMU's MIP stream (mip_stream.hpp)
   bridge::bind(m);  // the bridge's state message (bridge_state.hpp)
+  wire::bind(m);  // the robot side's command intake (command_decoder.hpp)
 }
