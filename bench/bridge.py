@@ -16,7 +16,10 @@ Prints one JSON line:
   and how many the motor emulator received, counted at one moment with the frames in flight
   landed (the bridge holds its loop meanwhile; ``frames_lost`` the difference, target 0);
 - ``cpu_share``: each process's CPU time over the run's wall time (1.0: a whole core; targets:
-  the bridge <= 0.25, the controller <= 0.30);
+  the bridge <= 0.25, the controller <= 0.30); over EtherCAT the emulated slaves and their motors
+  run inside the bridge's process (a fake master), so ``emulated_ring`` is their share, measured
+  by the fake master's thread time in the exchanges, and ``bridge_less_emulated_ring`` the
+  bridge's own;
 - ``messaging_floor``: the same exchange with nothing but the messaging, measured in the same run
   (``bench/messaging.py``: a robot side putting a state each period and waiting for the answer, a
   process answering each): its CPU share, round trip and share answered within the period, what
@@ -82,6 +85,7 @@ def main() -> int:
             time.sleep(min(5.0, max(0.0, args.seconds - (time.monotonic() - t0))))
             progress(f"  {time.monotonic() - t0:5.1f} s")
         cpu = meter.shares()
+        wall = time.monotonic() - t0
         held = stack.cpu_latency.us if stack.cpu_latency.held else None
         stats = bridge("stats")
         end = bridge("emulate", stats=True)
@@ -90,6 +94,10 @@ def main() -> int:
         time.sleep(0.2)
         sub.undeclare()
         status = bridge("status")
+    if "emulated_ring_cpu_s" in start:  # EtherCAT: the emulated slaves and motors run in the bridge's process
+        ring = (end["emulated_ring_cpu_s"] - start["emulated_ring_cpu_s"]) / wall
+        cpu["emulated_ring"] = round(ring, 3)
+        cpu["bridge_less_emulated_ring"] = round(cpu["bridge"] - ring, 3)
     sent = end["can_frames_sent"]  # every frame since the start, the enable frames included
     received = end["emulator_frames"]
     knee_err = max(abs(states[-1].q_rad[3] - status["motors"]["left_knee"]["position_rad"]),

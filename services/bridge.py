@@ -344,6 +344,7 @@ class Bridge(Service):
                 "compiled_codec": bool(getattr(self.bus, "compiled", False)),
                 "late_replies": int(self.bus.late_replies.sum()), "buses": self._buses(),
                 **({"ethercat": self.bus.counters} if self.hw.transport == "ethercat" else {}),
+                **({"emulated_ring_cpu_s": self.fake_master.cpu_s} if self.fake_master is not None else {}),
                 "imu": self.imu.counters | {"age_s": min(self.imu.age_s(), 1e6), "timeout_s": self.hw.imu_timeout_s},
                 "errors": dict(self.errors),
                 "motors": {j: {"position_rad": st[j].position_rad,

@@ -74,6 +74,10 @@ def test_stack_benches_print_their_figures_as_one_json_line():
     ecat = _bench("bridge.py", "--seconds", "2", "--transport", "ethercat", "--floor-seconds", "0",
                   "--messaging-seconds", "0")
     assert ecat["transport"] == "ethercat" and ecat["frames_lost"] == 0 and ecat["can_frames_sent"] >= 10 * ecat["ticks"] > 3000
+    # the emulated slaves and motors run in the bridge's process: their share measured and taken out
+    c = ecat["cpu_share"]
+    assert 0.0 < c["emulated_ring"] < c["bridge"] and c["bridge_less_emulated_ring"] == pytest.approx(
+        c["bridge"] - c["emulated_ring"], abs=0.002)
 
 
 @pytest.mark.slow

@@ -297,6 +297,10 @@ class FakeMaster:
         self.opened = False
         self.closed = False
         self.sent = 0
+        #: CPU time [s] the emulated slaves and motors took in the exchanges (they run in the
+        #: bridge's process: a bench takes it out of the bridge's share, as on the robot the slaves
+        #: are microcontrollers of their own)
+        self.cpu_s = 0.0
 
     def open(self, ifname: str) -> None:
         if ifname != self.interface:
@@ -338,6 +342,13 @@ class FakeMaster:
         return 1
 
     def receive_processdata(self, timeout: int = 2000) -> int:
+        cpu0 = time.thread_time()
+        try:
+            return self._exchange()
+        finally:
+            self.cpu_s += time.thread_time() - cpu0
+
+    def _exchange(self) -> int:
         now = time.monotonic()
         wkc, batch = 0, []
         for s in self.slaves:

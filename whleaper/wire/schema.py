@@ -332,8 +332,9 @@ _BRIDGE_STATUS = (
     _m("can_frames_sent", "integer", "", "motor frames sent since start (either transport)"),
     _m("transport", "string", "", "the motors' transport", choices=("can", "ethercat")),
     _m("rate_hz", "number", "Hz", "the loop's rate (the configuration's `rate_hz`)"),
-    _m("compiled_codec", "boolean", "", "the motor frames are coded by the compiled module (else in Python: the "
-                                        "module not built yet, or a bus that takes no frame records)"),
+    _m("compiled_codec", "boolean", "", "the motor frames are coded, and the CAN wires driven, by the compiled "
+                                        "module (else in Python: the module not built yet, or a bus that is no "
+                                        "datagram wire)"),
     _m("late_replies", "integer", "", "commands sent to a motor whose reply to the one before had not come: a bus "
                                       "over its load at run time, a slow motor (each also in `buses`)"),
     _map("buses", "bus", "each CAN wire (a channel, or an EtherCAT slave's CAN node) with its budget",
@@ -348,6 +349,9 @@ _BRIDGE_STATUS = (
          _m("recoveries", "integer", "", "slaves brought back to OP"),
          _strings("slave_states", "each slave's state (`OP`, `SAFE_OP`…)"),
          optional=True, when="`transport` is `ethercat`"),
+    _m("emulated_ring_cpu_s", "number", "s", "CPU time the emulated EtherCAT slaves and their motors took in the "
+                                             "bridge's process", optional=True,
+       when="`--emulate` over `ethercat` (a fake master)"),
     _obj("imu", "the IMU driver's counters",
          _m("samples", "integer", "", "data samples received"),
          _m("garbage_bytes", "integer", "", "bytes skipped outside packets"),
