@@ -26,7 +26,7 @@ print(json.dumps({
     "package": whleaper.__file__, "repo_root": str(r.REPO_ROOT),
     "mass_kg": robot.total_mass_kg, "policies": sorted(load_walk_policies(None)),
     "course_entries": len(load_timeline(r.SCENARIOS_DIR / "course.toml").entries),
-    "zenoh_config": os.path.isfile(DEFAULT_CONFIG), "tick_source": native.SOURCE.is_file(),
+    "zenoh_config": os.path.isfile(DEFAULT_CONFIG), "tick_source": native.SOURCE.is_file() and all(h.is_file() for h in native.HEADERS),
     "hardware": os.path.isfile(r.ROBOTS_DIR / "hardware.toml"),
 }))
 """
