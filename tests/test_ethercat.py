@@ -2,7 +2,8 @@
 process images, each microcontroller's firmware modelled behind it with emulated motors: the
 process-data layout byte for byte, the AL state machine on the way up (and its refusals, named),
 1 kHz commands that all reach their motors with the replies carrying the motors' values, a slave
-lost and recovered, the firmware's watchdog, a CAN bus-off, and a clean shutdown to INIT."""
+lost and recovered, the firmware's watchdog, a CAN bus-off, and a clean shutdown to INIT; the
+process images built and read by the compiled module and in Python, byte for byte the same."""
 
 import struct
 import time
@@ -29,10 +30,13 @@ def _bus(master, **kw):
     return EthercatMotorBus(HW.motors(), "fake0", SLAVES, master=master, **(HW.ethercat_options | kw))
 
 
-@pytest.fixture
-def rig():
+@pytest.fixture(params=["compiled", "python"])
+def rig(request):
+    """The bus on a fake ring, its process images built and read by the compiled module, and in
+    Python (the reference)."""
     master = fake_ring(HW)
-    bus = _bus(master, reply_timeout_s=0.02)
+    bus = _bus(master, reply_timeout_s=0.02, compiled=request.param == "compiled")
+    assert (bus._images is not None) == (request.param == "compiled")
     bus.start()
     yield master, bus
     bus.close()
@@ -87,6 +91,36 @@ def test_an_image_of_the_wrong_size_is_a_typed_error(bad):
 
 
 # --- bring-up: the state machine -------------------------------------------------------------
+
+def test_the_compiled_process_images_are_the_python_ones_byte_for_byte():
+    """The same commands, over 50 ticks of random values (a quarter past the ranges), through a
+    compiled and a Python bus, each on its own fake ring: every output image byte-equal, and both
+    buses decoding every motor's replies (what they carry: the rig's tests, on both paths)."""
+    rings = [fake_ring(HW), fake_ring(HW)]
+    buses = [_bus(rings[0], compiled=True), _bus(rings[1], compiled=False)]
+    rng = np.random.default_rng(5)
+    try:
+        for bus in buses:
+            bus.start()
+        hi = mit_can.RangeTable(HW.models).hi
+        t = time.perf_counter()
+        for _ in range(50):  # at 1 kHz: the fake ring holds each frame for its time on the legs' CAN
+            x = [rng.uniform(-1.25, 1.25, N) * hi[:, j] for j in range(5)]
+            for bus in buses:
+                bus.poll()
+                bus.send_all(*x)
+            t += 1e-3
+            while time.perf_counter() < t:
+                pass
+            assert [bytes(s.output) for s in rings[0].slaves] == [bytes(s.output) for s in rings[1].slaves]
+        for bus in buses:
+            bus.poll()
+        a, b = buses
+        assert a.replies.min() >= 40 and b.replies.min() >= 40 and a.sent == b.sent == 50 * N
+    finally:
+        for bus in buses:
+            bus.close()
+
 
 def test_bring_up_reaches_op_with_each_slot_configured_in_preop(rig):
     master, bus = rig

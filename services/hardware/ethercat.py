@@ -38,7 +38,7 @@ from services.hardware import DeviceNotFoundError
 from services.hardware.motors import MotorBus
 from whleaper.devices import ethercat_pdo as pdo
 from whleaper.devices.mit_can import MotorRange
-from whleaper.errors import WhleaperError
+from whleaper.errors import NonFiniteInputError, WhleaperError
 
 
 class EthercatError(WhleaperError):
@@ -67,11 +67,12 @@ class EthercatMotorBus(MotorBus):
     def __init__(self, motors: dict[str, tuple[int, MotorRange]], interface: str, slaves: list[list[str]],
                  reply_timeout_s: float = 0.01, *, vendor_id: int = 0, product_code: int = 0,
                  can_bitrate: int = 1_000_000, watchdog_ms: float = 50.0, exchange_timeout_us: int = 1000,
-                 state_timeout_s: float = 2.0, check_every_s: float = 0.01, master=None):
+                 state_timeout_s: float = 2.0, check_every_s: float = 0.01, master=None, compiled: bool | None = None):
         """``slaves``: for each slave, in ring order, the joints on its slots 1–5 (at most five;
         every joint of ``motors`` on exactly one). ``vendor_id``/``product_code``: the slaves'
         identity to insist on (0: any). ``master``: a pysoem-compatible master (the tests' fake);
-        default a real ``pysoem.Master``."""
+        default a real ``pysoem.Master``. ``compiled``: the process images built and read by the
+        compiled module (None: where it is built; False: in Python)."""
         super().__init__(motors, reply_timeout_s)
         self._check_slots(slaves)
         self.interface = interface
@@ -99,6 +100,23 @@ class EthercatMotorBus(MotorBus):
         self._last_check = -np.inf
         self.state_timeout_s = state_timeout_s
         self._started = False
+        #: the process images built and read by the compiled module (mit_codec.hpp ``PdoImages``)
+        #: where it is built and ``compiled`` is not False: a tick's commands and replies without a
+        #: Python object a frame; the special frames (motor mode) and the rest go the Python way
+        self._images = None
+        if compiled is False:
+            self._codec = None
+        elif self._codec is not None:
+            lut = np.full(256, -1, np.int64)
+            for row, can_id in enumerate(self._ids):
+                if 0 <= can_id < 256:
+                    lut[can_id] = row
+            self._images = self._codec_module().PdoImages(
+                self._codec, [[self.joints.index(j) for j in joints] for joints in slaves], lut)
+        elif compiled:
+            raise RuntimeError("the compiled codec: not built")
+        self._block = None  # the tick's command frames (compiled path), until the exchange carries them
+        self._decoded = 0  # replies decoded since the last poll (compiled path)
         self.master = master if master is not None else _pysoem_master()
         try:
             self._bring_up()
@@ -193,10 +211,30 @@ class EthercatMotorBus(MotorBus):
         self._mask[s] |= 1 << k
         return True
 
+    @staticmethod
+    def _codec_module():
+        from whleaper.control import native
+        return native.load()
+
+    def _encode_transmit(self, q, dq, kp, kd, tau) -> tuple[int, int]:
+        if self._images is None:
+            return super()._encode_transmit(q, dq, kp, kd, tau)
+        block = self._codec.encode_commands(q, dq, kp, kd, tau, self._all_rows, self._id_array, 8)
+        if block is None:
+            raise NonFiniteInputError("CAN commands: a value is not finite")
+        self._block = block
+        n = len(self.joints)
+        return n, n
+
     def _write_outputs(self) -> None:
-        carries = any(self._mask)
+        block, self._block = self._block, None
+        carries = block is not None or any(self._mask)
         if carries:
             self._sequence = (self._sequence + 1) & 0xFFFF
+        if self._images is not None and not any(self._mask):  # a tick's commands, or none
+            for slave, image in zip(self.master.slaves, self._images.outputs(block, self._sequence)):
+                slave.output = image
+            return
         for slave, frames, mask in zip(self.master.slaves, self._frames, self._mask):
             slave.output = pdo.pack_outputs(self._sequence, mask, frames)
 
@@ -209,9 +247,10 @@ class EthercatMotorBus(MotorBus):
         m.send_processdata()
         wkc = m.receive_processdata(self.exchange_timeout_us)
         self.exchanges += 1
-        for s in range(len(self._mask)):
-            self._mask[s] = 0
-            self._frames[s] = [None] * pdo.MOTORS_PER_SLAVE
+        if any(self._mask):
+            for s in range(len(self._mask)):
+                self._mask[s] = 0
+                self._frames[s] = [None] * pdo.MOTORS_PER_SLAVE
         if wkc < m.expected_wkc:
             self.lost_exchanges += 1
             self._lost = True
@@ -220,6 +259,16 @@ class EthercatMotorBus(MotorBus):
         if self._lost or any(st != OP for st in self.slave_state):
             self._check_states()
         self._lost = False
+        if self._images is not None:
+            decoded, bad, statuses = self._images.inputs(
+                [bytes(slave.input) for slave in m.slaves], self.position, self.velocity, self.torque, self.temperature,
+                self.faults, self.replies, self.last_reply_t, self._unanswered_since)
+            self._decoded += decoded
+            self.bad_replies += bad
+            for s, status in enumerate(statuses):
+                if status is not None:
+                    self.slave_status[s] = status
+            return
         for s, slave in enumerate(m.slaves):
             try:
                 inputs = pdo.unpack_inputs(bytes(slave.input))
@@ -234,6 +283,13 @@ class EthercatMotorBus(MotorBus):
             for k, (old, new) in enumerate(zip(before, inputs.reply_counts)):
                 if new != old:
                     self._replies.append(inputs.replies[k])
+
+    def poll(self) -> int:
+        if self._images is None:
+            return super().poll()
+        self._take_arrivals()
+        decoded, self._decoded = self._decoded, 0
+        return decoded
 
     def _check_states(self) -> None:
         """SOEM's slave check: read the states; bring a slave out of OP back (rate-limited)."""
@@ -260,6 +316,8 @@ class EthercatMotorBus(MotorBus):
             elif slave.reconfig() > 0:  # back in INIT/PRE-OP (power-cycled): configure it again
                 self.recoveries += 1
             self._counts[pos] = None  # its counters restart: a new baseline
+            if self._images is not None:
+                self._images.reset(pos)
 
     receive_before_send = False  # the commands' own exchange brings the replies: no extra one before it
 

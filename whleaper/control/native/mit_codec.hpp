@@ -7,6 +7,7 @@
 
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
 
 #include <arpa/inet.h>
 #include <netinet/in.h>
@@ -14,6 +15,7 @@
 #include <time.h>
 
 #include <cerrno>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -400,6 +402,110 @@ class CanWires {
   std::vector<uint32_t> error_ids_;
 };
 
+// The legs' EtherCAT process images (whleaper/devices/ethercat_pdo.py: outputs 44 bytes, inputs 51)
+// built and read here for a tick's commands and replies: the output image of each slave from the
+// commands' 8-byte frames, and the replies of each slave's input image decoded into the bus's
+// arrays where a slot's reply counter moved (the first inputs after a reset: the counters'
+// baseline). The Python path (services/hardware/ethercat.py) stays the reference:
+// tests/test_ethercat.py runs the bus on both.
+class PdoImages {
+ public:
+  static constexpr int kSlots = 5, kOut = 44, kIn = 51;
+
+  // slots: for each slave, the bus rows of its slots 1-5 in order (fewer: the rest unused).
+  PdoImages(const Codec& codec, const std::vector<std::vector<int64_t>>& slots, Rows row_of_id)
+      : codec_(codec), slots_(slots) {
+    if (row_of_id.size() != 256) throw std::invalid_argument("row_of_id: expected 256 entries");
+    lut_.assign(row_of_id.data(), row_of_id.data() + 256);
+    for (const auto& rows : slots_) {
+      if (rows.size() > kSlots) throw std::invalid_argument("at most five motors a slave");
+      for (int64_t r : rows)
+        if (r < 0 || r >= codec.size()) throw std::out_of_range("row " + std::to_string(r));
+    }
+    counts_.assign(slots_.size(), std::array<uint8_t, kSlots>{});
+    baseline_.assign(slots_.size(), false);
+  }
+
+  // Each slave's output image: `frames` (the motors' 8-byte frames in row order, as
+  // Codec.encode_commands with record 8) in its slots with their send bits, or None: no frame
+  // (send mask 0, zeros). Control: CAN enabled.
+  py::list outputs(py::object frames, int sequence) const {
+    const uint8_t* block = nullptr;
+    if (!frames.is_none()) {
+      char* buf;
+      py::ssize_t len;
+      PYBIND11_BYTES_AS_STRING_AND_SIZE(frames.ptr(), &buf, &len);
+      if (len != 8 * codec_.size()) throw std::invalid_argument("frames: one 8-byte frame a motor");
+      block = reinterpret_cast<const uint8_t*>(buf);
+    }
+    py::list out;
+    for (const auto& rows : slots_) {
+      std::string image(kOut, '\0');
+      auto* p = reinterpret_cast<uint8_t*>(&image[0]);
+      p[0] = sequence & 0xFF, p[1] = (sequence >> 8) & 0xFF, p[3] = 0x01;
+      if (block) {
+        for (size_t k = 0; k < rows.size(); ++k) {
+          p[2] |= 1 << k;
+          std::memcpy(p + 4 + 8 * k, block + 8 * rows[k], 8);
+        }
+      }
+      out.append(py::bytes(image));
+    }
+    return out;
+  }
+
+  // Reads every slave's input image (bytes each): the replies whose counter moved decoded into
+  // the bus arrays as Codec.decode_replies (now: this call's time). Returns (decoded, bad, each
+  // slave's status byte or None where its image was not 51 bytes).
+  py::tuple inputs(const py::list& images, py::array position, py::array velocity, py::array torque,
+                   py::array temperature, py::array faults, py::array replies, py::array last_reply_t,
+                   py::array unanswered_since) {
+    if (images.size() != slots_.size()) throw std::invalid_argument("images: one a slave");
+    const Codec::Replies out =
+        codec_.replies_into(position, velocity, torque, temperature, faults, replies, last_reply_t, unanswered_since);
+    timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    const double now = static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+    int decoded = 0, bad = 0;
+    py::list statuses;
+    for (size_t s = 0; s < slots_.size(); ++s) {
+      py::handle item = images[s];
+      char* buf;
+      py::ssize_t len;
+      if (!PyBytes_Check(item.ptr()) || PyBytes_AsStringAndSize(item.ptr(), &buf, &len) != 0 || len != kIn) {
+        PyErr_Clear();
+        ++bad;
+        statuses.append(py::none());
+        continue;
+      }
+      const auto* p = reinterpret_cast<const uint8_t*>(buf);
+      statuses.append(p[2]);
+      for (int k = 0; k < kSlots; ++k) {
+        const uint8_t count = p[6 + 9 * k];
+        const bool moved = baseline_[s] && count != counts_[s][k];
+        counts_[s][k] = count;
+        if (moved) decoded += codec_.decode_block(p + 7 + 9 * k, 8, 8, lut_.data(), out, now, errors_, bad);
+      }
+      baseline_[s] = true;
+    }
+    return py::make_tuple(decoded, bad, statuses);
+  }
+
+  // Slave `pos`'s counters restart (it was brought back): its next inputs are a new baseline.
+  void reset(int pos) {
+    if (pos < 0 || pos >= static_cast<int>(slots_.size())) throw std::out_of_range("slave " + std::to_string(pos));
+    baseline_[pos] = false;
+  }
+
+ private:
+  Codec codec_;
+  std::vector<std::vector<int64_t>> slots_;
+  std::vector<int64_t> lut_;
+  std::vector<std::array<uint8_t, kSlots>> counts_;
+  std::vector<bool> baseline_;
+  std::vector<uint32_t> errors_;  // (a bare frame carries no error flag)
+};
+
 inline void bind(py::module_& m) {
   py::class_<Codec>(m, "MitCodec", "The MIT motor frames of several motors, coded in one call (mit_codec.hpp)")
       .def(py::init<In, In>(), py::arg("lo"), py::arg("hi"))
@@ -422,6 +528,14 @@ inline void bind(py::module_& m) {
            py::arg("unanswered_since"))
       .def("send", &CanWires::send, py::arg("q"), py::arg("dq"), py::arg("kp"), py::arg("kd"), py::arg("tau"),
            py::arg("last_sent_t"), py::arg("unanswered_since"), py::arg("late_replies"));
+  py::class_<PdoImages>(m, "PdoImages", "The legs' EtherCAT process images built and read in one call each")
+      .def(py::init<const Codec&, const std::vector<std::vector<int64_t>>&, Rows>(), py::arg("codec"),
+           py::arg("slots"), py::arg("row_of_id"))
+      .def("outputs", &PdoImages::outputs, py::arg("frames"), py::arg("sequence"))
+      .def("inputs", &PdoImages::inputs, py::arg("images"), py::arg("position"), py::arg("velocity"),
+           py::arg("torque"), py::arg("temperature"), py::arg("faults"), py::arg("replies"), py::arg("last_reply_t"),
+           py::arg("unanswered_since"))
+      .def("reset", &PdoImages::reset, py::arg("pos"));
 }
 
 }  // namespace mit
