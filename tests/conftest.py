@@ -123,12 +123,5 @@ class DrainedProcess:
 
     def stop(self, grace_s: float = 30.0) -> int:
         """SIGINT, then SIGKILL after ``grace_s``; the exit code."""
-        import signal
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        from whleaper.net.processes import interrupt_then_kill
+        return interrupt_then_kill(self.proc, grace_s)

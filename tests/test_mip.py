@@ -105,33 +105,6 @@ def test_the_checksum_is_the_manuals_fletcher_loop():
     assert mip.fletcher(bytes([0xFF] * 300)) == manual(bytes([0xFF] * 300))
 
 
-class _PythonImu:
-    """MipImu.poll's handling of parsed packets, over the Python parser (the reference)."""
-
-    def __init__(self, max_buffer):
-        self.parser, self.latest, self.samples, self.field_errors, self.acks = mip.MipParser(max_buffer), None, 0, 0, []
-
-    def feed(self, data):
-        new = 0
-        for packet in self.parser.feed(data):
-            if packet.descriptor_set in (mip.SENSOR_DATA, mip.FILTER_DATA):
-                try:
-                    self.latest = mip.imu_sample(packet)
-                except mip.MipError:
-                    self.field_errors += 1
-                    continue
-                self.samples += 1
-                new += 1
-            elif (reply := mip.ack(packet)) is not None:
-                self.acks.append((packet.descriptor_set, *reply))
-        return new
-
-    def counters(self):
-        c = self.parser.counters
-        return (c.packets, c.garbage_bytes, c.checksum_errors, c.truncated, c.malformed, c.overflow_bytes,
-                self.field_errors)
-
-
 def _mixed_stream(rng, pieces):
     """Good sensor and filter packets, acks, and every kind of bad: garbage with lone sync bytes,
     a flipped byte, a packet cut short, fields that do not add up, a field of the wrong size."""
@@ -162,30 +135,30 @@ def _mixed_stream(rng, pieces):
 
 
 def test_the_compiled_stream_gives_the_python_parsers_samples_acks_and_counters():
-    """MipStream (whleaper/control/native/mip_stream.hpp) against MipParser and imu_sample over a
-    random stream of good and bad packets, fed in random chunks (single bytes to kilobytes), and
-    through a parser holding only 300 bytes (the overflow drop): after every chunk the same number
-    of new samples, the same newest sample (bit for bit), the same acks and the same counters."""
+    """MipStream (whleaper/control/native/mip_stream.hpp) against the Python stream (MipParser and
+    imu_sample, services/hardware/imu.py PythonMipStream) over a random stream of good and bad
+    packets, fed in random chunks (single bytes to kilobytes), and through a parser holding only
+    300 bytes (the overflow drop): after every chunk the same number of new samples, the same
+    newest sample (bit for bit), the same acks and the same counters."""
+    from services.hardware.imu import PythonMipStream
     from whleaper.control import native
     module = native.load(raise_errors=True)
     rng = np.random.default_rng(11)
     for max_buffer in (64 * 1024, 300):
         stream = _mixed_stream(rng, 3000)
-        ref, compiled = _PythonImu(max_buffer), module.MipStream(max_buffer)
-        acks, i, chunks = [], 0, 0
+        ref, compiled = PythonMipStream(max_buffer), module.MipStream(max_buffer)
+        acks, ref_acks, samples, i = [], [], 0, 0
         while i < len(stream):
             n = int(rng.choice([1, 7, 40, 300, 2000]))
             data = stream[i:i + n]
             i += n
-            chunks += 1
             new, got_acks, sample = compiled.feed(data)
-            assert new == ref.feed(data)
-            acks += got_acks
-            if new:
-                assert mip.ImuSample(*sample) == ref.latest
-            assert compiled.counters == ref.counters()
-        assert acks == ref.acks
-        c = ref.counters()
+            want_new, want_acks, want_sample = ref.feed(data)
+            assert new == want_new and sample == want_sample  # (the floats bit for bit)
+            acks, ref_acks, samples = acks + got_acks, ref_acks + want_acks, samples + new
+            assert compiled.counters == ref.counters
+        assert acks == ref_acks
+        c = ref.counters
         # every kind of packet and of bad was exercised (the small parser: its overflow drop too)
-        assert ref.samples > 200 and len(acks) > 50 and min(c[2], c[3], c[4], c[6]) > 10 and c[1] > 1000
+        assert samples > 200 and len(acks) > 50 and min(c[2], c[3], c[4], c[6]) > 10 and c[1] > 1000
         assert (c[5] > 0) == (max_buffer == 300)

@@ -14,6 +14,7 @@ answer a configuration command raises :class:`ImuNotRespondingError`.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -31,26 +32,69 @@ class ImuNotRespondingError(WhleaperError):
     """The IMU did not acknowledge a command in time."""
 
 
-def _compiled_stream(compiled: bool | None):
-    """A compiled MIP stream (``MipStream``), or None (not asked for, or the module not built)."""
-    if compiled is False:
-        return None
-    from whleaper.control import native
-    module = native.load()
-    if module is None or not hasattr(module, "MipStream"):
+class PythonMipStream:
+    """The MIP stream parsed in Python (:class:`whleaper.devices.mip.MipParser` and
+    :func:`~whleaper.devices.mip.imu_sample`), with the compiled ``MipStream``'s interface
+    (whleaper/control/native/mip_stream.hpp): the reference that one is tested against."""
+
+    def __init__(self, max_buffer: int = 64 * 1024):
+        self.parser = mip.MipParser(max_buffer)
+        self.field_errors = 0  # checksum-valid data packets with a field of the wrong size
+
+    def read(self, fd: int) -> tuple[int, list, tuple | None]:
+        """Reads what the (non-blocking) descriptor holds and parses it: see :meth:`feed`."""
+        try:  # one system call (pyserial's read is several)
+            data = os.read(fd, 65536)
+        except OSError:  # nothing there (BlockingIOError), or the port gone: the age tells it
+            return 0, [], None
+        return self.feed(data)
+
+    def feed(self, data: bytes) -> tuple[int, list, tuple | None]:
+        """``(new samples, acks, newest sample)``: the data packets decoded (one with a field of the
+        wrong size counted, not kept); each other packet's ack ``(descriptor set, command,
+        error)``; the newest sample's :class:`~whleaper.devices.mip.ImuSample` fields in order
+        (None if no new sample)."""
+        new, acks, latest = 0, [], None
+        for packet in self.parser.feed(data):
+            if packet.descriptor_set in (mip.SENSOR_DATA, mip.FILTER_DATA):
+                try:
+                    latest = mip.imu_sample(packet)
+                except mip.MipError:
+                    self.field_errors += 1
+                    continue
+                new += 1
+            elif (reply := mip.ack(packet)) is not None:
+                acks.append((packet.descriptor_set, *reply))
+        return new, acks, (tuple(getattr(latest, f.name) for f in dataclasses.fields(latest)) if new else None)
+
+    @property
+    def counters(self) -> tuple[int, ...]:
+        """packets, garbage_bytes, checksum_errors, truncated, malformed, overflow_bytes, field_errors"""
+        c = self.parser.counters
+        return (c.packets, c.garbage_bytes, c.checksum_errors, c.truncated, c.malformed, c.overflow_bytes,
+                self.field_errors)
+
+
+def open_stream(compiled: bool | None):
+    """The MIP stream parser: the compiled ``MipStream`` where the module is built (``compiled``
+    None) or required (True), else :class:`PythonMipStream`."""
+    if compiled is not False:
+        from whleaper.control import native
+        module = native.load()
+        if module is not None and hasattr(module, "MipStream"):
+            return module.MipStream()
         if compiled:
             raise RuntimeError("the compiled MIP stream: the module is not built")
-        return None
-    return module.MipStream()
+    return PythonMipStream()
 
 
 class MipImu:
     def __init__(self, port: str, baudrate: int = 921600, compiled: bool | None = None):
         """``compiled``: the stream parsed by the compiled module (None: where it is built;
         False: in Python, :class:`whleaper.devices.mip.MipParser`; True: required)."""
-        #: the compiled parser (whleaper/control/native/mip_stream.hpp: the same packets and
-        #: counters as ``parser``, the port read and parsed in one call) where the module is built
-        self._stream = _compiled_stream(compiled)
+        #: the parser: compiled (whleaper/control/native/mip_stream.hpp, the port read and parsed
+        #: in one call) where the module is built, else :class:`PythonMipStream`
+        self._stream = open_stream(compiled)
         try:
             self.serial = serial.Serial(port, baudrate, timeout=0)
         except (serial.SerialException, OSError) as exc:
@@ -58,26 +102,19 @@ class MipImu:
         self.port = port
         self._fd = self.serial.fileno()
         os.set_blocking(self._fd, False)
-        self.parser = mip.MipParser()
         self.latest: mip.ImuSample | None = None
         self.latest_t: float | None = None  # monotonic time the newest sample arrived
         self.samples = 0
-        self.field_errors = 0  # checksum-valid packets with a field of the wrong size
         self._acks: list[tuple[int, int, int]] = []
 
     @property
     def compiled(self) -> bool:
         """Whether the stream is parsed by the compiled module."""
-        return self._stream is not None
+        return not isinstance(self._stream, PythonMipStream)
 
     @property
     def counters(self) -> dict[str, int]:
-        if self._stream is not None:
-            _packets, garbage, checksum, truncated, malformed, overflow, field_errors = self._stream.counters
-        else:
-            c, field_errors = self.parser.counters, self.field_errors
-            garbage, checksum, truncated, malformed, overflow = (c.garbage_bytes, c.checksum_errors, c.truncated,
-                                                                c.malformed, c.overflow_bytes)
+        _packets, garbage, checksum, truncated, malformed, overflow, field_errors = self._stream.counters
         return {"samples": self.samples, "garbage_bytes": garbage, "checksum_errors": checksum, "truncated": truncated,
                 "malformed": malformed + field_errors, "overflow_bytes": overflow}
 
@@ -86,36 +123,13 @@ class MipImu:
 
     def poll(self) -> int:
         """Reads what has arrived; returns the number of new data samples."""
-        if self._stream is not None:
-            new, acks, sample = self._stream.read(self._fd)
-            if new:
-                self.latest = mip.ImuSample(*sample)
-                self.latest_t = time.monotonic()
-                self.samples += new
-            if acks:
-                self._acks.extend(acks)
-            return new
-        try:  # the port's file descriptor, non-blocking: one system call (pyserial's read is several)
-            data = os.read(self._fd, 65536)
-        except BlockingIOError:
-            return 0
-        except OSError:
-            return 0
-        new = 0
-        for packet in self.parser.feed(data):
-            if packet.descriptor_set in (mip.SENSOR_DATA, mip.FILTER_DATA):
-                try:
-                    self.latest = mip.imu_sample(packet)
-                except mip.MipError:
-                    self.field_errors += 1
-                    continue
-                self.latest_t = time.monotonic()
-                self.samples += 1
-                new += 1
-            else:
-                reply = mip.ack(packet)
-                if reply is not None:
-                    self._acks.append((packet.descriptor_set, *reply))
+        new, acks, sample = self._stream.read(self._fd)
+        if new:
+            self.latest = mip.ImuSample(*sample)
+            self.latest_t = time.monotonic()
+            self.samples += new
+        if acks:
+            self._acks.extend(acks)
         return new
 
     def age_s(self) -> float:

@@ -162,6 +162,18 @@ class CpuMeter:
         return {name: round((child.cpu_s() - self.cpu0[name]) / wall, 3) for name, child in self.children.items()}
 
 
+def interrupt_then_kill(popen: subprocess.Popen, grace_s: float) -> int:
+    """SIGINT (a clean shutdown), then SIGKILL if it has not exited after ``grace_s``; the exit code."""
+    if popen.poll() is None:
+        popen.send_signal(signal.SIGINT)
+        try:
+            popen.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            popen.kill()
+            popen.wait()
+    return popen.returncode
+
+
 class ChildProcess:
     """One child process; ``ready`` is set when it prints ``READY <name>``."""
 
@@ -232,13 +244,7 @@ class ChildProcess:
         return process_cpu_s(self.popen.pid)
 
     def stop(self, grace_s: float = 5.0) -> int:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait()
+        interrupt_then_kill(self.popen, grace_s)
         if self._reader.is_alive():
             self._reader.join(1.0)
         return self.popen.returncode
