@@ -265,7 +265,8 @@ class Checked:
     """A client whose every reply is checked against the schema."""
 
     def __init__(self, client: StackClient, status_present=()):
-        """``status_present``: the optional keys every bridge status carries here (``ethercat``)."""
+        """``status_present``: the optional keys every bridge status carries here (``ethercat``,
+        ``emulated_ring_cpu_s``)."""
         self.c = client
         self.checked: set[tuple[str, str]] = set()
         self.status_present = tuple(status_present)
@@ -381,7 +382,7 @@ def test_every_reply_of_the_hardware_bridge_has_exactly_its_schemas_keys(transpo
     args = ["--reply-timeout", "0.2", "--imu-timeout", "0.2", "--transport", transport]
     with Stack(robot_side="emulated-hardware", controller=False, bridge_args=args) as stack, \
             StackClient(stack.robot_id, [stack.connect]) as client:
-        run = Checked(client, ("ethercat",) if transport == "ethercat" else ())
+        run = Checked(client, ("ethercat", "emulated_ring_cpu_s") if transport == "ethercat" else ())
         status = run.bridge("status")
         assert status["transport"] == transport and not status["enabled"]
         run.bridge("stats")
