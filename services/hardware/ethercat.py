@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from services.hardware import DeviceNotFoundError
-from services.hardware.motors import MotorBus
+from services.hardware.motors import MotorBus, native_class
 from whleaper.devices import ethercat_pdo as pdo
 from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import NonFiniteInputError, WhleaperError
@@ -107,16 +107,12 @@ class EthercatMotorBus(MotorBus):
         if compiled is False:
             self._codec = None
         elif self._codec is not None:
-            lut = np.full(256, -1, np.int64)
-            for row, can_id in enumerate(self._ids):
-                if 0 <= can_id < 256:
-                    lut[can_id] = row
-            self._images = self._codec_module().PdoImages(
-                self._codec, [[self.joints.index(j) for j in joints] for joints in slaves], lut)
+            self._images = native_class("PdoImages")(
+                self._codec, [[self.joints.index(j) for j in joints] for joints in slaves], self._row_lut)
         elif compiled:
             raise RuntimeError("the compiled codec: not built")
         self._block = None  # the tick's command frames (compiled path), until the exchange carries them
-        self._decoded = 0  # replies decoded since the last poll (compiled path)
+        self._decoded = 0 if self._images is not None else None
         self.master = master if master is not None else _pysoem_master()
         try:
             self._bring_up()
@@ -211,11 +207,6 @@ class EthercatMotorBus(MotorBus):
         self._mask[s] |= 1 << k
         return True
 
-    @staticmethod
-    def _codec_module():
-        from whleaper.control import native
-        return native.load()
-
     def _encode_transmit(self, q, dq, kp, kd, tau) -> tuple[int, int]:
         if self._images is None:
             return super()._encode_transmit(q, dq, kp, kd, tau)
@@ -283,13 +274,6 @@ class EthercatMotorBus(MotorBus):
             for k, (old, new) in enumerate(zip(before, inputs.reply_counts)):
                 if new != old:
                     self._replies.append(inputs.replies[k])
-
-    def poll(self) -> int:
-        if self._images is None:
-            return super().poll()
-        self._take_arrivals()
-        decoded, self._decoded = self._decoded, 0
-        return decoded
 
     def _check_states(self) -> None:
         """SOEM's slave check: read the states; bring a slave out of OP back (rate-limited)."""

@@ -29,11 +29,12 @@ from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import NonFiniteInputError, WhleaperError
 
 
-def _can_wires():
-    """The compiled ``CanWires`` class (None while the compiled module is not built)."""
+def native_class(name: str):
+    """A class of the compiled module (``CanWires``, ``PdoImages``: mit_codec.hpp), or None while
+    the module is not built."""
     from whleaper.control import native
     module = native.load()
-    return getattr(module, "CanWires", None) if module is not None else None
+    return getattr(module, name, None) if module is not None else None
 
 
 class MotorTimeoutError(WhleaperError):
@@ -64,6 +65,10 @@ class MotorBus(abc.ABC):
         self.joints = list(self.motors)
         self._ids = [can_id for can_id, _ in self.motors.values()]
         self._row_of_id = {can_id: i for i, can_id in enumerate(self._ids)}
+        self._row_lut = np.full(256, -1, np.int64)  # the same, as the compiled pieces look it up
+        for row, can_id in enumerate(self._ids):
+            if 0 <= can_id < 256:
+                self._row_lut[can_id] = row
         self.table = mit_can.RangeTable([model for _, model in self.motors.values()])
         n = len(self.joints)
         #: the latest reply of each motor, in the order the motors were given
@@ -226,9 +231,14 @@ class MotorBus(abc.ABC):
             self.last_reply_t[row] = now
         self._arrived = arrived
 
+    _decoded = None  # replies a compiled transport decoded as they arrived, since the last poll (None: none does)
+
     def poll(self) -> int:
         """Takes every reply that has arrived; returns how many."""
         self._take_arrivals()
+        if self._decoded is not None:  # decoded already, on arrival
+            decoded, self._decoded = self._decoded, 0
+            return decoded
         arrived, self._arrived = self._arrived, None
         if not arrived:
             return 0
@@ -291,20 +301,15 @@ class CanMotorBus(MotorBus):
         # decoded, in one call each (CanWires, whleaper/control/native/mit_codec.hpp): no Python
         # object a frame, no system call from Python. Else frame by frame in Python.
         wires = all(hasattr(b, "wire") for b in self.buses.values())
-        compiled_wires = wires and self._codec is not None and _can_wires() is not None
+        compiled_wires = wires and self._codec is not None and native_class("CanWires") is not None
         if compiled is False:
             self._codec = None
         elif compiled and not compiled_wires:
             raise RuntimeError("the compiled codec: " + ("not built" if wires else "a bus is no datagram wire"))
         self._records = compiled_wires and self._codec is not None
-        if self._records:
-            self._row_lut = np.full(256, -1, np.int64)
-            for row, can_id in enumerate(self._ids):
-                if 0 <= can_id < 256:
-                    self._row_lut[can_id] = row
         self._wire_names = list(self.buses)
         self._wires = None  # the CanWires, made at the first exchange (the wires' peers known by then)
-        self._decoded = 0  # replies decoded since the last poll (compiled path)
+        self._decoded = 0 if self._records else None
 
     def close(self) -> None:
         for bus in self.buses.values():
@@ -322,7 +327,7 @@ class CanMotorBus(MotorBus):
     def _wire_set(self):
         """The compiled wires (made once, at the first exchange)."""
         if self._wires is None:
-            self._wires = _can_wires()(self._codec, [(*self.buses[name].wire(), self._rows_of[name])
+            self._wires = native_class("CanWires")(self._codec, [(*self.buses[name].wire(), self._rows_of[name])
                                                      for name in self._wire_names], self._row_lut, self._id_array)
         return self._wires
 
@@ -381,13 +386,6 @@ class CanMotorBus(MotorBus):
         self.bad_replies += bad + dropped  # a datagram that is no whole records: dropped, as a bad reply
         for wire, can_id in errors:
             self._error_frame(self._wire_names[wire], can_id)
-
-    def poll(self) -> int:
-        if not self._records:
-            return super().poll()
-        self._take_arrivals()
-        decoded, self._decoded = self._decoded, 0
-        return decoded
 
     def _error_frame(self, channel: str, can_id: int) -> None:
         self.error_frames[channel] += 1
