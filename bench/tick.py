@@ -4,6 +4,8 @@ Runs BalanceCore.tick over a synthetic 10 s trajectory at 1 kHz (a squat between
 0.56 m, the body rocking +-3 deg, the pose command changing every tick so the IK works each tick)
 and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, "stages_p50_us": ...}.
 ``held_pose_tick_us`` is the same tick while the pose command is held (the converged IK is skipped).
+``recovery_engaged_tick_us`` is the compiled tick with the push recovery engaged every tick (its
+second gain lookup and torque), ``paper_lqr_tick_us`` the compiled tick without the recovery layer.
 The tick is the compiled one (``whleaper.control.native``) where it builds, as in the controller; the same
 ticks are then timed on the Python tick (``python_tick_us``), whose stages a last pass times each on
 its own over the same inputs (where the time goes).
@@ -27,6 +29,7 @@ import pinocchio as pin
 
 from whleaper.control.core import BalanceCore
 from whleaper.control.ik import PoseCommand
+from whleaper.control.recovery import RecoverySettings
 from whleaper.control.synthetic import synthetic_inputs
 from whleaper.model.robot import load_whleaper
 
@@ -104,6 +107,9 @@ def main(argv=None) -> int:
     robot = load_whleaper()
     core = BalanceCore(robot)  # the compiled tick where it builds (what the controller runs)
     python_core = BalanceCore(robot, schedule=core.schedule, native=False)
+    always = RecoverySettings(speed_error_m_s=0.0, tilt_error_rad=0.0, tilt_rate_rad_s=0.0)  # engaged every tick
+    engaged_core = BalanceCore(robot, schedule=core.schedule, recovery=always)
+    paper_core = BalanceCore(robot, schedule=core.schedule, recovery=False)
     inputs = list(synthetic_inputs(robot, args.ticks + args.warmup, 1e-3))
     ref_data, ref_q = robot.model.createData(), robot.configuration(inputs[0][3])
 
@@ -118,9 +124,12 @@ def main(argv=None) -> int:
     reference = time_reference()
     tick, held = _figures(*time_core(core, inputs, args.warmup))
     python_tick, python_held = _figures(*time_core(python_core, inputs, args.warmup))
+    engaged, _ = _figures(*time_core(engaged_core, inputs, args.warmup))
+    paper, _ = _figures(*time_core(paper_core, inputs, args.warmup))
     reference += time_reference()
     print(json.dumps({"native": core._native is not None, "tick_us": tick, "ticks": args.ticks, "target_p99_us": 150,
-                      "held_pose_tick_us": held, "python_tick_us": python_tick, "python_held_pose_tick_us": python_held,
+                      "held_pose_tick_us": held, "recovery_engaged_tick_us": engaged,
+                      "paper_lqr_tick_us": paper, "python_tick_us": python_tick, "python_held_pose_tick_us": python_held,
                       "python_over_tick_p50": round(python_tick["p50"] / tick["p50"], 2),
                       "reference_p50_us": round(float(np.median(reference)), 1),
                       "tick_over_reference_p50": round(float(tick["p50"] / np.median(reference)), 2),

@@ -69,7 +69,8 @@ class ControllerService(Service):
         # The robot side's rate: the LQR gains are discretised at its period, each state answered.
         dt = 1.0 / args.rate_hz
         schedule = GainSchedule.for_robot(robot, dt=dt)
-        settings = ControllerSettings(dt=dt, walk=walk_settings(args.walk_wheels))
+        settings = ControllerSettings(dt=dt, walk=walk_settings(args.walk_wheels), drive_envelope=not args.paper_lqr,
+                                      push_recovery=not args.paper_lqr)
         walking = args.rate_hz == WALK_RATE_HZ  # the policies step every POLICY_DECIMATION ticks of 1 ms
         self.ctl = Controller(robot, settings, schedule=schedule,
                               walk_policies=load_walk_policies(args.walk_policy, args.policy_dir,
@@ -316,6 +317,9 @@ def main(argv=None) -> int:
                              "slower than asked, stopped after walking they roll back against its drift ('assist', "
                              "the default); 'steer' does not roll them forward; 'braked' leaves them braked, as in "
                              "training")
+    parser.add_argument("--paper-lqr", action="store_true",
+                        help="the paper's controller: no push recovery, the protocol's constant speed and yaw-rate "
+                             "ranges instead of the drive envelope (to compare, docs/control.md)")
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="the robot side's loop rate (the hardware "
                         "configuration's rate_hz; default 1000): the LQR gains are discretised at its period")
     args = parser.parse_args(argv)

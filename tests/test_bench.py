@@ -183,3 +183,15 @@ def test_the_scenario_bench_runs_a_scenario_through_up_and_reports_its_checks():
     figures = got["results"]["twist"]["figures"]
     yaw_max = [v for k, v in figures.items() if k.startswith("yaw_max_deg")]
     assert yaw_max and yaw_max[0] >= 4.0, figures
+
+
+@pytest.mark.slow
+def test_the_hard_cases_bench_runs_seeded_scenarios_on_one_stack_and_against_the_paper_lqr():
+    """bench/beyond.py plays a push of Δv 2 m/s over seeds on one noisy lockstep stack: held as
+    built (peak tilt under the 34° fall threshold, stopped within 1.5 m), a fall for the paper's
+    controller in the same run."""
+    got = _bench("beyond.py", "--seeds", "1", "--only", "push_forward", "--compare")
+    row, paper = got["rows"]["push_forward"], got["paper_lqr"]["push_forward"]
+    assert row["runs"] == 1 and row["falls"] == 0 and row["passed"] == 1, row
+    assert row["peak_tilt_deg"]["max"] < 34.0 and row["distance_m"]["max"] < 1.5, row
+    assert paper["falls"] == 1, paper

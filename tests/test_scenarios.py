@@ -137,3 +137,33 @@ def test_crossing_a_010_m_barrier_at_half_a_metre_per_second_succeeds_in_9_of_10
             passed += code == 0
             figures.append((seed, code, fig))
     assert passed >= 9, figures
+
+
+def test_a_push_of_2_m_s_forward_is_held_stopped_within_15_m_through_the_processes(stack):
+    """The push recovery through the processes (docs/control.md); ten seeds in bench/beyond.py."""
+    code, fig, out = run_scenario(stack, "push_forward")
+    assert code == 0, out
+    assert figure(fig, "fell") == 0 and figure(fig, "peak_tilt_deg") < 34.0 and figure(fig, "distance_m") < 1.5
+
+
+def test_top_speed_of_3_m_s_and_a_stop_and_a_spin_at_4_rad_s_stand_within_the_envelope(stack):
+    for name in ("top_speed", "spin"):
+        code, fig, out = run_scenario(stack, name)
+        assert code == 0, out
+        assert figure(fig, "limited") == 0 and figure(fig, "peak_tilt_deg") < 25.0, (name, fig)
+
+
+def test_a_turn_at_2_m_s_asking_2_rad_s_is_limited_to_the_envelope_told_and_held(stack):
+    code, fig, out = run_scenario(stack, "fast_turn")
+    assert code == 0, out
+    assert figure(fig, "limited") == 1 and figure(fig, "fell") == 0  # the telemetry's flag, over the wire
+
+
+def test_a_sideways_push_of_1_m_s_and_a_005_m_curb_at_1_m_s_are_held_through_the_processes(stack):
+    """The sideways recovery (legs spread, base lowered) and the crouch at a curb (docs/control.md)."""
+    code, fig, out = run_scenario(stack, "push_sideways")
+    assert code == 0, out
+    assert figure(fig, "fell") == 0 and figure(fig, "peak_tilt_deg") < 34.0
+    code, fig, out = run_scenario(stack, "curb")
+    assert code == 0, out
+    assert figure(fig, "min_x_m") >= 1.7

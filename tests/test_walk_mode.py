@@ -106,4 +106,8 @@ def test_slide_after_walk_starts_at_the_legs_measured_height_and_does_not_throw_
     loop.run(1.5, speed_m_s=0.5, height_m=0.52)
     assert loop.ctl.mode == Mode.SLIDE and not loop.ctl.fallen
     assert loop.ctl.last.state.x_dot_m_s > 0.3
+    # The hand-back is no push: the recovery layers wait for it to end. Where the walk's last step
+    # rolls the base at 0.8 rad/s they would set off (3 of 10 seeded walk_switch runs through the
+    # processes stopped short, tests/test_walk_stack.py); this run stays below that either way.
+    assert not any("recovery" in e or e.startswith("curb:") for e in loop.events), loop.events
     loop.world.close()

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from whleaper.errors import InvalidInputError
-from whleaper.wire.messages import TELEMETRY_FALLEN, Mode
+from whleaper.wire.messages import TELEMETRY_FALLEN, TELEMETRY_LIMITED, TELEMETRY_RECOVERING, Mode
 
 KNEES = (3, 8)  # indices of left_knee and right_knee in the wire's joint order (docs/design.md §1)
 
@@ -228,6 +228,17 @@ METRICS = {
     "walk_s": (lambda r, t, tel: _time_in(tel, Mode.WALK), "robot time the controller spent in WALK [s]"),
     "final_mode": (lambda r, t, tel: float(tel[-1]["mode"]) if tel else 0.0,
                    "the controller's mode at the window's end (1 DAMP, 2 STAND, 3 SLIDE, 4 WALK, 5 JUMP)"),
+    "peak_tilt_deg": (lambda r, t, _: float(np.degrees(max(max(abs(s["base_rpy_rad"][0]), abs(s["base_rpy_rad"][1]))
+                                                            for s in t))),
+                      "largest base roll or pitch [°]"),
+    "max_speed_m_s": (lambda r, t, _: max(abs(s["forward_speed_m_s"]) for s in t),
+                      "largest forward speed of the wheel midpoint, either way [m/s]"),
+    "max_yaw_rate_rad_s": (lambda r, t, _: max(abs(s["base_angular_velocity_rad_s"][2]) for s in t),
+                           "largest base yaw rate, either way [rad/s]"),
+    "limited": (lambda r, t, tel: float(any(m["flags"] & TELEMETRY_LIMITED for m in tel)),
+                "1 if the controller limited the command to its drive envelope (telemetry bit 3), else 0"),
+    "recovered": (lambda r, t, tel: float(any(m["flags"] & TELEMETRY_RECOVERING for m in tel)),
+                  "1 if the push recovery engaged (telemetry bit 4), else 0"),
     "min_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].min()), "smallest x of the wheel midpoint [m]"),
     "max_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].max()), "largest x of the wheel midpoint [m]"),
     "max_abs_y_m": (lambda r, t, _: float(np.abs(_midpoints(t)[:, 1]).max()), "largest |y| of the wheel midpoint [m]"),

@@ -16,6 +16,7 @@ from whleaper.control.estimation import StateEstimator
 from whleaper.control.feedforward import GravityFeedforward
 from whleaper.control.ik import LegIK, LegTargets, PoseCommand, leg_targets_for_pose
 from whleaper.control.lqr import GainSchedule, LqrWeights, ScheduledGain
+from whleaper.control.recovery import PushRecovery, RecoverySettings
 from whleaper.control.tick import CoreOutput, TickState
 from whleaper.control.wip import yaw_input_gain
 from whleaper.errors import InvalidInputError, UnknownJointError
@@ -30,11 +31,13 @@ class BalanceCore:
 
     def __init__(self, robot: RobotModel, schedule: GainSchedule | None = None, dt: float = 1e-3,
                  weights: LqrWeights | None = None, ik_iterations_per_tick: int = 1, posture=None,
-                 native: bool | None = None):
+                 native: bool | None = None, recovery: RecoverySettings | bool = True):
         """``posture``: joint angles the legs return to when a task leaves them free (default:
         Whleaper's nominal pose, or the middle of each joint range on another robot).
         ``native``: run the tick compiled (:mod:`whleaper.control.native`, same results); None: when it
-        builds on this machine, True: always (a build error raises), False: never."""
+        builds on this machine, True: always (a build error raises), False: never. ``recovery``: the
+        push recovery layer's settings (:mod:`whleaper.control.recovery`); True: the defaults,
+        False: none (the nominal LQR alone, the paper's controller)."""
         self.robot, self.dt = robot, dt
         weights = weights or LqrWeights()
         self.schedule = schedule if schedule is not None else GainSchedule.for_robot(robot, weights, dt)
@@ -54,6 +57,9 @@ class BalanceCore:
         self._neg_effort = -robot.effort_nm
         self._pose: PoseCommand | None = None
         self.target_axles: dict[str, np.ndarray] = {}  # the wheel axles the targets were made with
+        self.recovery: PushRecovery | None = None
+        if recovery is not False:
+            self.recovery = PushRecovery(self.schedule, None if recovery is True else recovery)
         self.targets: dict[str, LegTargets] = {}  # the legs' IK targets for the current pose
         self.reset()
         self.slope_rad = 0.0  # ground slope along the heading (uphill forward positive), see set_slope
@@ -105,20 +111,31 @@ class BalanceCore:
         self.slope_rad = slope
         return slope
 
-    def _adjust(self, out: CoreOutput) -> CoreOutput:
+    def _finish(self, out: CoreOutput, t_s: float, elapsed: float) -> CoreOutput:
         """``out`` moved to the slope's equilibrium, ``u = τ_eq(α) − K (x − x_ref)`` with
-        ``θ − θ_eq(α)`` (the level-ground torque plus ``τ_eq(α) + k_θ θ_eq(α)``), and the yaw
+        ``θ − θ_eq(α)`` (the level-ground torque plus ``τ_eq(α) + k_θ θ_eq(α)``), the push
+        recovery's change of the forward torque (:mod:`whleaper.control.recovery`) and the yaw
         feed-forward ``yaw_torque_ff_nm`` added to the torque difference."""
-        robot, gain = self.robot, out.gain
         extra = 0.0
         if self.slope_rad != 0.0:
+            gain = out.gain
             x_eq, torque_eq = wip.equilibrium(wip.WipParameters.from_pendulum(out.state.pendulum), self.slope_rad)
             theta_eq = float(x_eq[2])
             extra = torque_eq + float(gain.k_forward[2]) * theta_eq
             out.gain = ScheduledGain(gain.k_forward, gain.k_yaw, theta_eq, torque_eq, gain.in_range)
             out.reference = out.reference.copy()
             out.reference[2] = theta_eq
+        rec = self.recovery
+        if rec is not None:
+            change = rec.torque(t_s, elapsed, out.state, out.gain, out.reference)
+            if change is not None:
+                extra += change
+            if rec.new_x_ref is not None:
+                self.state.x_ref_m = rec.new_x_ref
         diff = self.yaw_torque_ff_nm
+        if extra == 0.0 and diff == 0.0:
+            return out
+        robot = self.robot
         left, right = robot.legs["left"], robot.legs["right"]
         lim_l, lim_r = robot.effort_nm[left.wheel_idx], robot.effort_nm[right.wheel_idx]
         m_l = min(max(out.wheel_torque_nm[0] + 0.5 * (extra - diff), -lim_l), lim_l)
@@ -155,6 +172,8 @@ class BalanceCore:
         ``psi_rad`` None both take the heading of the first estimate (the robot keeps its heading)."""
         self.estimator.reset(x_m, psi_rad)
         self.state.x_ref_m, self.state.psi_ref_rad = x_m, psi_rad
+        if self.recovery is not None:
+            self.recovery.reset()
         self._t_ref: float | None = None  # time of the last reference update
 
     def update_targets(self, pose: PoseCommand) -> None:
@@ -214,7 +233,7 @@ class BalanceCore:
                 elapsed = self.dt if self._t_ref is None else min(max(t_s - self._t_ref, 0.0), 50.0 * self.dt)
                 out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
                 self._t_ref = t_s
-                return out if self.slope_rad == 0.0 and self.yaw_torque_ff_nm == 0.0 else self._adjust(out)
+                return self._finish(out, t_s, elapsed)
         speed = check_scalar("speed_m_s", speed_m_s)
         yaw_rate = check_scalar("yaw_rate_rad_s", yaw_rate_rad_s)
         q_meas = robot.check_joints("joint_positions", joint_positions)
@@ -228,7 +247,7 @@ class BalanceCore:
             gyro = check_vector("gyro_rad_s", gyro_rad_s, 3)
             out = self._native.tick(self, t_s, quat, gyro, q_meas, dq_meas, pose, speed, yaw_rate, elapsed)
             self._t_ref = t_s
-            return out if self.slope_rad == 0.0 and self.yaw_torque_ff_nm == 0.0 else self._adjust(out)
+            return self._finish(out, t_s, elapsed)
         est = self.estimator.update(t_s, imu_quat_wxyz, gyro_rad_s, q_meas, dq_meas, checked=True)
         self._t_ref = t_s
         ep = est.pendulum
@@ -258,4 +277,4 @@ class BalanceCore:
         tau[right.wheel_idx] = right.wheel_forward_sign * m_r
         tau = np.minimum(np.maximum(tau, self._neg_effort), robot.effort_nm)
         out = CoreOutput(q_des, tau, (m_l, m_r), est, gain, ref, self.targets)
-        return out if self.slope_rad == 0.0 and self.yaw_torque_ff_nm == 0.0 else self._adjust(out)
+        return self._finish(out, t_s, elapsed)

@@ -35,13 +35,15 @@ and answered with DAMP.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from whleaper.control.core import BalanceCore, CoreOutput
+from whleaper.control.envelope import DriveEnvelope, describe
 from whleaper.control.ik import LegIK, PoseCommand
 from whleaper.control.lqr import GainSchedule
+from whleaper.control.recovery import CurbReflex, SidewaysReflex
 from whleaper.errors import InvalidInputError
 from whleaper.model.robot import RobotModel
 from whleaper.modes.jump import Jump, JumpPhase, JumpPoses, JumpSettings
@@ -55,7 +57,10 @@ from whleaper.wire.messages import (
     TELEMETRY,
     TELEMETRY_ESTOP,
     TELEMETRY_FALLEN,
+    TELEMETRY_LIMITED,
+    TELEMETRY_RECOVERING,
     TELEMETRY_TELEOP_TIMEOUT,
+    Limit,
     Mode,
     State,
     Teleop,
@@ -82,6 +87,8 @@ class ControllerSettings:
     telemetry_period_s: float = 0.01
     walk_return_s: float = 1.0  # [s] after WALK, SLIDE's pose from the legs' measured one to the teleop's
     limits: TeleopLimits = field(default_factory=TeleopLimits)
+    drive_envelope: bool = True  # speed and yaw rate within the robot's (whleaper.control.envelope), not limits'
+    push_recovery: bool = True  # the balance core's recovery layer (whleaper.control.recovery)
     jump: JumpSettings = field(default_factory=JumpSettings)
     walk: WalkSettings = field(default_factory=WalkSettings)
 
@@ -110,8 +117,13 @@ class Controller:
         self._legs_fk = LegIK(robot) if self.walk_policies else None  # the measured pose at the hand-back
         self._return: tuple[float, PoseCommand] | None = None  # (start time, pose) of SLIDE after WALK
         s = self.settings
-        self.core = BalanceCore(robot, schedule=schedule, dt=s.dt)
-        self.teleop = TeleopFilter(s.limits)
+        self.core = BalanceCore(robot, schedule=schedule, dt=s.dt, recovery=s.push_recovery)
+        self.envelope = DriveEnvelope.for_robot(robot) if s.drive_envelope else None
+        self.reflex = SidewaysReflex() if s.push_recovery else None  # the sideways push recovery
+        self.curb = CurbReflex(dt=s.dt) if s.push_recovery else None  # the crouch at a curb
+        self._recovery_layers = tuple(x for x in (self.core.recovery, self.reflex, self.curb) if x is not None)
+        self.teleop = TeleopFilter(self._limits(s.limits))
+        self.limited = 0  # the envelope's bounds acting on the holder's command this tick (LIMITED_* bits)
         n = robot.num_joints
         self._zeros = np.zeros(n)
         self._leg_idx = self.core._leg_idx
@@ -151,6 +163,16 @@ class Controller:
         hips = robot.hip_centers
         self._track = abs(float(hips["left"][1] - hips["right"][1]))  # [kg m²] what the hip-yaw joints turn in a twist
 
+    def _limits(self, limits: TeleopLimits) -> TeleopLimits:
+        """``limits`` with the speed and yaw-rate ranges of the drive envelope."""
+        env = self.envelope
+        if env is None:
+            return limits
+        fields = dict(limits.fields)
+        for name, bound in (("speed_m_s", env.speed_max_m_s), ("yaw_rate_rad_s", env.yaw_rate_max_rad_s)):
+            fields[name] = Limit(-bound, bound, fields[name].rate)
+        return replace(limits, fields=fields)
+
     # --- configuration and manoeuvres ---------------------------------------------------------
 
     @property
@@ -189,7 +211,40 @@ class Controller:
             self.manoeuvre.stop(self.t_s, self.teleop.values)
 
     def _command_now(self) -> tuple[dict, PoseCommand]:
-        """The command of this tick: the teleop values plus the manoeuvre's offsets, clamped."""
+        """The command of this tick: the teleop values plus the manoeuvre's offsets, clamped, and
+        the speed and yaw rate within the drive envelope."""
+        values, pose = self._manoeuvre_command()
+        env = self.envelope
+        if env is None:
+            return values, pose
+        asked = self.teleop.latest
+        if asked is None or self.teleop.timed_out:
+            asked = None
+        # The turn is bounded at the faster of the speed now and the speed asked: a turn asked
+        # with a speed still ramping up is held to the curve the final speed allows, from its start.
+        speed = values["speed_m_s"]
+        at = speed if asked is None or abs(speed) >= abs(asked.speed_m_s) else asked.speed_m_s
+        _, yaw_rate, bits = env.limit(at, values["yaw_rate_rad_s"], values["split_m"])
+        speed, _, speed_bits = env.limit(speed, 0.0)
+        bits |= speed_bits
+        if bits:
+            values = dict(values)
+            values["speed_m_s"], values["yaw_rate_rad_s"] = speed, yaw_rate
+        if asked is not None:  # what the holder asks, beyond the ramps
+            bits |= env.limit(asked.speed_m_s, asked.yaw_rate_rad_s, values["split_m"])[2]
+        if bits != self.limited:
+            if bits:
+                self._event("limited", f"command limited to the drive envelope ({describe(bits)}): "
+                            f"asked {asked.speed_m_s if asked else values['speed_m_s']:.2f} m/s, "
+                            f"{asked.yaw_rate_rad_s if asked else values['yaw_rate_rad_s']:.2f} rad/s; held within "
+                            f"{env.speed_max_m_s:.2f} m/s, {env.yaw_rate_max_rad_s:.2f} rad/s and "
+                            f"{env.sideways_max_m_s2(values['split_m']):.2f} m/s² sideways", bits=bits)
+            else:
+                self._event("limited", "command within the drive envelope again", bits=0)
+            self.limited = bits
+        return values, pose
+
+    def _manoeuvre_command(self) -> tuple[dict, PoseCommand]:
         values = self.teleop.values
         running = self.manoeuvre.name
         offsets = self.manoeuvre.offsets(self.t_s, values)
@@ -366,6 +421,19 @@ class Controller:
             values, pose = self._command_now()
             if self._return is not None:
                 values, pose = self._returning(values, pose)
+            # The recovery layers wait for the hand-back from WALK to end: the walk's last step
+            # rolls the base and leaves the wheels moving, which is no push.
+            settled = self._return is None
+            if core.recovery is not None:
+                core.recovery.enabled = self.mode == Mode.SLIDE and settled
+            if settled and self.reflex is not None:
+                roll = roll_pitch_of(state.imu_quat_wxyz)[0]
+                pose = self.reflex.pose(state.t_s, s.dt, state.imu_quat_wxyz, state.gyro_rad_s, state.accel_m_s2,
+                                        roll, pose)
+            if settled and self.curb is not None:
+                last = self.last
+                pose = self.curb.pose(state.t_s, s.dt, last.state.x_dot_m_s if last is not None else None,
+                                      values["speed_m_s"], pose)
         self._command, self._pose = values, pose
         # A twist's reaction on the legs turns the wheels the other way: the wheels' torque
         # difference cancels it, (M_r − M_l) d / (2R) = I_twist ψ̈_twist.
@@ -375,10 +443,16 @@ class Controller:
                         pose, values["speed_m_s"], values["yaw_rate_rad_s"])
         self.last = out
         est = out.state
+        for layer in self._recovery_layers:
+            for engaged, message in layer.events:
+                self._event("recovery", message, engaged=engaged)
+            layer.events.clear()
         if state.flags & STATE_SUPPORTED:
             # On its support (simulator) the wheels turn without moving the robot: the references
             # follow the estimate, so that no position or heading error builds up before release.
             core.x_ref, core.psi_ref = est.x_m, est.psi_rad
+            for layer in self._recovery_layers:
+                layer.reset()
         if abs(est.theta_rad - out.gain.theta_eq_rad) > s.fall_tilt_rad or abs(est.roll_rad) > s.fall_tilt_rad:
             self.fallen = True
             self._enter(Mode.DAMP, f"fall: tilt {math.degrees(est.theta_rad):.0f}°, roll {math.degrees(est.roll_rad):.0f}°")
@@ -532,6 +606,9 @@ class Controller:
         self._return = None
         if mode == Mode.STAND and previous != Mode.STAND:
             self._stand_q = None  # start from the measured pose
+        for layer in self._recovery_layers:  # SLIDE's alone, each mode change a fresh start
+            layer.enabled = mode == Mode.SLIDE
+            layer.reset()
         if mode == Mode.SLIDE and not keep_core:
             self.core.reset(0.0, None)  # position and heading references from the first estimate
             self.fallen = False
@@ -591,7 +668,8 @@ class Controller:
         f[sl["tau_cmd_nm"]] = self._last_tau
         f[sl["compute_us"]] = stats
         flags = (TELEMETRY_ESTOP if self.estop else 0) | (TELEMETRY_TELEOP_TIMEOUT if self.teleop.timed_out else 0) | (
-            TELEMETRY_FALLEN if self.fallen else 0)
+            TELEMETRY_FALLEN if self.fallen else 0) | (TELEMETRY_LIMITED if self.limited else 0) | (
+            TELEMETRY_RECOVERING if any(layer.active for layer in self._recovery_layers) else 0)
         c = self.counters
         self._telemetry_seq += 1
         return TELEMETRY.pack(flags, self._telemetry_seq, self.t_s or 0.0, f, (

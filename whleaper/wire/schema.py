@@ -526,6 +526,13 @@ EVENTS: tuple[Event, ...] = (
           (_m("policy", "string", "", "", choices=("walk", "sideways")),
            _m("mirrored", "boolean", "", "it acts on the robot's mirror image")), True),
     Event("controller", "jump", "in JUMP, touchdown", (_m("flight_s", "number", "s", "time in the air"),), True),
+    Event("controller", "recovery", "the push recovery engaged (a disturbance beyond the nominal LQR's region) or, "
+                                    "calm again, hands back to the nominal LQR where the robot came to rest",
+          (_m("engaged", "boolean", "", "true: engaged, false: handing back"),), True),
+    Event("controller", "limited", "the holder's speed or yaw rate went beyond the drive envelope (limited to it; "
+                                   "telemetry bit 3 while it lasts) or came back within it",
+          (_m("bits", "integer", "", "the bounds acting: 1 speed, 2 yaw rate, 4 sideways acceleration; 0 within again"),),
+          True),
     Event("simulator", "watchdog", "no valid command for 20 ticks: the motors damp",
           (_m("t_s", "number", "s", "simulated time"),
            _m("last_command_t_s", "number|null", "s", "simulated time the last fresh command arrived")), False),
