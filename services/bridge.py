@@ -79,11 +79,11 @@ STATS_LANDING_S = 0.3
 def compiled_state(hw):
     """The compiled fault bits and state message (``BridgeState``) for the configuration ``hw``,
     or None while the compiled module is not built."""
-    from whleaper.control import native
-    module = native.load()
-    if module is None or not hasattr(module, "BridgeState"):
+    from whleaper.control.native import compiled_class
+    cls = compiled_class("BridgeState")
+    if cls is None:
         return None
-    return module.BridgeState(np.asarray(hw.direction, float), np.asarray(hw.zero_offset_rad, float), VERSION,
+    return cls(np.asarray(hw.direction, float), np.asarray(hw.zero_offset_rad, float), VERSION,
                               int(MessageKind.STATE), FAULT_HOT, FAULT_SILENT)
 
 

@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from services.hardware import DeviceNotFoundError
-from services.hardware.motors import MotorBus, native_class
+from services.hardware.motors import MotorBus
 from whleaper.devices import ethercat_pdo as pdo
 from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import NonFiniteInputError, WhleaperError
@@ -107,7 +107,8 @@ class EthercatMotorBus(MotorBus):
         if compiled is False:
             self._codec = None
         elif self._codec is not None:
-            self._images = native_class("PdoImages")(
+            from whleaper.control.native import compiled_class  # here: a driver's import stays light
+            self._images = compiled_class("PdoImages")(
                 self._codec, [[self.joints.index(j) for j in joints] for joints in slaves], self._row_lut)
         elif compiled:
             raise RuntimeError("the compiled codec: not built")

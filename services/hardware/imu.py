@@ -79,10 +79,10 @@ def open_stream(compiled: bool | None):
     """The MIP stream parser: the compiled ``MipStream`` where the module is built (``compiled``
     None) or required (True), else :class:`PythonMipStream`."""
     if compiled is not False:
-        from whleaper.control import native
-        module = native.load()
-        if module is not None and hasattr(module, "MipStream"):
-            return module.MipStream()
+        from whleaper.control.native import compiled_class
+        cls = compiled_class("MipStream")
+        if cls is not None:
+            return cls()
         if compiled:
             raise RuntimeError("the compiled MIP stream: the module is not built")
     return PythonMipStream()

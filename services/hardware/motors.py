@@ -29,14 +29,6 @@ from whleaper.devices.mit_can import MotorRange
 from whleaper.errors import NonFiniteInputError, WhleaperError
 
 
-def native_class(name: str):
-    """A class of the compiled module (``CanWires``, ``PdoImages``: mit_codec.hpp), or None while
-    the module is not built."""
-    from whleaper.control import native
-    module = native.load()
-    return getattr(module, name, None) if module is not None else None
-
-
 class MotorTimeoutError(WhleaperError):
     """Motors did not reply in time."""
 
@@ -300,8 +292,10 @@ class CanMotorBus(MotorBus):
         # is built, a tick's commands are coded and sent, and each wire's replies received and
         # decoded, in one call each (CanWires, whleaper/control/native/mit_codec.hpp): no Python
         # object a frame, no system call from Python. Else frame by frame in Python.
+        from whleaper.control.native import compiled_class  # here: a driver's import stays light
         wires = all(hasattr(b, "wire") for b in self.buses.values())
-        compiled_wires = wires and self._codec is not None and native_class("CanWires") is not None
+        self._wires_class = compiled_class("CanWires") if wires and self._codec is not None else None
+        compiled_wires = self._wires_class is not None
         if compiled is False:
             self._codec = None
         elif compiled and not compiled_wires:
@@ -327,8 +321,8 @@ class CanMotorBus(MotorBus):
     def _wire_set(self):
         """The compiled wires (made once, at the first exchange)."""
         if self._wires is None:
-            self._wires = native_class("CanWires")(self._codec, [(*self.buses[name].wire(), self._rows_of[name])
-                                                     for name in self._wire_names], self._row_lut, self._id_array)
+            self._wires = self._wires_class(self._codec, [(*self.buses[name].wire(), self._rows_of[name])
+                                               for name in self._wire_names], self._row_lut, self._id_array)
         return self._wires
 
     def send_all(self, q, dq, kp, kd, tau) -> None:

@@ -137,9 +137,9 @@ class RangeTable:
         compiled module is not built (it then builds in the background). This table's methods stay
         the reference it is tested against."""
         if self._codec is False:
-            from whleaper.control import native
-            module = native.load()
-            self._codec = module.MitCodec(self.lo, self.hi) if module is not None and hasattr(module, "MitCodec") else None
+            from whleaper.control.native import compiled_class
+            cls = compiled_class("MitCodec")
+            self._codec = cls(self.lo, self.hi) if cls is not None else None
         return self._codec
 
     def encode_commands(self, position, velocity, kp, kd, torque) -> list[bytes]:

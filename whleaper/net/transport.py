@@ -334,11 +334,11 @@ class LatencyStats:
 
 def command_decoder(bounds):
     """The compiled ``CommandDecoder`` for the packed ``bounds``, or None (the module not built)."""
-    from whleaper.control import native
-    module = native.load()
-    if module is None or not hasattr(module, "CommandDecoder"):
+    from whleaper.control.native import compiled_class
+    cls = compiled_class("CommandDecoder")
+    if cls is None:
         return None
-    return module.CommandDecoder(bounds[0], bounds[1], VERSION, int(MessageKind.COMMAND), COMMAND.size,
+    return cls(bounds[0], bounds[1], VERSION, int(MessageKind.COMMAND), COMMAND.size,
                                  COMMAND.int_offset)
 
 

@@ -225,6 +225,13 @@ def load(*, raise_errors: bool = False, background: bool = True):
     return module
 
 
+def compiled_class(name: str):
+    """The compiled module's class ``name`` (``CanWires``, ``MipStream``, ``BridgeState`` …), or
+    None while the module is not built (its build then starts in the background) or lacks it."""
+    module = load()
+    return getattr(module, name, None) if module is not None else None
+
+
 def available() -> bool:
     """Whether the native tick can be used (builds it on first call, waiting for the build)."""
     return load(background=False) is not None
@@ -248,5 +255,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["available", "build", "building", "compile_command", "library_path", "load", "main", "stop_background_build",
+__all__ = ["available", "build", "building", "compile_command", "compiled_class", "library_path", "load", "main", "stop_background_build",
            "start_background_build"]
