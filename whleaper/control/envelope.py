@@ -14,7 +14,8 @@
   force tips the robot over its outer wheel once ``a h > g d/2`` (``d`` the wheel track, ``h``
   the centre of mass's height over the ground); ``s_a`` is the margin kept. Spreading the legs
   (``split_m``) widens ``d`` and the envelope with it. A turn beyond it keeps its speed and
-  turns at the yaw rate the envelope allows (a wider curve).
+  turns at the yaw rate the envelope allows (a wider curve); with the turn posture
+  (:mod:`whleaper.control.turn`) the legs spread and stiffen first and the bound grows with it.
 
 A command beyond the envelope is limited, never silently: :meth:`DriveEnvelope.limit` says which
 bound acted, and the controller flags its telemetry and tells an event.
@@ -61,16 +62,18 @@ class DriveEnvelope:
         """The sideways acceleration held with the legs spread by ``split_m`` [m/s²]."""
         return self.sideways_share * self.gravity_m_s2 * 0.5 * (self.track_m + max(split_m, 0.0)) / self.com_height_m
 
-    def limit(self, speed_m_s: float, yaw_rate_rad_s: float, split_m: float = 0.0) -> tuple[float, float, int]:
+    def limit(self, speed_m_s: float, yaw_rate_rad_s: float, split_m: float = 0.0,
+              sideways_m_s2: float | None = None) -> tuple[float, float, int]:
         """``(speed, yaw rate, bits)``: the command within the envelope and which bounds acted
-        (``LIMITED_*``; 0: none, the command as asked)."""
+        (``LIMITED_*``; 0: none, the command as asked). ``sideways_m_s2``: the sideways bound
+        in place of the legs' (:class:`~whleaper.control.turn.TurnPosture`'s)."""
         bits = 0
         v_max, w_max = self.speed_max_m_s, self.yaw_rate_max_rad_s
         if abs(speed_m_s) > v_max:
             speed_m_s, bits = math.copysign(v_max, speed_m_s), LIMITED_SPEED
         if abs(yaw_rate_rad_s) > w_max:
             yaw_rate_rad_s, bits = math.copysign(w_max, yaw_rate_rad_s), bits | LIMITED_YAW_RATE
-        a_max = self.sideways_max_m_s2(split_m)
+        a_max = self.sideways_max_m_s2(split_m) if sideways_m_s2 is None else sideways_m_s2
         if abs(speed_m_s * yaw_rate_rad_s) > a_max:
             yaw_rate_rad_s, bits = math.copysign(a_max / abs(speed_m_s), yaw_rate_rad_s), bits | LIMITED_SIDEWAYS
         return speed_m_s, yaw_rate_rad_s, bits

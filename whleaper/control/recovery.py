@@ -179,13 +179,14 @@ class SidewaysReflex:
         n = (ux * ux + uy * uy) ** 0.5
         return (ax * ux + ay * uy) / n if n > 1e-6 else 0.0
 
-    def pose(self, t_s: float, dt: float, quat_wxyz, gyro, accel, roll_rad: float, pose):
-        """The pose of this tick: ``pose`` (the teleop's), or the reflex's while it acts."""
+    def pose(self, t_s: float, dt: float, quat_wxyz, gyro, accel, roll_rad: float, pose, turning_m_s2: float = 0.0):
+        """The pose of this tick: ``pose`` (the teleop's), or the reflex's while it acts.
+        ``turning_m_s2``: the sideways acceleration of the robot's own turn (``v ψ̇``), no push."""
         if not self.enabled:
             self.reset()
             return pose
         s = self.settings
-        lateral = self.lateral_accel(quat_wxyz, accel)
+        lateral = self.lateral_accel(quat_wxyz, accel) - turning_m_s2
         rate = float(gyro[0])
         v = self.lateral_speed_m_s = (self.lateral_speed_m_s + lateral * dt) * (1.0 - dt / s.speed_leak_s)
         triggered = abs(v) > s.lateral_speed_m_s or abs(rate) > s.roll_rate_rad_s

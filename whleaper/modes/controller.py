@@ -40,10 +40,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from whleaper.control.core import BalanceCore, CoreOutput
-from whleaper.control.envelope import DriveEnvelope, describe
+from whleaper.control.envelope import LIMITED_SIDEWAYS, DriveEnvelope, describe
 from whleaper.control.ik import LegIK, PoseCommand
 from whleaper.control.lqr import GainSchedule
 from whleaper.control.recovery import CurbReflex, SidewaysReflex
+from whleaper.control.turn import TurnPosture
 from whleaper.errors import InvalidInputError
 from whleaper.model.robot import RobotModel
 from whleaper.modes.jump import Jump, JumpPhase, JumpPoses, JumpSettings
@@ -89,6 +90,7 @@ class ControllerSettings:
     limits: TeleopLimits = field(default_factory=TeleopLimits)
     drive_envelope: bool = True  # speed and yaw rate within the robot's (whleaper.control.envelope), not limits'
     push_recovery: bool = True  # the balance core's recovery layer (whleaper.control.recovery)
+    turn_posture: bool = False  # experimental: hard turns spread, lower and stiffen the legs (whleaper.control.turn)
     jump: JumpSettings = field(default_factory=JumpSettings)
     walk: WalkSettings = field(default_factory=WalkSettings)
 
@@ -119,6 +121,7 @@ class Controller:
         s = self.settings
         self.core = BalanceCore(robot, schedule=schedule, dt=s.dt, recovery=s.push_recovery)
         self.envelope = DriveEnvelope.for_robot(robot) if s.drive_envelope else None
+        self.turn = TurnPosture(robot, self.envelope.sideways_max_m_s2()) if self.envelope is not None and s.turn_posture else None
         self.reflex = SidewaysReflex() if s.push_recovery else None  # the sideways push recovery
         self.curb = CurbReflex(dt=s.dt) if s.push_recovery else None  # the crouch at a curb
         self._recovery_layers = tuple(x for x in (self.core.recovery, self.reflex, self.curb) if x is not None)
@@ -224,25 +227,38 @@ class Controller:
         # with a speed still ramping up is held to the curve the final speed allows, from its start.
         speed = values["speed_m_s"]
         at = speed if asked is None or abs(speed) >= abs(asked.speed_m_s) else asked.speed_m_s
-        _, yaw_rate, bits = env.limit(at, values["yaw_rate_rad_s"], values["split_m"])
+        turn = self.turn
+        _, yaw_rate, bits = env.limit(at, values["yaw_rate_rad_s"], values["split_m"],
+                                      None if turn is None else math.inf)
+        if turn is not None:
+            last = self.last
+            yaw_rate, pose, held = turn.step(self.settings.dt, at, yaw_rate, pose,
+                                             last.state.x_dot_m_s if last is not None else speed)
+            bits |= LIMITED_SIDEWAYS if held else 0
         speed, _, speed_bits = env.limit(speed, 0.0)
         bits |= speed_bits
-        if bits:
+        if bits or (turn is not None and turn.level > 0.0):
             values = dict(values)
             values["speed_m_s"], values["yaw_rate_rad_s"] = speed, yaw_rate
+            values["split_m"], values["height_m"] = pose.leg_split_m, pose.base_height_m
         if asked is not None:  # what the holder asks, beyond the ramps
-            bits |= env.limit(asked.speed_m_s, asked.yaw_rate_rad_s, values["split_m"])[2]
+            bits |= env.limit(asked.speed_m_s, asked.yaw_rate_rad_s, values["split_m"],
+                              None if turn is None else turn.a_max)[2]
         if bits != self.limited:
             if bits:
                 self._event("limited", f"command limited to the drive envelope ({describe(bits)}): "
                             f"asked {asked.speed_m_s if asked else values['speed_m_s']:.2f} m/s, "
                             f"{asked.yaw_rate_rad_s if asked else values['yaw_rate_rad_s']:.2f} rad/s; held within "
                             f"{env.speed_max_m_s:.2f} m/s, {env.yaw_rate_max_rad_s:.2f} rad/s and "
-                            f"{env.sideways_max_m_s2(values['split_m']):.2f} m/s² sideways", bits=bits)
+                            f"{self._sideways_max(values['split_m']):.2f} m/s² sideways", bits=bits)
             else:
                 self._event("limited", "command within the drive envelope again", bits=0)
             self.limited = bits
         return values, pose
+
+    def _sideways_max(self, split_m: float) -> float:
+        """The sideways acceleration held now: the turn posture's at its level, else the legs'."""
+        return self.turn.sideways_max_m_s2() if self.turn is not None else self.envelope.sideways_max_m_s2(split_m)
 
     def _manoeuvre_command(self) -> tuple[dict, PoseCommand]:
         values = self.teleop.values
@@ -428,8 +444,10 @@ class Controller:
                 core.recovery.enabled = self.mode == Mode.SLIDE and settled
             if settled and self.reflex is not None:
                 roll = roll_pitch_of(state.imu_quat_wxyz)[0]
+                last = self.last  # with the turn posture, a turn's own sideways acceleration v ψ̇ is no push
+                turning = last.state.x_dot_m_s * float(state.gyro_rad_s[2]) if last is not None and self.turn else 0.0
                 pose = self.reflex.pose(state.t_s, s.dt, state.imu_quat_wxyz, state.gyro_rad_s, state.accel_m_s2,
-                                        roll, pose)
+                                        roll, pose, turning)
             if settled and self.curb is not None:
                 last = self.last
                 pose = self.curb.pose(state.t_s, s.dt, last.state.x_dot_m_s if last is not None else None,
@@ -458,6 +476,10 @@ class Controller:
             self._enter(Mode.DAMP, f"fall: tilt {math.degrees(est.theta_rad):.0f}°, roll {math.degrees(est.roll_rad):.0f}°")
             return self._damp(state)
         self._last_tau = out.tau_ff
+        turn = self.turn
+        if turn is not None and turn.gain_scale != 1.0:  # the turn posture's stiffer legs
+            k = turn.gain_scale
+            return MotorCommand(True, out.q_des, self._zeros, self._kp * k, self._kd_slide * math.sqrt(k), out.tau_ff)
         return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
 
     def _walk(self, state: State) -> MotorCommand:
@@ -609,6 +631,8 @@ class Controller:
         for layer in self._recovery_layers:  # SLIDE's alone, each mode change a fresh start
             layer.enabled = mode == Mode.SLIDE
             layer.reset()
+        if self.turn is not None:
+            self.turn.reset()
         if mode == Mode.SLIDE and not keep_core:
             self.core.reset(0.0, None)  # position and heading references from the first estimate
             self.fallen = False
