@@ -6,6 +6,9 @@ and prints one JSON line: {"tick_us": {"p50": ..., "p99": ..., "max": ...}, "sta
 ``held_pose_tick_us`` is the same tick while the pose command is held (the converged IK is skipped).
 ``recovery_engaged_tick_us`` is the compiled tick with the push recovery engaged every tick (its
 second gain lookup and torque), ``paper_lqr_tick_us`` the compiled tick without the recovery layer.
+``turn_posture_step_us`` is the controller's turn posture (whleaper/control/turn.py) ahead of the
+tick, while it forms (the legs' forward kinematics and a new pose every tick), and
+``turn_posture_idle_us`` while no hard turn is asked.
 The tick is the compiled one (``whleaper.control.native``) where it builds, as in the controller; the same
 ticks are then timed on the Python tick (``python_tick_us``), whose stages a last pass times each on
 its own over the same inputs (where the time goes).
@@ -28,9 +31,11 @@ import numpy as np
 import pinocchio as pin
 
 from whleaper.control.core import BalanceCore
+from whleaper.control.envelope import DriveEnvelope
 from whleaper.control.ik import PoseCommand
 from whleaper.control.recovery import RecoverySettings
 from whleaper.control.synthetic import synthetic_inputs
+from whleaper.control.turn import TurnPosture
 from whleaper.model.robot import load_whleaper
 
 _A = np.arange(4.0)
@@ -93,6 +98,24 @@ def time_core(core, inputs, warmup: int) -> tuple[np.ndarray, np.ndarray]:
     return samples, steady[100:]
 
 
+def time_turn_posture(robot, inputs, legs) -> tuple[np.ndarray, np.ndarray]:
+    """The turn posture's step [µs]: asked 2 m/s with 2 rad/s (forming on the inputs' legs, which
+    never spread), then 2 m/s straight with the legs together (idle)."""
+    posture = TurnPosture(robot, DriveEnvelope.for_robot(robot).sideways_max_m_s2())
+    pose = PoseCommand()
+    out = []
+    for yaw in (2.0, 0.0):
+        posture.reset()
+        samples = np.zeros(len(inputs))
+        for k, (_, _, _, qj, _, _) in enumerate(inputs):
+            q_legs = qj[legs]
+            t0 = time.perf_counter_ns()
+            posture.step(1e-3, 2.0, yaw, pose, 2.0, q_legs)
+            samples[k] = (time.perf_counter_ns() - t0) * 1e-3
+        out.append(samples)
+    return out[0], out[1]
+
+
 def _figures(samples: np.ndarray, steady: np.ndarray) -> tuple[dict, dict]:
     return ({"p50": round(float(np.percentile(samples, 50)), 1), "p99": round(float(np.percentile(samples, 99)), 1),
              "max": round(float(samples.max()), 1)},
@@ -126,10 +149,12 @@ def main(argv=None) -> int:
     python_tick, python_held = _figures(*time_core(python_core, inputs, args.warmup))
     engaged, _ = _figures(*time_core(engaged_core, inputs, args.warmup))
     paper, _ = _figures(*time_core(paper_core, inputs, args.warmup))
+    turn, turn_idle = _figures(*time_turn_posture(robot, inputs[:3000], core._leg_idx))
     reference += time_reference()
     print(json.dumps({"native": core._native is not None, "tick_us": tick, "ticks": args.ticks, "target_p99_us": 150,
                       "held_pose_tick_us": held, "recovery_engaged_tick_us": engaged,
-                      "paper_lqr_tick_us": paper, "python_tick_us": python_tick, "python_held_pose_tick_us": python_held,
+                      "paper_lqr_tick_us": paper, "turn_posture_step_us": turn, "turn_posture_idle_us": turn_idle,
+                      "python_tick_us": python_tick, "python_held_pose_tick_us": python_held,
                       "python_over_tick_p50": round(python_tick["p50"] / tick["p50"], 2),
                       "reference_p50_us": round(float(np.median(reference)), 1),
                       "tick_over_reference_p50": round(float(tick["p50"] / np.median(reference)), 2),

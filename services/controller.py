@@ -70,7 +70,7 @@ class ControllerService(Service):
         dt = 1.0 / args.rate_hz
         schedule = GainSchedule.for_robot(robot, dt=dt)
         settings = ControllerSettings(dt=dt, walk=walk_settings(args.walk_wheels), drive_envelope=not args.paper_lqr,
-                                      push_recovery=not args.paper_lqr, turn_posture=args.turn_posture and not args.paper_lqr)
+                                      push_recovery=not args.paper_lqr, turn_posture=not args.paper_lqr)
         walking = args.rate_hz == WALK_RATE_HZ  # the policies step every POLICY_DECIMATION ticks of 1 ms
         self.ctl = Controller(robot, settings, schedule=schedule,
                               walk_policies=load_walk_policies(args.walk_policy, args.policy_dir,
@@ -318,12 +318,8 @@ def main(argv=None) -> int:
                              "the default); 'steer' does not roll them forward; 'braked' leaves them braked, as in "
                              "training")
     parser.add_argument("--paper-lqr", action="store_true",
-                        help="the paper's controller: no push recovery, the protocol's constant speed and yaw-rate "
-                             "ranges instead of the drive envelope (to compare, docs/control.md)")
-    parser.add_argument("--turn-posture", action="store_true",
-                        help="experimental: a turn asked past the legs-together bound spreads, lowers and stiffens the "
-                             "legs first and is then held up to 4 m/s² sideways; the legs close only part of the way "
-                             "after it (docs/control.md, \"Turning at speed\")")
+                        help="the paper's controller: no push recovery and no turn posture, the protocol's constant "
+                             "speed and yaw-rate ranges instead of the drive envelope (to compare, docs/control.md)")
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="the robot side's loop rate (the hardware "
                         "configuration's rate_hz; default 1000): the LQR gains are discretised at its period")
     args = parser.parse_args(argv)

@@ -23,6 +23,9 @@ def test_tick_bench_prints_p50_p99_max_as_one_json_line():
     assert 0.0 < tick["p50"] <= tick["p99"] <= tick["max"]
     assert set(figures["python_stages_p50_us"]) == {"estimate+pendulum", "gain_lookup", "pose_targets", "ik_step", "feedforward"}
     assert figures["held_pose_tick_us"]["p50"] > 0.0 and figures["python_tick_us"]["p50"] > 0.0
+    # The turn posture measures the legs (forward kinematics) while it forms, and costs next to
+    # nothing while no hard turn is asked.
+    assert 0.0 < figures["turn_posture_idle_us"]["p50"] < figures["turn_posture_step_us"]["p50"]
     assert figures["native"]  # the compiled tick builds on this machine
 
 

@@ -83,10 +83,11 @@ def test_the_envelope_comes_from_the_robot_parameters(robot):
 
 
 def test_a_turn_beyond_the_envelope_is_limited_flagged_and_told_and_the_robot_stays_up(robot):
-    """2 m/s with 2 rad/s (4 m/s² sideways, which tips the robot over its outer wheel): the yaw
-    rate is held to the envelope from the turn's start, the telemetry flags it while the holder
-    asks, an event tells it, and the flag clears when the holder asks for less."""
-    loop = InProcessLoop(robot)
+    """Without the turn posture, 2 m/s with 2 rad/s (4 m/s² sideways, which tips the robot over
+    its outer wheel): the yaw rate is held to the legs-together envelope from the turn's start, the
+    telemetry flags it while the holder asks, an event tells it, and the flag clears when the
+    holder asks for less. (With the posture: tests/test_turn.py.)"""
+    loop = InProcessLoop(robot, settings=ControllerSettings(turn_posture=False))
     loop.balance()
     ctl, env = loop.ctl, loop.ctl.envelope
     loop.run(3.0, speed_m_s=2.0, yaw_rate_rad_s=2.0)

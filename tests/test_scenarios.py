@@ -153,10 +153,14 @@ def test_top_speed_of_3_m_s_and_a_stop_and_a_spin_at_4_rad_s_stand_within_the_en
         assert figure(fig, "limited") == 0 and figure(fig, "peak_tilt_deg") < 25.0, (name, fig)
 
 
-def test_a_turn_at_2_m_s_asking_2_rad_s_is_limited_to_the_envelope_told_and_held(stack):
+def test_a_turn_at_2_m_s_asking_2_rad_s_is_held_on_the_turn_posture_through_the_processes(stack):
+    """Limited (the telemetry's flag, over the wire) while the turn posture forms, then the 2 rad/s
+    asked on a 1 m radius, and the legs back together after it."""
     code, fig, out = run_scenario(stack, "fast_turn")
     assert code == 0, out
-    assert figure(fig, "limited") == 1 and figure(fig, "fell") == 0  # the telemetry's flag, over the wire
+    assert figure(fig, "limited") == 1 and figure(fig, "fell") == 0
+    assert figure(fig, "max_yaw_rate_rad_s") >= 1.9 and figure(fig, "turn_radius_m") <= 1.1
+    assert figure(fig, "track_gain_m") >= 0.2 and abs(figure(fig, "track_end_gain_m")) <= 0.02
 
 
 def test_a_sideways_push_of_1_m_s_and_a_005_m_curb_at_1_m_s_are_held_through_the_processes(stack):

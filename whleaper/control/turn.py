@@ -9,10 +9,13 @@ the turn posture first:
 
 - the legs spread to ``split_m`` and the base lowers to ``height_m``: the track doubles and the
   centre of mass drops by a quarter, the tip-over threshold grows almost three times, and the
-  outer wheel leans into the turn. The wheels roll apart, toed out by at most ``toe_max_rad``
-  (they cannot slide apart under the robot's weight at speed: the hip roll's torque is short of
-  the friction), so the posture forms in ``form_s`` or ``0.5 split / (v tan toe_max)``, whichever
-  is longer; at a standstill it holds where it is;
+  outer wheel leans into the turn. The wheels roll apart toed out (and together toed in), by at
+  most ``toe_max_rad``: at speed they cannot slide under the robot's weight, the hip roll's
+  torque is short of the friction. The posture follows the split the legs have, measured from
+  their angles: the toe closes the spread still to go at ``settle_s`` (within the toe's bound,
+  ``0.5 split / (v tan toe_max)`` at least: 0.76 s at 2 m/s), the legs are asked at most
+  ``lead_m`` past it, and the crouch follows the spread. At a standstill the posture holds where
+  it is, and goes on when the robot rolls again;
 - the legs' PD gains grow ``stiffness`` times (the damping ``√stiffness`` times) with the
   posture: the body no longer rolls on its legs and the sway is gone;
 - once formed, the sideways acceleration allowed is ``sideways_share`` of the formed posture's
@@ -20,15 +23,11 @@ the turn posture first:
   legs-together bound at most ``yaw_accel_rad_s2`` (a faster rise tips the robot in the
   transient that the steady turn holds). Until then the legs-together bound holds.
 
-The posture forms while the turn asked is beyond the legs-together bound and returns once it is
-below ``release_share`` of it (toed in, at ``close_share`` of the toe's rate); a turn within the
-bound changes nothing. Pure computation on the command.
+The posture forms while the turn asked is beyond the legs-together bound and closes once it is
+below ``release_share`` of it; a turn within the bound changes nothing. Pure computation on the
+command and the measured leg angles.
 
-Experimental, off by default (``ControllerSettings.turn_posture``, ``whleaper controller
---turn-posture``): 2 m/s with 2 rad/s is held, but after the turn the legs close only part of
-the way. Spread 0.24 m, the loaded hips hold the legs against their 18 N m and the toed-in wheels
-roll together at a fraction of the rate their toe implies: driving on at 1 m/s for 3 s leaves
-the track at about 0.40 m of 0.24 m, the hip rolls 8° out.
+``ControllerSettings.turn_posture`` (on; ``whleaper controller --paper-lqr`` turns it off).
 """
 
 from __future__ import annotations
@@ -52,11 +51,11 @@ class TurnSettings:
     stiffness: float = 5.0  # the legs' kp times this when formed (kd times its square root)
     sideways_share: float = 0.6  # of the formed posture's tip-over threshold
     release_share: float = 0.8  # a turn asked below this share of the legs-together bound ends it
-    form_s: float = 0.8  # λ from 0 to 1 in this time …
-    return_s: float = 1.0  # … and back
     yaw_accel_rad_s2: float = 1.0  # the yaw rate's rise past the legs-together bound
-    toe_max_rad: float = math.radians(4.5)  # the wheels toed out at most this much while they roll apart
-    close_share: float = 0.4  # closing, λ falls this share of the toe's rate (the legs lag it, loaded)
+    toe_max_rad: float = math.radians(4.5)  # the wheels toed at most this much while they roll apart or together
+    settle_s: float = 0.3  # the spread still to go, closed at this time constant (within the toe's bound)
+    lead_m: float = 0.01  # the legs asked at most this far past the spread they have
+    formed_tolerance: float = 0.04  # formed (or closed) within this share of the spread
 
 
 @dataclass(frozen=True)
@@ -97,47 +96,69 @@ class TurnPosture:
         self.gain_scale = 1.0  # the legs' kp this tick, times the settings' (kd: its square root)
         self._yaw = 0.0  # the yaw rate allowed last tick
         self._forming = False  # the turn asked is beyond the legs-together bound (λ rises)
-        self._pose: tuple[PoseCommand, float, float, PoseCommand] | None = None  # (asked, level, toe, formed) of last tick
+        self._formed = False  # and the legs are spread: the posture's bound holds
+        self._pose: tuple[PoseCommand, tuple, PoseCommand] | None = None  # (asked, key, formed) of last tick
+        self._fk = LegIK(robot)  # forward kinematics of the measured legs (its own: the balance's IK keeps its state)
+        self._radius = robot.wheel_radius_m
+        self._hips_m = abs(float(robot.hip_centers["left"][1] - robot.hip_centers["right"][1]))
 
     @property
     def active(self) -> bool:
         return self.level > 0.0
 
     def reset(self) -> None:
-        self.level, self.gain_scale, self._yaw, self._pose, self._forming = 0.0, 1.0, 0.0, None, False
+        self.level, self.gain_scale, self._yaw, self._pose = 0.0, 1.0, 0.0, None
+        self._forming = self._formed = False
 
     def sideways_max_m_s2(self) -> float:
         """The sideways acceleration the posture holds now: the legs' until it is formed."""
-        return self.a_max if self.level >= 1.0 else self.a0
+        return self.a_max if self._formed else self.a0
 
-    def step(self, dt: float, speed_m_s: float, yaw_rate_rad_s: float, pose: PoseCommand,
-             rolling_m_s: float | None = None) -> tuple[float, PoseCommand, bool]:
+    def spread_m(self, q_legs) -> float:
+        """The wheels' contact points apart at the legs' angles ``q_legs`` (both legs, base to
+        wheel), beyond the hips' spacing [m]: the split the legs have."""
+        contacts = []
+        radius = self._radius
+        for centre, axle in self._fk.forward(q_legs).values():
+            down = np.array((0.0, 0.0, -1.0)) + axle[2] * axle  # the base's down, in the wheel's plane
+            contacts.append(float(centre[1] + radius * down[1] / max(float(np.linalg.norm(down)), 1e-9)))
+        return abs(contacts[0] - contacts[1]) - self._hips_m
+
+    def step(self, dt: float, speed_m_s: float, yaw_rate_rad_s: float, pose: PoseCommand, rolling_m_s: float,
+             q_legs) -> tuple[float, PoseCommand, bool]:
         """``(yaw rate, pose, limited)`` of this tick for the turn asked (``speed_m_s``: the
         speed the turn is bounded at, ``yaw_rate_rad_s``: the yaw rate asked; ``rolling_m_s``:
-        the speed the wheels roll at now, the estimate's, default ``speed_m_s``), ``limited``
-        when the yaw rate is held below the one asked."""
+        the speed the wheels roll at now; ``q_legs``: the legs' measured angles, whose
+        :meth:`spread_m` it follows), ``limited`` when the yaw rate is held below the one asked."""
         s = self.settings
         v = abs(speed_m_s)
-        rolling = speed_m_s if rolling_m_s is None else rolling_m_s
         asked = v * abs(yaw_rate_rad_s)
-        before = lv = self.level
         if asked > self.a0:
             self._forming = True
         elif asked < s.release_share * self.a0:
             self._forming = False
-        target = 1.0 if self._forming else 0.0
-        spread = max(pose.leg_split_m, s.split_m) - pose.leg_split_m
-        # The wheels roll apart (toed out), they cannot slide apart: each wheel's sideways speed
-        # 0.5 spread λ' stays within v tan(toe_max).
-        # At a standstill the posture holds where it is, and goes on as the robot rolls again.
-        roll_apart = abs(rolling) * math.tan(s.toe_max_rad) / (0.5 * spread) if spread > 1e-6 else math.inf
-        if target != lv:
-            up, down = min(1.0 / s.form_s, roll_apart), min(1.0 / s.return_s, s.close_share * roll_apart)
-            lv += min(max(target - lv, -down * dt), up * dt)
+        if not self._forming and self.level <= 0.0:  # legs together: nothing to measure or move
+            self._yaw, self._pose = yaw_rate_rad_s, None
+            return yaw_rate_rad_s, pose, False
+        spread_m = self.spread_m(q_legs)
+        full = max(pose.leg_split_m, s.split_m) - pose.leg_split_m  # the spread of the formed posture
+        have = min(max(spread_m - pose.leg_split_m, 0.0), full) if full > 0.0 else 0.0
+        target = full if self._forming else 0.0
+        lv = have / full if full > 0.0 else (1.0 if self._forming else 0.0)
+        # Formed: within the tolerance of the spread, and it stays formed (a loaded leg gives a
+        # little in the turn) until the spread falls four tolerances short or the turn ends.
+        if not self._forming or lv < 1.0 - 4.0 * s.formed_tolerance:
+            self._formed = False
+        elif lv >= 1.0 - s.formed_tolerance:
+            self._formed = True
+        if self._formed:
+            lv = 1.0
+        elif not self._forming and lv <= s.formed_tolerance:
+            lv = 0.0
         self.level = lv
         smooth = lv * lv * (3.0 - 2.0 * lv)  # the crouch starts and stops without a jolt
         self.gain_scale = 1.0 + (s.stiffness - 1.0) * (smooth if self._forming else min(1.0, 4.0 * lv))
-        bound = self.a_max if lv >= 1.0 else self.a0  # past the legs' bound once formed
+        bound = self.a_max if self._formed else self.a0  # past the legs' bound once formed
         yaw = yaw_rate_rad_s
         if v > 1e-6 and asked > bound:
             yaw = math.copysign(bound / v, yaw_rate_rad_s)
@@ -148,20 +169,27 @@ class TurnPosture:
             if abs(yaw) > rise:
                 yaw = math.copysign(rise, yaw)
         self._yaw = yaw
-        if lv > 0.0 or before > 0.0:
-            toe = 0.0
-            if lv != before and abs(rolling) > 0.05:
-                lateral = 0.5 * spread * (lv - before) / dt
-                toe = min(max(math.atan(lateral / rolling), -s.toe_max_rad), s.toe_max_rad)
-            cached = self._pose
-            if cached is not None and cached[0] is pose and cached[1] == lv and cached[2] == toe:
-                pose = cached[3]  # the same object: the legs' IK targets are not remade
-            else:
-                height = pose.base_height_m + (min(pose.base_height_m, s.height_m) - pose.base_height_m) * smooth
-                formed = replace(pose, base_height_m=height, leg_split_m=pose.leg_split_m + spread * lv,
-                                 wheel_toe_rad=pose.wheel_toe_rad + toe)
-                self._pose, pose = (pose, lv, toe, formed), formed
-        return yaw, pose, abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
+        if lv <= 0.0 and target == 0.0:
+            self._pose = None
+            return yaw, pose, abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
+        # The wheels roll apart (toed out) or together (toed in): they cannot slide under the
+        # robot's weight at speed. Each wheel's sideways speed closes half the spread still to go
+        # in ``settle_s``, within |v| tan(toe_max); the legs are asked at most ``lead_m`` past the
+        # spread they have, so that the hips never push the wheels against the friction.
+        error = target - have
+        toe = 0.0
+        if abs(rolling_m_s) > 0.05 and abs(error) > s.formed_tolerance * full:
+            lateral = 0.5 * error / s.settle_s
+            toe = min(max(math.atan(lateral / rolling_m_s), -s.toe_max_rad), s.toe_max_rad)
+        split = pose.leg_split_m + have + min(max(error, -s.lead_m), s.lead_m)
+        height = pose.base_height_m + (min(pose.base_height_m, s.height_m) - pose.base_height_m) * smooth
+        key = (round(split, 4), round(height, 4), round(toe, 3))  # a new pose (IK targets) only when it moved
+        cached = self._pose
+        if cached is not None and cached[0] is pose and cached[1] == key:
+            return yaw, cached[2], abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
+        formed = replace(pose, base_height_m=height, leg_split_m=split, wheel_toe_rad=pose.wheel_toe_rad + toe)
+        self._pose = (pose, key, formed)
+        return yaw, formed, abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
 
 
 __all__ = ["TurnGeometry", "TurnPosture", "TurnSettings"]

@@ -90,7 +90,7 @@ class ControllerSettings:
     limits: TeleopLimits = field(default_factory=TeleopLimits)
     drive_envelope: bool = True  # speed and yaw rate within the robot's (whleaper.control.envelope), not limits'
     push_recovery: bool = True  # the balance core's recovery layer (whleaper.control.recovery)
-    turn_posture: bool = False  # experimental: hard turns spread, lower and stiffen the legs (whleaper.control.turn)
+    turn_posture: bool = True  # hard turns spread, lower and stiffen the legs first (whleaper.control.turn; with the envelope)
     jump: JumpSettings = field(default_factory=JumpSettings)
     walk: WalkSettings = field(default_factory=WalkSettings)
 
@@ -122,6 +122,7 @@ class Controller:
         self.core = BalanceCore(robot, schedule=schedule, dt=s.dt, recovery=s.push_recovery)
         self.envelope = DriveEnvelope.for_robot(robot) if s.drive_envelope else None
         self.turn = TurnPosture(robot, self.envelope.sideways_max_m_s2()) if self.envelope is not None and s.turn_posture else None
+        self._turn_free = True  # hip roll and hip yaw unlocked (the turn posture needs both)
         self.reflex = SidewaysReflex() if s.push_recovery else None  # the sideways push recovery
         self.curb = CurbReflex(dt=s.dt) if s.push_recovery else None  # the crouch at a curb
         self._recovery_layers = tuple(x for x in (self.core.recovery, self.reflex, self.curb) if x is not None)
@@ -191,6 +192,11 @@ class Controller:
                                     f"controller is in {self.mode.name}; go to STAND or DAMP first)")
         kinds = self.core.lock(kinds)
         self._event("lock", f"joints locked: {', '.join(kinds) or 'none'}", locked=list(kinds))
+        # The turn posture spreads the legs by hip roll and rolls the wheels apart by hip yaw:
+        # without either, the envelope's legs-together bound holds.
+        self._turn_free = not {"hip_roll", "hip_yaw"} & set(kinds)
+        if self.turn is not None:
+            self.turn.reset()
         return kinds
 
     def set_slope(self, slope_deg: float) -> float:
@@ -213,9 +219,10 @@ class Controller:
         if self.manoeuvre.active is not None and self.t_s is not None:
             self.manoeuvre.stop(self.t_s, self.teleop.values)
 
-    def _command_now(self) -> tuple[dict, PoseCommand]:
+    def _command_now(self, q_rad=None) -> tuple[dict, PoseCommand]:
         """The command of this tick: the teleop values plus the manoeuvre's offsets, clamped, and
-        the speed and yaw rate within the drive envelope."""
+        the speed and yaw rate within the drive envelope (``q_rad``: the measured joints, which
+        the turn posture follows)."""
         values, pose = self._manoeuvre_command()
         env = self.envelope
         if env is None:
@@ -227,13 +234,14 @@ class Controller:
         # with a speed still ramping up is held to the curve the final speed allows, from its start.
         speed = values["speed_m_s"]
         at = speed if asked is None or abs(speed) >= abs(asked.speed_m_s) else asked.speed_m_s
-        turn = self.turn
+        turn = self.turn if self._turn_free else None
         _, yaw_rate, bits = env.limit(at, values["yaw_rate_rad_s"], values["split_m"],
                                       None if turn is None else math.inf)
         if turn is not None:
             last = self.last
             yaw_rate, pose, held = turn.step(self.settings.dt, at, yaw_rate, pose,
-                                             last.state.x_dot_m_s if last is not None else speed)
+                                             last.state.x_dot_m_s if last is not None else speed,
+                                             q_rad[self._leg_idx] if q_rad is not None else self.core.ik.q)
             bits |= LIMITED_SIDEWAYS if held else 0
         speed, _, speed_bits = env.limit(speed, 0.0)
         bits |= speed_bits
@@ -257,8 +265,10 @@ class Controller:
         return values, pose
 
     def _sideways_max(self, split_m: float) -> float:
-        """The sideways acceleration held now: the turn posture's at its level, else the legs'."""
-        return self.turn.sideways_max_m_s2() if self.turn is not None else self.envelope.sideways_max_m_s2(split_m)
+        """The sideways acceleration held now: the turn posture's, else the legs'."""
+        if self.turn is not None and self._turn_free:
+            return self.turn.sideways_max_m_s2()
+        return self.envelope.sideways_max_m_s2(split_m)
 
     def _manoeuvre_command(self) -> tuple[dict, PoseCommand]:
         values = self.teleop.values
@@ -434,7 +444,7 @@ class Controller:
         """The LQR tick; ``values`` and ``pose`` replace the teleop's (WALK's stance)."""
         core, s = self.core, self.settings
         if values is None:
-            values, pose = self._command_now()
+            values, pose = self._command_now(state.q_rad)
             if self._return is not None:
                 values, pose = self._returning(values, pose)
             # The recovery layers wait for the hand-back from WALK to end: the walk's last step
@@ -445,7 +455,8 @@ class Controller:
             if settled and self.reflex is not None:
                 roll = roll_pitch_of(state.imu_quat_wxyz)[0]
                 last = self.last  # with the turn posture, a turn's own sideways acceleration v ψ̇ is no push
-                turning = last.state.x_dot_m_s * float(state.gyro_rad_s[2]) if last is not None and self.turn else 0.0
+                turning = (last.state.x_dot_m_s * float(state.gyro_rad_s[2])
+                           if last is not None and self.turn is not None and self._turn_free else 0.0)
                 pose = self.reflex.pose(state.t_s, s.dt, state.imu_quat_wxyz, state.gyro_rad_s, state.accel_m_s2,
                                         roll, pose, turning)
             if settled and self.curb is not None:
@@ -477,7 +488,7 @@ class Controller:
             return self._damp(state)
         self._last_tau = out.tau_ff
         turn = self.turn
-        if turn is not None and turn.gain_scale != 1.0:  # the turn posture's stiffer legs
+        if turn is not None and turn.gain_scale != 1.0 and self._turn_free:  # the turn posture's stiffer legs
             k = turn.gain_scale
             return MotorCommand(True, out.q_des, self._zeros, self._kp * k, self._kd_slide * math.sqrt(k), out.tau_ff)
         return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)
