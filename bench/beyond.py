@@ -1,5 +1,5 @@
 """The hard cases past the paper's LQR, through the processes: each scenario of the table
-(pushes, top speed, spin, turning at speed, a curb) over ``--seeds`` seeded runs with IMU noise
+(pushes, top speed, spin, turning at speed, a curb driven over and one hopped) over ``--seeds`` seeded runs with IMU noise
 (gyro 0.005 rad/s, accelerometer 0.05 m/s² std), in lockstep (router, simulator, controller, the
 scripted teleop: ``whleaper up --scenario NAME`` as a stack that stays up between runs).
 
@@ -31,6 +31,7 @@ ROWS = (
     ("spin", "yaw rate 4.0 rad/s on the spot"),
     ("fast_turn", "2 m/s with 2 rad/s asked"),
     ("curb", "curb 0.05 m at 1 m/s"),
+    ("curb_hop", "curb 0.10 m at 1 m/s, hopped"),
 )
 
 

@@ -171,3 +171,11 @@ def test_a_sideways_push_of_1_m_s_and_a_005_m_curb_at_1_m_s_are_held_through_the
     code, fig, out = run_scenario(stack, "curb")
     assert code == 0, out
     assert figure(fig, "min_x_m") >= 1.7
+
+
+def test_a_010_m_curb_at_1_m_s_is_hopped_on_the_move_and_the_robot_drives_on_on_top(stack):
+    """JUMP asked about 0.85 m before the edge at 1 m/s: it lands on the curb (the hips 0.10 m
+    higher than on the ground) and balances on."""
+    code, fig, out = run_scenario(stack, "curb_hop")
+    assert code == 0, out
+    assert figure(fig, "fell") == 0 and figure(fig, "base_z_min_m") >= 0.58 and figure(fig, "min_x_m") >= 2.2
