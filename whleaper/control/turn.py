@@ -55,7 +55,9 @@ class TurnSettings:
     toe_max_rad: float = math.radians(4.5)  # the wheels toed at most this much while they roll apart or together
     settle_s: float = 0.3  # the spread still to go, closed at this time constant (within the toe's bound)
     lead_m: float = 0.01  # the legs asked at most this far past the spread they have
-    formed_tolerance: float = 0.04  # formed (or closed) within this share of the spread
+    formed_share: float = 0.9  # formed at this share of the spread …
+    unformed_share: float = 0.75  # … and no longer below this one
+    formed_tolerance: float = 0.04  # the spread within this share of its target: no toe; closed
 
 
 @dataclass(frozen=True)
@@ -145,11 +147,12 @@ class TurnPosture:
         have = min(max(spread_m - pose.leg_split_m, 0.0), full) if full > 0.0 else 0.0
         target = full if self._forming else 0.0
         lv = have / full if full > 0.0 else (1.0 if self._forming else 0.0)
-        # Formed: within the tolerance of the spread, and it stays formed (a loaded leg gives a
-        # little in the turn) until the spread falls four tolerances short or the turn ends.
-        if not self._forming or lv < 1.0 - 4.0 * s.formed_tolerance:
+        # Formed: ``formed_share`` of the spread (the toe's last centimetres are slow: it closes
+        # the rest at its time constant), and it stays formed (a loaded leg gives a little in the
+        # turn) until the spread falls below ``unformed_share`` or the turn ends.
+        if not self._forming or lv < s.unformed_share:
             self._formed = False
-        elif lv >= 1.0 - s.formed_tolerance:
+        elif lv >= s.formed_share:
             self._formed = True
         if self._formed:
             lv = 1.0
