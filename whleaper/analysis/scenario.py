@@ -238,7 +238,7 @@ METRICS = {
     "limited": (lambda r, t, tel: float(any(m["flags"] & TELEMETRY_LIMITED for m in tel)),
                 "1 if the controller limited the command to its drive envelope (telemetry bit 3), else 0"),
     "recovered": (lambda r, t, tel: float(any(m["flags"] & TELEMETRY_RECOVERING for m in tel)),
-                  "1 if the push recovery engaged (telemetry bit 4), else 0"),
+                  "1 if a recovery layer acted (push, sideways or curb; telemetry bit 4), else 0"),
     "min_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].min()), "smallest x of the wheel midpoint [m]"),
     "max_x_m": (lambda r, t, _: float(_midpoints(t)[:, 0].max()), "largest x of the wheel midpoint [m]"),
     "max_abs_y_m": (lambda r, t, _: float(np.abs(_midpoints(t)[:, 1]).max()), "largest |y| of the wheel midpoint [m]"),

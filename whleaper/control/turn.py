@@ -38,11 +38,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from whleaper.control.ik import LegIK, PoseCommand
-from whleaper.control.pendulum import equivalent_pendulum
+from whleaper.control.pendulum import contact_point, equivalent_pendulum
 from whleaper.control.wip import GRAVITY
 from whleaper.errors import ParameterError
 from whleaper.model.robot import RobotModel, nominal_joint_positions
 
+_UP = np.array((0.0, 0.0, 1.0))  # the ground's normal, in the base frame (as the IK's targets take it)
 
 @dataclass(frozen=True)
 class TurnSettings:
@@ -74,7 +75,7 @@ class TurnGeometry:
         for side, res in LegIK(robot, posture=legs).solve_pose(pose, q0=legs).items():
             if not res.reachable:
                 raise ParameterError(f"the turn posture {pose}: the {side} leg cannot reach it "
-                                             f"({res.position_error_m * 1e3:.0f} mm off)")
+                                     f"({res.position_error_m * 1e3:.0f} mm off)")
             q[robot.legs[side].pose_idx] = res.q
         p = equivalent_pendulum(robot, q, checked=True)
         return cls(p.wheel_track, robot.wheel_radius_m + p.l_p * p.m_p / (p.m_p + p.wheel_mass))
@@ -104,10 +105,6 @@ class TurnPosture:
         self._radius = robot.wheel_radius_m
         self._hips_m = abs(float(robot.hip_centers["left"][1] - robot.hip_centers["right"][1]))
 
-    @property
-    def active(self) -> bool:
-        return self.level > 0.0
-
     def reset(self) -> None:
         self.level, self.gain_scale, self._yaw, self._pose = 0.0, 1.0, 0.0, None
         self._forming = self._formed = False
@@ -119,12 +116,8 @@ class TurnPosture:
     def spread_m(self, q_legs) -> float:
         """The wheels' contact points apart at the legs' angles ``q_legs`` (both legs, base to
         wheel), beyond the hips' spacing [m]: the split the legs have."""
-        contacts = []
-        radius = self._radius
-        for centre, axle in self._fk.forward(q_legs).values():
-            down = np.array((0.0, 0.0, -1.0)) + axle[2] * axle  # the base's down, in the wheel's plane
-            contacts.append(float(centre[1] + radius * down[1] / max(float(np.linalg.norm(down)), 1e-9)))
-        return abs(contacts[0] - contacts[1]) - self._hips_m
+        left, right = (contact_point(centre, axle, _UP, self._radius)[1] for centre, axle in self._fk.forward(q_legs).values())
+        return abs(float(left - right)) - self._hips_m
 
     def step(self, dt: float, speed_m_s: float, yaw_rate_rad_s: float, pose: PoseCommand, rolling_m_s: float,
              q_legs) -> tuple[float, PoseCommand, bool]:
@@ -172,9 +165,10 @@ class TurnPosture:
             if abs(yaw) > rise:
                 yaw = math.copysign(rise, yaw)
         self._yaw = yaw
+        held = abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
         if lv <= 0.0 and target == 0.0:
             self._pose = None
-            return yaw, pose, abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
+            return yaw, pose, held
         # The wheels roll apart (toed out) or together (toed in): they cannot slide under the
         # robot's weight at speed. Each wheel's sideways speed closes half the spread still to go
         # in ``settle_s``, within |v| tan(toe_max); the legs are asked at most ``lead_m`` past the
@@ -189,10 +183,10 @@ class TurnPosture:
         key = (round(split, 4), round(height, 4), round(toe, 3))  # a new pose (IK targets) only when it moved
         cached = self._pose
         if cached is not None and cached[0] is pose and cached[1] == key:
-            return yaw, cached[2], abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
+            return yaw, cached[2], held
         formed = replace(pose, base_height_m=height, leg_split_m=split, wheel_toe_rad=pose.wheel_toe_rad + toe)
         self._pose = (pose, key, formed)
-        return yaw, formed, abs(yaw) < abs(yaw_rate_rad_s) - 1e-9
+        return yaw, formed, held
 
 
 __all__ = ["TurnGeometry", "TurnPosture", "TurnSettings"]

@@ -234,7 +234,7 @@ class Controller:
         # with a speed still ramping up is held to the curve the final speed allows, from its start.
         speed = values["speed_m_s"]
         at = speed if asked is None or abs(speed) >= abs(asked.speed_m_s) else asked.speed_m_s
-        turn = self.turn if self._turn_free else None
+        turn = self._free_turn
         _, yaw_rate, bits = env.limit(at, values["yaw_rate_rad_s"], values["split_m"],
                                       None if turn is None else math.inf)
         if turn is not None:
@@ -264,11 +264,15 @@ class Controller:
             self.limited = bits
         return values, pose
 
+    @property
+    def _free_turn(self) -> TurnPosture | None:
+        """The turn posture, where the robot has the hip roll and hip yaw it needs."""
+        return self.turn if self._turn_free else None
+
     def _sideways_max(self, split_m: float) -> float:
         """The sideways acceleration held now: the turn posture's, else the legs'."""
-        if self.turn is not None and self._turn_free:
-            return self.turn.sideways_max_m_s2()
-        return self.envelope.sideways_max_m_s2(split_m)
+        turn = self._free_turn
+        return turn.sideways_max_m_s2() if turn is not None else self.envelope.sideways_max_m_s2(split_m)
 
     def _manoeuvre_command(self) -> tuple[dict, PoseCommand]:
         values = self.teleop.values
@@ -455,8 +459,7 @@ class Controller:
             if settled and self.reflex is not None:
                 roll = roll_pitch_of(state.imu_quat_wxyz)[0]
                 last = self.last  # with the turn posture, a turn's own sideways acceleration v ψ̇ is no push
-                turning = (last.state.x_dot_m_s * float(state.gyro_rad_s[2])
-                           if last is not None and self.turn is not None and self._turn_free else 0.0)
+                turning = last.state.x_dot_m_s * float(state.gyro_rad_s[2]) if last is not None and self._free_turn is not None else 0.0
                 pose = self.reflex.pose(state.t_s, s.dt, state.imu_quat_wxyz, state.gyro_rad_s, state.accel_m_s2,
                                         roll, pose, turning)
             if settled and self.curb is not None:
@@ -487,8 +490,8 @@ class Controller:
             self._enter(Mode.DAMP, f"fall: tilt {math.degrees(est.theta_rad):.0f}°, roll {math.degrees(est.roll_rad):.0f}°")
             return self._damp(state)
         self._last_tau = out.tau_ff
-        turn = self.turn
-        if turn is not None and turn.gain_scale != 1.0 and self._turn_free:  # the turn posture's stiffer legs
+        turn = self._free_turn
+        if turn is not None and turn.gain_scale != 1.0:  # the turn posture's stiffer legs
             k = turn.gain_scale
             return MotorCommand(True, out.q_des, self._zeros, self._kp * k, self._kd_slide * math.sqrt(k), out.tau_ff)
         return MotorCommand(True, out.q_des, self._zeros, self._kp, self._kd_slide, out.tau_ff)

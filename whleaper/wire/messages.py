@@ -88,7 +88,7 @@ TELEMETRY_ESTOP = 1 << 0  # emergency stop latched
 TELEMETRY_TELEOP_TIMEOUT = 1 << 1  # the control holder's teleop timed out: speeds ramp to zero
 TELEMETRY_FALLEN = 1 << 2  # the last DAMP was caused by a fall
 TELEMETRY_LIMITED = 1 << 3  # the holder asks for a speed or turn beyond the drive envelope: limited to it
-TELEMETRY_RECOVERING = 1 << 4  # the push recovery's gains are in use
+TELEMETRY_RECOVERING = 1 << 4  # a recovery layer acts: push recovery, sideways recovery or the crouch at a curb
 
 # Joint fault bits (state.joint_faults). The two robot sides set different bits:
 # the simulator
@@ -235,7 +235,8 @@ TELEMETRY_FLOATS = [
 ]
 TELEMETRY = Layout(MessageKind.TELEMETRY, "telemetry", "bit 0 emergency stop latched, bit 1 teleop timed "
                    "out, bit 2 the last DAMP came from a fall, bit 3 the speed or yaw rate asked is beyond the "
-                   "drive envelope (limited to it), bit 4 the push recovery is engaged", TELEMETRY_FLOATS, [
+                   "drive envelope (limited to it), bit 4 a recovery layer acts (push recovery, sideways "
+                   "recovery, the crouch at a curb)", TELEMETRY_FLOATS, [
     (Field("mode", 1, "1", "controller mode (as mode_request)"), "B"),
     (Field("control_holder", 1, "1", "client_id holding teleop control, 0 none"), "I"),
     (Field("state_seq", 1, "1", "seq of the last state handled"), "I"),
