@@ -9,9 +9,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Debian's packages the tests use: procps (the launcher tests look for stray processes with pgrep),
-# Chromium and its driver (the dashboard's browser tests drive a headless page).
+# g++ (the compiled balance tick), Chromium and its driver (the dashboard's browser tests drive a
+# headless page).
 need=()
 command -v pgrep >/dev/null || need+=(procps)
+command -v g++ >/dev/null || need+=(g++)
 { command -v chromium && command -v chromedriver; } >/dev/null || need+=(chromium chromium-driver)
 if ((${#need[@]})); then
     sudo=""
