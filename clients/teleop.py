@@ -128,6 +128,7 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
         return Played(1)
     telemetry_log, truth_log = client.record()
     t0, done, last_seq, sent = first["t_s"], 0, -1, 0
+    reset_t = t0  # the last reset the script asked: the recording before it is of the robot before it
     last_sent = time.monotonic()
     log(NAME, f"playing '{timeline.name}' ({timeline.duration_s:.1f} s of robot time), client id {client_id}")
     while True:
@@ -161,7 +162,9 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
                     log(NAME, f"damp: {exc}")
             for request in entry.sim:
                 try:
-                    client.sim(**request)
+                    reply = client.sim(**request)
+                    if request.get("op") == "reset":
+                        reset_t = max(reset_t, float(reply.get("t_s", reset_t)))
                 except (RpcError, TimeoutError) as exc:
                     log(NAME, f"sim {request.get('op')}: {exc}")
             try:
@@ -182,7 +185,10 @@ def play_recorded(client: StackClient, timeline: Timeline, client_id: int, wait_
     played = Played(code, t0)
     if timeline.checks:
         lower, upper = limits if limits is not None else (None, None)
-        run = played.run = Run(list(truth_log), list(telemetry_log), t0, lower, upper)
+        # Samples stamped before the script's reset took effect (still in flight when it was
+        # asked) show the robot where the last run left it, not where the script put it.
+        run = played.run = Run([m for m in truth_log if m["t_s"] >= reset_t],
+                               [m for m in telemetry_log if m["t_s"] >= reset_t], t0, lower, upper)
         played.gaps = run.gaps(STREAM_GAP_S, end_t=timeline.duration_s)
         for what, start, length in played.gaps:
             log(NAME, f"the recording has no {what} for {length:.2f} s from t={start:.2f} s: this client "

@@ -161,7 +161,7 @@ class Simulator(Service):
             out = world.reset(q=request.get("q"), pose=command, pitch_rad=request.get("pitch_rad", 0.0),
                               yaw_rad=request.get("yaw_rad", 0.0), x_m=request.get("x_m", 0.0),
                               y_m=request.get("y_m", 0.0), hold=request.get("hold", True))
-            self.event("sim_reset", "robot reset", **{k: v for k, v in out.items() if k != "q"})
+            self.event("sim_reset", "robot reset", **{k: v for k, v in out.items() if k not in ("q", "t_s")})
             return out
         if op == "release":
             world.release()

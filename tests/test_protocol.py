@@ -121,9 +121,9 @@ def test_the_events_the_code_publishes_are_the_documented_ones_with_their_keys()
     assert set(emitted) == set(documented)
     for key, keys in emitted.items():
         names = {mm.name for mm in documented[key].members}
-        if "**" in keys:  # sim_reset: the reset reply's keys but q
+        if "**" in keys:  # sim_reset: the reset reply's keys but q and t_s (the reply's time is no part of the event)
             assert key == ("simulator", "sim_reset")
-            keys = (keys - {"**"}) | {mm.name for mm in SIM_RPC.op("reset").reply if mm.name != "q"}
+            keys = (keys - {"**"}) | {mm.name for mm in SIM_RPC.op("reset").reply if mm.name not in ("q", "t_s")}
         assert keys == names, key
     assert all(e.stamped == (e.source == "controller") for e in EVENTS)  # the controller's _event adds t_s
 

@@ -211,7 +211,7 @@ class SimWorld:
         self._apply_locks()
         self._imu_vel_prev = None
         self._push = None
-        return {"q": qj.tolist(), "base_position_m": base.tolist(), "hold": hold}
+        return {"q": qj.tolist(), "base_position_m": base.tolist(), "hold": hold, "t_s": self.t}
 
     def release(self) -> None:
         """Lets go of the base (the support is removed)."""

@@ -276,6 +276,7 @@ SIM_RPC = Rpc("rpc/sim", by_op=True, operations=(
         _vec("q", NUM_JOINTS, "rad", "the joint angles placed"),
         _vec("base_position_m", 3, "m", "the base origin placed, world"),
         _m("hold", "boolean", "", "the base is on its support"),
+        _m("t_s", "number", "s", "simulated time of the reset: ground truth stamped earlier is of the robot before it"),
     )),
     Operation("release", "Removes the support (the base falls free: balance first).", reply=(
         _m("held", "boolean", "", "false"),)),
